@@ -44,13 +44,13 @@ from mcap.records import (
     Statistics,
     SummaryOffset,
 )
-from mcap.stream_reader import breakup_chunk
+from mcap.stream_reader import get_chunk_data_stream
 from mcap_ros2.decoder import DecoderFactory
 
 from fusion.types import ImuSample
-from logs.contract import TYPE_IMU
+from logs.contract import TYPE_COMPRESSED_IMAGE, TYPE_IMU, TYPE_ODOMETRY
 from logs.errors import LogFormatError, LogOpenError
-from logs.samples import LogRecord, normalize_type, to_typed
+from logs.samples import ImageFrame, LogRecord, OdometrySample, normalize_type, to_typed
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 DEFAULT_REORDER_WINDOW_NS = 2_000_000_000
@@ -183,6 +183,10 @@ def _read_record_at(f: Any, pos: int, size: int) -> tuple[Any, int] | _Eof | _Ba
     if not known:
         f.seek(end)
         return None, end - pos  # private record types (0x80-0xff) are skipped, as the MCAP spec says
+    if opcode == Opcode.MESSAGE_INDEX:
+        # the reader walks the chunks themselves; an index body (16 bytes per message) is never used
+        f.seek(end)
+        return _SKIPPED_INDEX, end - pos
     body = f.read(length)
     try:
         stream = _StrictStream(io.BytesIO(body))
@@ -190,6 +194,47 @@ def _read_record_at(f: Any, pos: int, size: int) -> tuple[Any, int] | _Eof | _Ba
     except Exception as e:  # EndOfFile, struct.error, UnicodeDecodeError, ...: the record is garbage
         return _Bad(f"{Opcode(opcode).name} record at byte {pos} does not parse ({type(e).__name__})")
     return rec, end - pos
+
+
+_SKIPPED_INDEX = object()
+"""Stands for a Message Index record whose body was not parsed."""
+_INNER_HEAD = struct.Struct("<BQ")
+_INNER_MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _chunk_records(chunk: Chunk) -> list[Any]:
+    """The Schema, Channel and Message records of a chunk (decompressed and CRC-checked by mcap's
+    ``get_chunk_data_stream``), as ``mcap.stream_reader.breakup_chunk`` returns them.
+
+    Message records, nearly all of a chunk, are unpacked with one ``struct`` call each instead of mcap's
+    field-by-field stream reads; Schema and Channel records are parsed by mcap's own record classes. A record
+    that runs past the end of the chunk raises ``ValueError`` (the chunk is then skipped as bad).
+    """
+    stream, n = get_chunk_data_stream(chunk, validate_crc=True)
+    data = stream.read(n)
+    if len(data) != n:
+        raise ValueError("chunk data shorter than its uncompressed size")
+    out: list[Any] = []
+    pos = 0
+    head, msg_head = _INNER_HEAD, _INNER_MESSAGE
+    while pos < n:
+        if pos + 9 > n:
+            raise ValueError(f"partial record header at chunk byte {pos}")
+        opcode, length = head.unpack_from(data, pos)
+        start, end = pos + 9, pos + 9 + length
+        if end > n:
+            raise ValueError(f"record at chunk byte {pos} (opcode 0x{opcode:02x}) runs past the chunk end")
+        if opcode == Opcode.MESSAGE:
+            if length < 22:
+                raise ValueError(f"message record at chunk byte {pos} is too short ({length} bytes)")
+            cid, seq, log_time, pub_time = msg_head.unpack_from(data, start)
+            out.append(Message(channel_id=cid, log_time=log_time, data=data[start + 22:end],
+                               publish_time=pub_time, sequence=seq))
+        elif opcode in (Opcode.CHANNEL, Opcode.SCHEMA):
+            rs = _StrictStream(io.BytesIO(data[start:end]))
+            out.append(Channel.read(rs) if opcode == Opcode.CHANNEL else Schema.read(rs))
+        pos = end
+    return out
 
 
 def _chunk_header_ok(f: Any, p: int, size: int) -> bool:
@@ -218,7 +263,7 @@ def _valid_chunk_at(f: Any, p: int, size: int) -> bool:
     if not isinstance(got, tuple) or not isinstance(got[0], Chunk):
         return False
     try:
-        breakup_chunk(got[0], validate_crc=True)
+        _chunk_records(got[0])
     except Exception:  # a false candidate: keep scanning
         return False
     return True
@@ -297,18 +342,43 @@ def _read_summary(f: Any, size: int) -> _Summary | None:
     return out
 
 
-# -- fast path for sensor_msgs/Imu (most of a field log): fixed CDR layout read with struct ------------------
+# -- fast paths for the bulk of a field log: fixed CDR layouts read with struct -------------------------------
+# Each is used on a channel only after it gave exactly mcap_ros2's result for that channel's first message.
 _IMU_DOUBLES = struct.Struct("<37d")  # orientation 4, covariance 9, angular velocity 3, cov 9, accel 3, cov 9
+_HEADER_HEAD = struct.Struct("<iII")  # stamp sec, nanosec, frame_id length (with its NUL)
+_U32 = struct.Struct("<I")
+_F64 = struct.Struct("<d")
+_ODOM_TWIST_X, _ODOM_TWIST_WZ, _ODOM_DOUBLES = 43, 48, 85  # pose 3+4+36 doubles, then twist 3+3+36
+
+
+def _header(data: bytes) -> tuple[int, str, int] | None:
+    """``(stamp ns, frame_id, offset after the header)`` of little-endian CDR bytes, or None."""
+    if len(data) < 16 or data[1] != 1:  # encapsulation: 0x0001 = CDR little endian
+        return None
+    sec, nanosec, n = _HEADER_HEAD.unpack_from(data, 4)
+    end = 16 + n
+    if n == 0 or end > len(data):
+        return None
+    return sec * 1_000_000_000 + nanosec, data[16:end - 1].decode(), end
+
+
+def _string(data: bytes, o: int) -> tuple[str, int] | None:
+    """A CDR string at body offset ``o`` (4-aligned after the 4-byte encapsulation): (text, offset after)."""
+    o = 4 + ((o - 4 + 3) & ~3)
+    if o + 4 > len(data):
+        return None
+    (n,) = _U32.unpack_from(data, o)
+    end = o + 4 + n
+    if n == 0 or end > len(data):
+        return None
+    return data[o + 4:end - 1].decode(), end
 
 
 def _fast_imu(data: bytes) -> tuple[int, ImuSample] | None:
-    """``(t_ns, ImuSample)`` from little-endian CDR bytes of a standard ``sensor_msgs/Imu``, or None.
-
-    Used on a channel only after it gave exactly mcap_ros2's result for that channel's first message.
-    """
-    if len(data) < 16 or data[1] != 1:  # encapsulation: 0x0001 = CDR little endian
+    """``(t_ns, ImuSample)`` from little-endian CDR bytes of a standard ``sensor_msgs/Imu``, or None."""
+    if len(data) < 16 or data[1] != 1:
         return None
-    sec, nanosec, n = struct.unpack_from("<iII", data, 4)
+    sec, nanosec, n = _HEADER_HEAD.unpack_from(data, 4)
     o = 4 + ((12 + n + 7) & ~7)
     if o + _IMU_DOUBLES.size > len(data):
         return None
@@ -317,9 +387,52 @@ def _fast_imu(data: bytes) -> tuple[int, ImuSample] | None:
     return t_ns, ImuSample(t_ns, v[13:16], v[25:28])
 
 
-def _same_imu(a: ImuSample, b: Any) -> bool:
-    return (isinstance(b, ImuSample) and a.gyro_rad_s.tobytes() == b.gyro_rad_s.tobytes()
-            and a.accel_m_s2.tobytes() == b.accel_m_s2.tobytes())
+def _fast_odometry(data: bytes) -> tuple[int, OdometrySample] | None:
+    """``(t_ns, OdometrySample)`` from little-endian CDR bytes of a ``nav_msgs/Odometry``, or None."""
+    h = _header(data)
+    if h is None:
+        return None
+    t_ns, _frame, o = h
+    child = _string(data, o)
+    if child is None:
+        return None
+    o = 4 + ((child[1] - 4 + 7) & ~7)
+    if o + 8 * _ODOM_DOUBLES > len(data):
+        return None
+    vx = _F64.unpack_from(data, o + 8 * _ODOM_TWIST_X)[0]
+    wz = _F64.unpack_from(data, o + 8 * _ODOM_TWIST_WZ)[0]
+    return t_ns, OdometrySample(t_ns, vx, wz)
+
+
+def _fast_compressed_image(data: bytes) -> tuple[int, ImageFrame] | None:
+    """``(t_ns, ImageFrame)`` from little-endian CDR bytes of a ``sensor_msgs/CompressedImage``, or None."""
+    h = _header(data)
+    if h is None:
+        return None
+    t_ns, frame, o = h
+    fmt = _string(data, o)
+    if fmt is None:
+        return None
+    o = 4 + ((fmt[1] - 4 + 3) & ~3)
+    if o + 4 > len(data):
+        return None
+    (n,) = _U32.unpack_from(data, o)
+    if o + 4 + n > len(data):
+        return None
+    return t_ns, ImageFrame(t_ns, frame, fmt[0], data[o + 4:o + 4 + n])
+
+
+_FAST_DECODERS: dict[str, Any] = {TYPE_IMU: _fast_imu, TYPE_ODOMETRY: _fast_odometry,
+                                  TYPE_COMPRESSED_IMAGE: _fast_compressed_image}
+"""type name -> fast decoder ``(bytes) -> (t_ns, typed value) | None`` (checked per channel, see ``_same``)."""
+
+
+def _same(a: Any, b: Any) -> bool:
+    """The fast decoder's typed value equals the generic one (arrays compared bytewise)."""
+    if isinstance(a, ImuSample):
+        return (isinstance(b, ImuSample) and a.gyro_rad_s.tobytes() == b.gyro_rad_s.tobytes()
+                and a.accel_m_s2.tobytes() == b.accel_m_s2.tobytes())
+    return type(a) is type(b) and bool(a == b)
 
 
 class LogReader:
@@ -419,7 +532,7 @@ class LogReader:
                 st.bytes_read = pos
                 if isinstance(rec, Chunk):
                     try:
-                        inner: list[Any] = breakup_chunk(rec, validate_crc=True)
+                        inner: list[Any] = _chunk_records(rec)
                     except Exception as e:  # zstd/lz4/CRC/struct errors all mean: this chunk is unusable
                         st.chunks_bad += 1
                         st.bytes_lost += nbytes
@@ -480,7 +593,7 @@ class LogReader:
     def _decoded(self, topics: set[str] | None) -> Iterator[LogRecord]:
         factory = DecoderFactory()
         decoders: dict[int, Any] = {}
-        fast: dict[int, bool] = {}  # channel -> the struct-based IMU decoder agrees with mcap_ros2's
+        fast: dict[int, bool] = {}  # channel -> its struct-based decoder agrees with mcap_ros2's
         dead: set[int] = set()
         st = self.stats
         for topic, type_name, msg, schema in self.iter_raw(topics):
@@ -507,16 +620,17 @@ class LogReader:
                 decoders[cid] = dec
             try:
                 fast_ok = fast.get(cid)
-                got = _fast_imu(msg.data) if fast_ok and type_name == TYPE_IMU else None
+                got = _FAST_DECODERS[type_name](msg.data) if fast_ok else None
                 if got is not None:
                     t_ns, value = got
                 else:
                     decoded = dec(msg.data)
                     t_ns, value = to_typed(type_name, decoded, msg.log_time)
                     if fast_ok is None:
-                        # use the fast IMU path on this channel only if it gives exactly the generic result
-                        alt = _fast_imu(msg.data) if type_name == TYPE_IMU else None
-                        fast[cid] = alt is not None and alt[0] == t_ns and _same_imu(alt[1], value)
+                        # use a fast path on this channel only if it gives exactly the generic result
+                        fd = _FAST_DECODERS.get(type_name)
+                        alt = fd(msg.data) if fd is not None else None
+                        fast[cid] = alt is not None and alt[0] == t_ns and _same(alt[1], value)
             except Exception as e:  # a single corrupt message: count it, keep going
                 n = st.decode_errors.get(topic, 0)
                 st.decode_errors[topic] = n + 1

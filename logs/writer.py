@@ -15,6 +15,8 @@ from types import TracebackType
 from typing import Any
 
 import numpy as np
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer as Ros2Writer
 
@@ -23,6 +25,72 @@ from logs.errors import LogWriteError
 
 DEFAULT_CHUNK_BYTES = 512 * 1024
 DEFAULT_FLUSH_INTERVAL_NS = 1_000_000_000
+
+
+_MSG_HEAD = struct.Struct("<BQHIQQ")
+"""MCAP Message record head: opcode, record length, channel id, sequence, log time, publish time."""
+_MSG_FIXED_BYTES = 2 + 4 + 8 + 8  # the record body before the message data
+
+
+class _FastMessages:
+    """Adds messages to the open chunk of an ``mcap.writer.Writer`` with one ``struct`` call each.
+
+    It does what ``Writer.add_message`` and ``ChunkBuilder.add_message`` (mcap 1.6) do per message: update the
+    statistics, the chunk's time range and message index, append the Message record, close the chunk when it
+    exceeds the chunk size; at about a fifth of their Python cost (they build a ``Message`` dataclass and write
+    each field separately). The output is byte for byte that of ``add_message`` (tested in tests/test_logs.py).
+    It reaches into the Writer's private state, so it is used only when that state looks as expected
+    (:meth:`attach` returns None otherwise and the writer keeps calling ``add_message``).
+    """
+
+    __slots__ = ("_stats", "_chunk", "_chunk_size", "_finalize")
+
+    def __init__(self, stats: Any, chunk: Any, chunk_size: int, finalize: Any) -> None:
+        self._stats, self._chunk, self._chunk_size, self._finalize = stats, chunk, chunk_size, finalize
+
+    @staticmethod
+    def attach(mw: Any) -> _FastMessages | None:
+        stats = getattr(mw, "_Writer__statistics", None)
+        chunk = getattr(mw, "_Writer__chunk_builder", None)
+        size = getattr(mw, "_Writer__chunk_size", None)
+        finalize = getattr(mw, "_Writer__finalize_chunk", None)
+        needed_chunk = ("message_indices", "record_writer", "num_messages", "message_start_time", "message_end_time")
+        needed_stats = ("message_count", "message_start_time", "message_end_time", "channel_message_counts")
+        if (chunk is None or stats is None or not isinstance(size, int) or finalize is None
+                or not all(hasattr(chunk, a) for a in needed_chunk) or not all(hasattr(stats, a) for a in needed_stats)
+                or not hasattr(chunk.record_writer, "_buffer")):
+            return None
+        return _FastMessages(stats, chunk, size, finalize)
+
+    def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        st = self._stats
+        if st.message_count == 0:
+            st.message_start_time = log_time
+        elif log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        cb = self._chunk
+        if cb.num_messages == 0:
+            cb.message_start_time = log_time
+        elif log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        buf = cb.record_writer._buffer  # replaced by a new BytesIO whenever the chunk is closed
+        idx = cb.message_indices.get(channel_id)
+        if not idx:
+            idx = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        pos = buf.tell()
+        idx.records.append((log_time, pos))
+        cb.num_messages += 1
+        buf.write(_MSG_HEAD.pack(Opcode.MESSAGE, _MSG_FIXED_BYTES + len(data), channel_id, sequence, log_time,
+                                 publish_time))
+        buf.write(data)
+        if buf.tell() > self._chunk_size:  # as Writer.__maybe_finalize_chunk
+            self._finalize()
 
 
 _CDR_LE = b"\x00\x01\x00\x00"  # CDR encapsulation header: plain CDR, little endian
@@ -134,6 +202,7 @@ class LogWriter:
         self._raw_schemas: dict[tuple[str, str, bytes], int] = {}
         self._raw_channels: dict[tuple[str, int, str], int] = {}
         self._msgdef_bytes: dict[str, bytes] = {}
+        self._fast: _FastMessages | None = None
         self.counts: dict[str, int] = {}
 
     # -- lifecycle -----------------------------------------------------------------------------------
@@ -143,6 +212,7 @@ class LogWriter:
         except OSError as e:
             raise LogWriteError(f"cannot create temporary output: {e}", path=self.tmp_path) from e
         self._w = Ros2Writer(self._file, chunk_size=self._chunk_bytes, compression=self._compression)
+        self._fast = _FastMessages.attach(self._w._writer)
         return self
 
     def __exit__(
@@ -206,8 +276,11 @@ class LogWriter:
         if ch is None:
             ch = mw.register_channel(topic, message_encoding, sid)
             self._raw_channels[ckey] = ch
-        mw.add_message(ch, log_time=int(log_time_ns), data=data, publish_time=int(publish_time_ns),
-                       sequence=self.counts.get(topic, 0))
+        if self._fast is not None:
+            self._fast.add(ch, int(log_time_ns), data, int(publish_time_ns), self.counts.get(topic, 0))
+        else:
+            mw.add_message(ch, log_time=int(log_time_ns), data=data, publish_time=int(publish_time_ns),
+                           sequence=self.counts.get(topic, 0))
         self._written(topic, int(log_time_ns))
 
     def _written(self, topic: str, log_time_ns: int) -> None:

@@ -159,3 +159,33 @@ def test_open_errors_name_the_file(tmp_path):
         LogReader(junk)
     with pytest.raises(LogOpenError, match="missing.mcap"):
         LogReader(tmp_path / "missing.mcap")
+
+
+def _write_mixed_log(path: Path, *, fast: bool) -> None:
+    """Typed, dict-encoded and raw messages interleaved over several small chunks (seeded values)."""
+    rng = np.random.default_rng(7)
+    with LogWriter(path, chunk_bytes=4096) as w:
+        if not fast:
+            w._fast = None  # the public mcap add_message path
+        else:
+            assert w._fast is not None, "the fast message path did not attach to this mcap version"
+        w.write_tf_static(c.InputTopics().tf_static, 0, [("base_link", "imu_link", (0.1, 0, 0.2), (0, 0, 0, 1))])
+        for k in range(400):
+            t = 1_000_000_000 + k * 5_000_000 + (3_000_000 if k % 7 == 3 else 0)  # some out-of-order log times
+            w.write_imu("/imu/data_raw", t, rng.normal(size=3), rng.normal(size=3))
+            if k % 10 == 0:
+                w.write_vector3("/truth/attitude", t, rng.normal(size=3))
+                w.write_raw("/raw/blob", "", "", b"", "cdr", bytes(rng.integers(0, 255, k % 50, dtype=np.uint8)), t, t)
+            if k % 50 == 0:
+                w.write_diagnostics("/diag", t, "x", 0, "ok", {"k": k})
+                w.write_float64("/f", t, float(k))
+
+
+def test_fast_message_path_writes_the_same_bytes_as_mcap(tmp_path):
+    """LogWriter's direct chunk appends (_FastMessages) give exactly mcap's add_message output."""
+    a, b = tmp_path / "fast.mcap", tmp_path / "slow.mcap"
+    _write_mixed_log(a, fast=True)
+    _write_mixed_log(b, fast=False)
+    assert a.read_bytes() == b.read_bytes()
+    rd = LogReader(a)
+    assert sum(1 for _ in rd.iter_raw()) == rd.stats.summary_messages == 1 + 400 + 2 * 40 + 2 * 8

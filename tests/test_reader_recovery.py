@@ -251,21 +251,53 @@ def test_reader_stats_reset_between_passes(log5):
     assert a == b == rd.stats.messages
 
 
-def test_fast_imu_decoding_equals_mcap_ros2_on_real_files(data_dir, monkeypatch):
+def test_fast_decoding_equals_mcap_ros2_on_real_files(data_dir, monkeypatch):
+    """The struct-based decoders (Imu, Odometry, CompressedImage) give exactly mcap_ros2's typed values."""
     import numpy as np
 
     import logs.reader as R
 
     names = ["sparkfun_razor.mcap", "bag.mcap", "robot_localization_test1.mcap"]
+    seen: dict[str, int] = {}
     for name in names:
         f = next((data_dir / "mcap_samples").rglob(name))
         fast = list(LogReader(f).records())
         with monkeypatch.context() as m:
-            m.setattr(R, "_fast_imu", lambda data: None)
+            m.setattr(R, "_FAST_DECODERS", {})
             slow = list(LogReader(f).records())
-        imu = [(a, b) for a, b in zip(fast, slow, strict=True) if b.type_name == c.TYPE_IMU]
-        assert len(imu) > 900
-        for a, b in imu:
-            assert a.t_ns == b.t_ns and a.topic == b.topic
-            assert np.array_equal(a.value.gyro_rad_s, b.value.gyro_rad_s)
-            assert np.array_equal(a.value.accel_m_s2, b.value.accel_m_s2)
+        assert len(fast) == len(slow)
+        for a, b in zip(fast, slow, strict=True):
+            assert a.t_ns == b.t_ns and a.topic == b.topic and a.type_name == b.type_name
+            if b.type_name == c.TYPE_IMU:
+                assert np.array_equal(a.value.gyro_rad_s, b.value.gyro_rad_s)
+                assert np.array_equal(a.value.accel_m_s2, b.value.accel_m_s2)
+            elif b.type_name in (c.TYPE_ODOMETRY, c.TYPE_COMPRESSED_IMAGE):
+                assert a.value == b.value
+            seen[b.type_name] = seen.get(b.type_name, 0) + 1
+    assert seen[c.TYPE_IMU] > 900 and seen[c.TYPE_ODOMETRY] > 1000 and seen[c.TYPE_COMPRESSED_IMAGE] >= 40
+
+
+def test_fast_decoders_reject_what_they_cannot_read():
+    """Big-endian or cut bytes give None (the generic decoder then reads or rejects the message)."""
+    import logs.reader as R
+
+    for dec in R._FAST_DECODERS.values():
+        assert dec(b"") is None
+        assert dec(b"\x00\x00\x00\x00" + bytes(40)) is None  # big-endian encapsulation
+        assert dec(b"\x00\x01\x00\x00" + b"\x01\x00\x00\x00\x00\x00\x00\x00\x05\x00\x00\x00ab") is None
+
+
+def test_chunk_records_equal_mcap_breakup_chunk(data_dir):
+    """logs.reader's chunk parser returns the same records as mcap's breakup_chunk."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    import logs.reader as R
+
+    for name in ["bag.mcap", "robot_localization_test1.mcap"]:
+        f = next((data_dir / "mcap_samples").rglob(name))
+        with open(f, "rb") as fh:
+            chunks = [r for r in StreamReader(fh, skip_magic=False, emit_chunks=True).records if isinstance(r, Chunk)]
+        assert chunks
+        for ch in chunks:
+            assert R._chunk_records(ch) == breakup_chunk(ch, validate_crc=True)
