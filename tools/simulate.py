@@ -27,6 +27,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--seed", type=int, default=d["seed"], help="random seed; same seed, same log (default %(default)s)")
     g.add_argument("--force", action="store_true", help="overwrite OUT.mcap and OUT.truth.csv")
     g.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    g.add_argument("--calibration", action="store_true",
+                   help="write the installation calibration log instead (stand still, turn 180 deg on the spot, "
+                        "stand still; IMU only) with the same MEMS errors as the field log of the same --seed, "
+                        "--duration-s and --imu-hz; for fieldroll calibrate")
     g = parser.add_argument_group("sensors")
     g.add_argument("--imu-hz", type=float, default=d["imu_hz"], help="IMU rate, 100..400 Hz (default %(default)s)")
     g.add_argument("--camera-hz", type=float, default=d["camera_hz"],
@@ -132,10 +136,13 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
 
 def run(args: argparse.Namespace) -> int:
     from tools.common import print_json
-    from tools.simulator import simulate
+    from tools.simulator import simulate, simulate_calibration
 
     cfg = config_from_args(args)
-    summary = simulate(cfg, args.out, force=args.force, progress=not args.json)
+    if getattr(args, "calibration", False):
+        summary = simulate_calibration(cfg, args.out, force=args.force)
+    else:
+        summary = simulate(cfg, args.out, force=args.force, progress=not args.json)
     if args.json:
         print_json(summary.as_dict())
         return 0

@@ -1398,3 +1398,146 @@ def read_truth_csv(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     for j, name in enumerate(head[1:], start=1):
         out[name] = np.array([float(r[j]) for r in rows])
     return out
+
+
+# ------------------------------------------------------------------------------------------------------------
+# installation calibration scenario (two-position accelerometer calibration)
+# ------------------------------------------------------------------------------------------------------------
+METADATA_CALIBRATION = "fieldroll.simulation.calibration"
+"""MCAP metadata record of a calibration log: the scenario's times and the pad's tilt (JSON-encoded values)."""
+
+_STREAM_CALIB = 11
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationScenario:
+    """The standard two-position inclinometer mount calibration, as a field engineer does it: the machine stands
+    still with the engine idling on a (not necessarily level) pad, turns 180 deg on the spot, and stands still
+    again. Used by :func:`simulate_calibration` with the *same* :class:`SimConfig` as a field log, so that the
+    MEMS errors (drawn per seed, duration and IMU rate) are those of that log.
+
+    ``turn_s`` (12) duration of the turn (C2 smootherstep in heading, peak rate 1.875 * 180 / turn_s deg/s);
+    the two stands share the rest of ``SimConfig.duration_s`` equally and must each last ``min_still_s`` (5).
+    The pad's tilt is drawn per seed within +-``pad_roll_max_deg`` (2) and +-``pad_pitch_max_deg`` (1.5);
+    ``idle_roll_vibration_deg`` (0.03 x ``SimConfig.vibration``) is a roll oscillation at the chassis mode's
+    lower frequency bound (engine idling).
+    """
+
+    turn_s: float = 12.0
+    min_still_s: float = 5.0
+    pad_roll_max_deg: float = 2.0
+    pad_pitch_max_deg: float = 1.5
+    idle_roll_vibration_deg: float = 0.03
+
+    def still_s(self, cfg: SimConfig) -> float:
+        """Length of each stand, s."""
+        return 0.5 * (cfg.duration_s - self.turn_s)
+
+
+def calibration_kinematics(cfg: SimConfig, scen: CalibrationScenario, t_s: np.ndarray) -> tuple[Kinematics,
+                                                                                                   dict[str, float]]:
+    """Exact state of the calibration run at ``t_s``: ``R = R_pad Rz(psi(t)) Rx(a(t))`` (turn about the body z
+    axis, the pad's normal; idle vibration ``a`` about body x), base_link origin fixed. Returns the kinematics and
+    the scenario's drawn values (pad roll/pitch, rad; stand and turn times, s)."""
+    if scen.turn_s <= 0 or scen.still_s(cfg) < scen.min_still_s:
+        raise ValueError(f"calibration scenario: duration_s {cfg.duration_s:g} s is too short for a {scen.turn_s:g} s "
+                         f"turn between two stands of >= {scen.min_still_s:g} s")
+    rng = _rng(cfg, _STREAM_CALIB)
+    pad_roll = math.radians(scen.pad_roll_max_deg) * float(rng.uniform(-1.0, 1.0))
+    pad_pitch = math.radians(scen.pad_pitch_max_deg) * float(rng.uniform(-1.0, 1.0))
+    vib_phase = float(rng.uniform(0.0, _TAU))
+    t = np.asarray(t_s, dtype=float)
+    t1 = scen.still_s(cfg)
+    T = scen.turn_s
+    u = np.clip((t - t1) / T, 0.0, 1.0)
+    inside = (t > t1) & (t < t1 + T)
+    psi = math.pi * u * u * u * (u * (6 * u - 15) + 10)
+    psi_d = np.where(inside, math.pi * 30 * u * u * (u - 1) ** 2 / T, 0.0)
+    psi_dd = np.where(inside, math.pi * 60 * u * (2 * u - 1) * (u - 1) / (T * T), 0.0)
+    A = math.radians(scen.idle_roll_vibration_deg) * cfg.vibration
+    w = _TAU * cfg.chassis_hz_min
+    a = A * np.sin(w * t + vib_phase)
+    a_d = A * w * np.cos(w * t + vib_phase)
+    a_dd = -A * w * w * np.sin(w * t + vib_phase)
+    R_pad = cv.R_world_from_body(pad_roll, pad_pitch, 0.0)
+    zeros = np.zeros_like(t)
+    R_veh = np.einsum("ij,njk->nik", R_pad, R_world_from_body_batch(zeros, zeros, psi))
+    R_inst = np.einsum("nij,njk->nik", R_veh, R_world_from_body_batch(a, zeros, zeros))
+    roll, pitch, yaw = euler_from_R_batch(R_veh)
+    roll_i, pitch_i, yaw_i = euler_from_R_batch(R_inst)
+    s, cs = np.sin(a), np.cos(a)
+    # R^T dR/dt = Rx^T [psi_d z]x Rx + [a_d x]x  ->  omega = (a_d, psi_d sin a, psi_d cos a)
+    omega = np.stack([a_d, psi_d * s, psi_d * cs], axis=1)
+    alpha = np.stack([a_dd, psi_dd * s + psi_d * a_d * cs, psi_dd * cs - psi_d * a_d * s], axis=1)
+    n = len(t)
+    kin = Kinematics(t_s=t, roll_rad=roll, pitch_rad=pitch, yaw_rad=np.unwrap(yaw), roll_inst_rad=roll_i,
+                     pitch_inst_rad=pitch_i, yaw_inst_rad=np.unwrap(yaw_i), R_world_from_body=R_inst,
+                     omega_body_rad_s=omega, alpha_body_rad_s2=alpha, p_base_world_m=np.zeros((n, 3)),
+                     a_base_world_m_s2=np.zeros((n, 3)), speed_m_s=zeros.copy(), yaw_rate_rad_s=psi_d,
+                     distance_m=zeros.copy())
+    info = {"pad_roll_rad": pad_roll, "pad_pitch_rad": pad_pitch, "still1_end_s": t1, "turn_end_s": t1 + T,
+            "turn_s": T}
+    return kin, info
+
+
+def simulate_calibration(cfg: SimConfig, out_path: str | Path, *, scenario: CalibrationScenario | None = None,
+                         force: bool = False) -> SimSummary:
+    """Write the calibration log of :class:`CalibrationScenario` for the IMU of ``cfg`` (same seed, duration and
+    IMU rate give the same MEMS errors as ``simulate(cfg)``): ``/tf_static``, ``/imu/data_raw``, ``/odom``
+    (speed 0) and the exact attitude on the truth topics; no camera. Plus the truth sidecar CSV."""
+    from logs.errors import LogWriteError
+    from logs.writer import LogWriter
+
+    scen = scenario or CalibrationScenario()
+    wall0 = time.perf_counter()
+    out = os.fspath(out_path)
+    csv_path = truth_csv_path(out)
+    for p in (out, csv_path):
+        if os.path.exists(p) and not force:
+            raise LogWriteError("output exists; pass --force to overwrite", path=p)
+    t0 = int(cfg.start_ns)
+    R_bo, p_cb = camera_mount(cfg)
+    R_bi, p_ib = imu_mount(cfg)
+    imu_rel_ns = _stamps_ns(cfg, cfg.imu_hz)
+    kin, info = calibration_kinematics(cfg, scen, imu_rel_ns / 1e9)
+    g_true, a_true = imu_true(cfg, kin)
+    g_meas, a_meas = imu_measured(g_true, a_true, draw_imu_errors(cfg, len(imu_rel_ns)))
+    rd = _rng(cfg, _STREAM_DELAY)
+    imu_log_ns = imu_rel_ns + np.round(1e9 * (cfg.imu_delay_s + rd.uniform(0, cfg.imu_delay_jitter_s,
+                                                                              len(imu_rel_ns)))).astype(np.int64)
+    tr_rel_ns = _stamps_ns(cfg, cfg.truth_hz)
+    ktr, _ = calibration_kinematics(cfg, scen, tr_rel_ns / 1e9)
+    od_rel_ns = _stamps_ns(cfg, cfg.odom_hz) if cfg.odom else np.zeros(0, dtype=np.int64)
+    ro = _rng(cfg, _STREAM_ODOM)
+    od_speed = cfg.odom_speed_noise_m_s * ro.standard_normal(len(od_rel_ns))
+    ko, _ = calibration_kinematics(cfg, scen, od_rel_ns / 1e9)
+    od_yaw_rate = ko.yaw_rate_rad_s + cfg.odom_yaw_rate_noise_rad_s * ro.standard_normal(len(od_rel_ns))
+    events: list[tuple[int, int, str, int]] = [(t0, 0, "tf", 0)]
+    events += [(t0 + int(t), 2, "imu", i) for i, t in enumerate(imu_log_ns)]
+    events += [(t0 + int(t), 3, "truth", i) for i, t in enumerate(tr_rel_ns)]
+    events += [(t0 + int(t), 5, "odom", i) for i, t in enumerate(od_rel_ns)]
+    events.sort()
+    with LogWriter(out, force=force) as w:
+        w.add_metadata(METADATA_NAME, cfg.to_metadata())
+        meta = {f.name: json.dumps(getattr(scen, f.name)) for f in dataclasses.fields(scen)}
+        meta.update({k: repr(v) for k, v in info.items()})
+        w.add_metadata(METADATA_CALIBRATION, meta)
+        for log_ns, _, kind, i in events:
+            if kind == "imu":
+                w.write_imu(c.TOPIC_IMU, t0 + int(imu_rel_ns[i]), g_meas[i], a_meas[i], log_time_ns=log_ns)
+            elif kind == "truth":
+                t_ns = t0 + int(tr_rel_ns[i])
+                w.write_vector3(TOPIC_TRUTH_ATTITUDE, t_ns, (ktr.roll_rad[i], ktr.pitch_rad[i], ktr.yaw_rad[i]))
+                w.write_vector3(TOPIC_TRUTH_ATTITUDE_INST, t_ns,
+                                (ktr.roll_inst_rad[i], ktr.pitch_inst_rad[i], ktr.yaw_inst_rad[i]))
+            elif kind == "odom":
+                w.write_odometry(c.TOPIC_ODOM, log_ns, float(od_speed[i]), float(od_yaw_rate[i]))
+            elif kind == "tf":
+                w.write_tf_static(c.TOPIC_TF_STATIC, log_ns, [
+                    (c.FRAME_BASE, c.FRAME_IMU, p_ib.tolist(), cv.quat_xyzw_from_R(R_bi).tolist()),
+                    (c.FRAME_BASE, c.FRAME_CAMERA_OPTICAL, p_cb.tolist(), cv.quat_xyzw_from_R(R_bo).tolist()),
+                ])
+        counts = dict(w.counts)
+    _write_truth_csv(csv_path, t0 + imu_rel_ns, kin)
+    return SimSummary(path=out, truth_csv=csv_path, duration_s=float(cfg.duration_s), bytes=os.path.getsize(out),
+                      messages=counts, wall_time_s=time.perf_counter() - wall0, frames=0)
