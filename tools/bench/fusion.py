@@ -4,7 +4,11 @@ delayed vision at its capture time, and the streaming estimator's throughput bes
 Accuracy: for each simulated log (seeds, vibration 0.5-1.5x, camera 2-10 Hz, one headland turn) the log is
 replayed and evaluated at the inclinometer points; the vibration floor is the error of the exact
 instantaneous roll against the ruler. Goals (issue 4): fused mean <= 1.3 floor + 0.03 deg and max <= 1.3 floor
-max + 0.1 deg; smoothed mean <= 0.10 deg; vision mean <= 0.30 deg.
+max + 0.1 deg; smoothed mean <= 0.10 deg; vision mean <= 0.30 deg. Three row sets: ``accuracy`` (no
+accelerometer calibration), ``accuracy_two_position_calibration`` (the installation procedure: a simulated
+calibration log of the same IMU, ``fieldroll simulate --calibration``, through ``fieldroll calibrate``'s
+estimator; no truth used) and ``accuracy_accel_calibrated`` (oracle: the simulator's true bias subtracted; a
+comparison, never a result; ``--no-oracle`` skips it). Goals are judged on the first two.
 
 Delay: the fused filter with vision delivered ``latency`` after capture and fused at capture time, against the
 same measurements fused as if taken on arrival (error of the instantaneous roll against the exact one).
@@ -66,21 +70,71 @@ def calibrated_config(case: dict[str, Any], duration_s: float) -> Any:
     return dataclasses.replace(rc, estimator=dataclasses.replace(rc.estimator, imu=imu)), b
 
 
+def calibration_log_path(workdir: str, case: dict[str, Any], duration_s: float) -> str:
+    return sim_path(workdir, case, duration_s).replace(".mcap", ".calibration.mcap")
+
+
+def procedure_config(workdir: str, case: dict[str, Any], duration_s: float) -> tuple[Any, Any, str]:
+    """Replay configuration from the installation procedure: the simulated two-position calibration log of the
+    case's IMU (``fieldroll simulate --calibration``, cached) run through ``fieldroll calibrate``'s estimator.
+    No truth is used: the bias comes from the calibration log's IMU samples alone."""
+    import dataclasses
+
+    import numpy as np
+
+    from tools.calibrate import calibrate_log
+    from tools.replay import ReplayConfig
+    from tools.simulator import SimConfig, simulate_calibration
+
+    cal_path = calibration_log_path(workdir, case, duration_s)
+    if not os.path.exists(cal_path):
+        simulate_calibration(SimConfig(duration_s=duration_s, **case), cal_path, force=True)
+    cal = calibrate_log(cal_path)
+    rc = ReplayConfig()
+    imu = dataclasses.replace(rc.estimator.imu, accel_bias_m_s2=cal.accel_bias_m_s2)
+    return (dataclasses.replace(rc, estimator=dataclasses.replace(rc.estimator, imu=imu)),
+            np.asarray(cal.accel_bias_m_s2), cal_path)
+
+
+CALIBRATIONS = {
+    "none": "no accelerometer calibration",
+    "procedure": "two-position calibration log of the same IMU -> fieldroll calibrate (our result with the "
+                 "installation procedure)",
+    "oracle": "oracle: the simulator's true accelerometer bias subtracted (not a result; separates the estimator "
+              "from the sensor error)",
+}
+
+
 def accuracy(workdir: str, duration_s: float, cases: list[dict[str, Any]], *, calibrated: bool = False,
-             ) -> list[dict[str, Any]]:
+             calibration: str | None = None) -> list[dict[str, Any]]:
+    """Replay + evaluate each case. ``calibration``: ``none`` (default), ``procedure`` (bias from the simulated
+    calibration log, see :func:`procedure_config`) or ``oracle`` (the simulator's true bias; ``calibrated=True``
+    is the same, kept for callers of the old signature). Goals are judged on ``none`` and ``procedure`` rows;
+    an ``oracle`` row's goals are None."""
     from tools.evaluate import evaluate_log
     from tools.replay import ReplayConfig, replay
 
+    mode = calibration or ("oracle" if calibrated else "none")
+    if mode not in CALIBRATIONS:
+        raise ValueError(f"bench fusion: unknown calibration {mode!r} (one of {', '.join(CALIBRATIONS)})")
+    suffix = {"none": ".replay.mcap", "procedure": ".calproc.replay.mcap", "oracle": ".calibrated.replay.mcap"}[mode]
     rows = []
     for case in cases:
         p = ensure_sim(workdir, case, duration_s)
-        out = p.replace(".mcap", ".calibrated.replay.mcap" if calibrated else ".replay.mcap")
-        cfg, bias = calibrated_config(case, duration_s) if calibrated else (ReplayConfig(), None)
+        out = p.replace(".mcap", suffix)
+        cal_log = None
+        if mode == "oracle":
+            cfg, bias = calibrated_config(case, duration_s)
+        elif mode == "procedure":
+            cfg, bias, cal_log = procedure_config(workdir, case, duration_s)
+        else:
+            cfg, bias = ReplayConfig(), None
         summ = replay(p, out, cfg, force=True)
         ev = evaluate_log(out)
         fl = ev.get("floor", {})
         est = ev["estimators"]
-        row: dict[str, Any] = {"case": case, "log": p, "realtime_factor": summ["realtime_factor"],
+        row: dict[str, Any] = {"case": case, "log": p, "calibration": mode, "calibration_note": CALIBRATIONS[mode],
+                               "calibration_log": cal_log, "realtime_factor": summ["realtime_factor"],
                                "accel_bias_subtracted_m_s2": None if bias is None else bias.tolist(),
                                "floor_mean_deg": fl.get("mean_abs_deg"), "floor_max_deg": fl.get("max_abs_deg")}
         for e in ("vision", "imu", "fused", "smoothed"):
@@ -94,7 +148,7 @@ def accuracy(workdir: str, duration_s: float, cases: list[dict[str, Any]], *, ca
             row["goal_fused_max"] = row["fused_max_deg"] <= 1.3 * f_max + 0.1
         row["goal_smoothed_mean"] = row.get("smoothed_mean_deg", math.inf) <= 0.10
         row["goal_vision_mean"] = row.get("vision_mean_deg", math.inf) <= 0.30
-        if calibrated:  # goals are judged on the plain rows only; this row is an oracle comparison
+        if mode == "oracle":  # goals are judged on the plain and procedure rows only; this row is a comparison
             for k in [k for k in row if k.startswith("goal_")]:
                 row[k] = None
         rows.append(row)
@@ -225,6 +279,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration-s", type=float, default=60.0, help="length of each simulated log, s")
     p.add_argument("--cases", type=int, default=len(CASES), help=f"how many of the {len(CASES)} cases to run")
     p.add_argument("--skip-accuracy", action="store_true", help="throughput only")
+    p.add_argument("--no-oracle", action="store_true",
+                   help="skip the oracle rows (the simulator's true accelerometer bias subtracted)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -236,8 +292,11 @@ def run(args: argparse.Namespace) -> int:
     res["throughput"] = [throughput(imu_hz=200.0), throughput(imu_hz=400.0)]
     if not args.skip_accuracy:
         res["accuracy"] = accuracy(args.workdir, args.duration_s, CASES[: args.cases])
-        res["accuracy_accel_calibrated"] = accuracy(args.workdir, args.duration_s, CASES[: args.cases],
-                                                    calibrated=True)
+        res["accuracy_two_position_calibration"] = accuracy(args.workdir, args.duration_s, CASES[: args.cases],
+                                                            calibration="procedure")
+        if not args.no_oracle:
+            res["accuracy_accel_calibrated"] = accuracy(args.workdir, args.duration_s, CASES[: args.cases],
+                                                        calibration="oracle")
         res["delay"] = delay_gain(args.workdir, args.duration_s)
     if args.json:
         print_json(res)
@@ -247,10 +306,12 @@ def run(args: argparse.Namespace) -> int:
               f"{tp['fieldroll_cpu_samples_s']:,.0f}, imufusion {tp['imufusion_cpu_samples_s'] or 0:,.0f}, "
               f"ahrs EKF {tp['ahrs_ekf_cpu_samples_s'] or 0:,.0f}, filterpy 2-state "
               f"{tp['filterpy_2state_cpu_samples_s']:,.0f}")
-    for row in res.get("accuracy", []) + res.get("accuracy_accel_calibrated", []):
+    rows = (res.get("accuracy", []) + res.get("accuracy_two_position_calibration", [])
+            + res.get("accuracy_accel_calibrated", []))
+    for row in rows:
         c = row["case"]
-        tag = ("[oracle: the simulator's true accel bias subtracted] "
-               if row["accel_bias_subtracted_m_s2"] is not None else "")
+        tag = {"none": "", "procedure": "[two-position calibration procedure] ",
+               "oracle": "[oracle: the simulator's true accel bias subtracted] "}[row["calibration"]]
         print(tag + f"seed {c['seed']} vib {c['vibration']} cam {c['camera_hz']} Hz turn {c['headland_turn']}: "
               f"floor {row['floor_mean_deg']:.3f}/{row['floor_max_deg']:.3f}  "
               + "  ".join(f"{e} {row.get(e + '_mean_deg', math.nan):.3f}/{row.get(e + '_max_deg', math.nan):.3f}"
