@@ -40,37 +40,80 @@ class ImuNoise:
 
 @dataclass(frozen=True, slots=True)
 class AccelUpdate:
-    """The accelerometer's gravity direction as a weak, adaptively weighted and gated tilt update."""
+    """The accelerometer's gravity direction as an adaptively weighted tilt update.
+
+    Every ``period_s`` the mean specific force of the window (in the body frame of the window's end, lever
+    arm and, with odometry, centripetal/longitudinal acceleration compensated) enters a first-order low-pass
+    with time constant ``lowpass_tau_s`` kept in a gyro-propagated, almost inertial frame: the low-passed vector
+    is rotated with the bias-corrected gyro into the current body frame at every window. Gravity is constant
+    in that frame while the linear acceleration of a body that stays in a region has a bounded velocity
+    integral, so it averages out over the time constant (tractor vibration, a handheld IMU shaken about). The
+    measurement is the tilt of the low-passed vector. Its 1-sigma is adaptive (soft down-weighting instead of
+    hard gates): the base sigma, the power of the linear acceleration (``spread_weight``), the low-passed
+    vector's norm deviation from g and, without odometry, the low-passed rate about the vertical (a sustained
+    turn: centripetal acceleration that does not average out). Successive low-passed vectors are correlated:
+    the variance used in the update is multiplied by ``(2 - a) / a`` (``a`` the low-pass weight of one
+    window; the effective number of independent samples of a first-order low-pass), so that the filter gets
+    the information of about one measurement per ``lowpass_tau_s / 2``, not one per window.
+    """
 
     enabled: bool = True
     """Use the accelerometer at all (the vision-only chain does not)."""
     period_s: float = 0.2
-    """Averaging window and update period, s (the mean over the window suppresses vibration)."""
+    """Window of the specific-force mean (the low-pass input) and update period, s."""
+    lowpass_tau_s: float = 0.0
+    """Time constant of the low-pass in the gyro-propagated frame, s. 0 (default): the window mean itself is
+    the measurement (no low-pass, no correlation inflation, the yaw rate of the window for the turn rules);
+    :meth:`lowpass` is the profile with the low-pass."""
     sigma_rad: float = math.radians(3.0)
-    """Base 1-sigma of roll/pitch from the window's mean specific force, rad (vibration left in the mean,
-    lever arm, unmodelled acceleration, accelerometer bias). 3 deg suits the simulated tractor (chassis
-    translation vibration of ~0.4 m/s^2 at 2 Hz); a quiet IMU on a smooth vehicle can use ~1 deg."""
+    """Base 1-sigma of roll/pitch of the measurement, rad. Without the low-pass: vibration left in the window
+    mean, lever arm, unmodelled acceleration, accelerometer bias; 3 deg suits the simulated tractor (chassis
+    translation vibration of ~0.4 m/s^2 at 2 Hz). With it: what the low-pass leaves (accelerometer bias,
+    slow accelerations, gyro errors over the time constant), multiplied by the correlation inflation."""
     spread_weight: float = 0.0
-    """Optional adaptive part: ``spread_weight * std(step means of f within the window) / g`` rad added in
-    quadrature. Off by default: on the simulated logs the spread under-predicts the error of the mean
-    (correlated vibration), the filter became over-confident and gated the accelerometer out."""
+    """Adaptive part: ``spread_weight * rms(linear acceleration) / g`` rad added in quadrature, where the rms is
+    the low-passed deviation of the window means from the low-passed vector (how hard the body is being
+    accelerated: what the low-pass has to average out)."""
     norm_gate_m_s2: float = 1.5
-    """Reject when | |f| - g | exceeds this, m/s^2 (accelerating, bumping)."""
+    """Reject when the measured vector's | |f| - g | exceeds this, m/s^2 (accelerating, bumping; with the
+    low-pass: it has not averaged out, a sustained acceleration)."""
     norm_weight_per_m_s2: float = 4.0
-    """Sigma is multiplied by 1 + this * | |f| - g |, per m/s^2 (adaptive down-weighting)."""
+    """Sigma is multiplied by 1 + this * | |f| - g | of the measured vector, per m/s^2 (soft down-weighting)."""
     turn_weight_per_rad_s: float = 10.0
-    """Sigma is multiplied by 1 + this * |yaw rate| when no speed is known, per rad/s."""
+    """Without odometry, sigma is multiplied by 1 + this * turn rate, per rad/s (centripetal acceleration
+    along the body y axis). Turn rate: without the low-pass the window's body z rate; with it the low-passed
+    rate about the vertical less the rms rate about horizontal axes (a vehicle's sustained turn; a tumbling
+    handheld IMU's rotations give no centripetal acceleration and average out)."""
     turn_gate_rad_s: float = math.radians(30.0)
-    """Reject when |yaw rate| exceeds this and no speed is known, rad/s."""
+    """Reject when the turn rate exceeds this and no speed is known, rad/s."""
+    max_sigma_rad: float = math.inf
+    """Down-weighted out: an update whose (pre-inflation) sigma exceeds this is not applied and flagged
+    ``accel_rejected`` (counted as ``accel_rejected_turn`` when the turn factor is the larger, else
+    ``accel_rejected_norm``), rad."""
+    bias_coupling: bool = True
+    """Model the low-passed vector's dependence on the gyro bias that propagated it (the measurement's ``H``
+    gets bias columns, and the low-pass memory follows bias corrections). Without it the bias is seen with a
+    lag of the time constant and a bias error tilts the measurement by about bias * tau."""
     gate_chi2: float = 13.8
     """Chi-square gate on the 2-dof innovation (13.8 = 99.9 %)."""
     odom_max_age_s: float = 0.5
     """Odometry older than this is not used for centripetal compensation, s."""
     relevel_after_rejections: int = 5
     """After this many consecutive accelerometer updates rejected by the chi-square gate (not by the norm or
-    turn gates) the attitude has drifted away from gravity (dead reckoning through a long manoeuvre): the
+    turn weights) the attitude has drifted away from gravity (dead reckoning through a long manoeuvre): the
     roll/pitch variance is inflated by the last rejected innovation squared, so that gravity is accepted again.
     0 disables."""
+
+    @classmethod
+    def lowpass(cls) -> AccelUpdate:
+        """The low-pass profile (``[estimator.accel]`` ``lowpass_tau_s = 3.0``, ``sigma_rad = 0.0035``,
+        ``norm_gate_m_s2 = 3.0``, ``turn_gate_rad_s = inf``, ``max_sigma_rad = 0.26``): for an IMU whose
+        linear accelerations are large but zero-mean over seconds (handheld, drone). On the BROAD handheld
+        trials and EuRoC it cuts the instantaneous tilt RMSE 2-10x (`fieldroll bench anchors`); on the
+        simulated tractor logs it improves the ``imu`` estimator on 3 of 4 logs but the ``fused`` one gets
+        worse on 2 (start-up transient while the gyro bias is learnt), hence not the default."""
+        return cls(lowpass_tau_s=3.0, sigma_rad=math.radians(0.2), norm_gate_m_s2=3.0, turn_gate_rad_s=math.inf,
+                   max_sigma_rad=math.radians(15.0))
 
 
 @dataclass(frozen=True, slots=True)

@@ -44,7 +44,22 @@ import numpy as np
 from fusion import ekf
 from fusion.config import EstimatorConfig
 from fusion.conventions import GRAVITY_M_S2, NS_PER_S, roll_pitch_from_accel, wrap_angle_rad
-from fusion.models import BX, BY, BZ, CP, N_STATE, PITCH, ROLL, C, accel_tilt, vision_pitch, vision_roll, zero_rate
+from fusion.models import (
+    BX,
+    BY,
+    BZ,
+    CP,
+    N_STATE,
+    PITCH,
+    ROLL,
+    C,
+    accel_tilt,
+    accel_tilt_lowpassed,
+    tilt_jacobian,
+    vision_pitch,
+    vision_roll,
+    zero_rate,
+)
 from fusion.types import RollMeasurement
 
 FLAG_INITIALISING = 1
@@ -62,6 +77,7 @@ FLAG_NAMES = {FLAG_INITIALISING: "initialising", FLAG_VISION_REJECTED: "vision_r
 _ACC_ROT_MIN2 = math.radians(0.25) ** 2
 """Squared rotation per filter step (rad^2) below which the accelerometer window is summed without rotating."""
 _EYE9 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+_ZERO9 = (0.0,) * 9
 
 
 def _compose_exp(Q: tuple[float, ...], tx: float, ty: float, tz: float) -> tuple[float, ...]:
@@ -190,7 +206,8 @@ class _Step:
     def __init__(self, idx: int, t_ns: int, dt_s: float, gyro: tuple[float, float, float]) -> None:
         self.idx, self.t_ns, self.dt_s, self.gyro = idx, t_ns, dt_s, gyro
         self.extra_var = 0.0
-        self.accel: tuple[np.ndarray, float] | None = None  # (compensated mean specific force, sigma_rad)
+        # (compensated low-passed specific force, sigma_rad, its tilt's bias sensitivity (2, 3) or None)
+        self.accel: tuple[np.ndarray, float, np.ndarray | None] | None = None
         self.zupt: tuple[float, float, float] | None = None
         self.visions: list[_VisionPayload] = []
         self.flags = 0
@@ -257,9 +274,15 @@ def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
         if count is not None:
             count["zero_rate_updates" if math.isfinite(nis_z) else "numeric_rejected"] += 1
     if step.accel is not None:
-        f, sigma = step.accel
-        y, _ = accel_tilt(xs, f)
-        s00, s01, s11 = float(Ps[0, 0]) + sigma * sigma, float(Ps[0, 1]), float(Ps[1, 1]) + sigma * sigma
+        f, sigma, J_bias = step.accel
+        if J_bias is None:
+            y, _ = accel_tilt(xs, f)
+            s00, s01, s11 = float(Ps[0, 0]) + sigma * sigma, float(Ps[0, 1]), float(Ps[1, 1]) + sigma * sigma
+            H_acc = None
+        else:
+            y, H_acc = accel_tilt_lowpassed(xs, f, J_bias)
+            S = ekf.innovation_cov(Ps, H_acc, np.eye(2) * (sigma * sigma))
+            s00, s01, s11 = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
         det = s00 * s11 - s01 * s01
         y0, y1 = float(y[0]), float(y[1])
         nis = (s11 * y0 * y0 - 2.0 * s01 * y0 * y1 + s00 * y1 * y1) / det if det > 0.0 else math.nan
@@ -267,8 +290,11 @@ def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
             if count is not None:
                 count["numeric_rejected"] += 1
         elif nis <= cfg.accel.gate_chi2:
-            # = ekf.update(xs, Ps, y, H, sigma^2 I) for H = models accel_tilt's (roll, pitch) selection
-            xs, Ps, nis_u = ekf._update_roll_pitch(xs, Ps, y0, y1, sigma * sigma)
+            if H_acc is None:
+                # = ekf.update(xs, Ps, y, H, sigma^2 I) for H = models accel_tilt's (roll, pitch) selection
+                xs, Ps, nis_u = ekf._update_roll_pitch(xs, Ps, y0, y1, sigma * sigma)
+            else:
+                xs, Ps, nis_u = ekf.update(xs, Ps, y, H_acc, np.eye(2) * (sigma * sigma))
             if count is not None:
                 count["accel_fused" if math.isfinite(nis_u) else "numeric_rejected"] += 1
         else:
@@ -355,6 +381,7 @@ class Estimator:
         self._band_M = self._band.M_step if self._band is not None else None
         self._yaw_q = cfg.imu.gyro_noise_rad_s_rthz**2
         self._acc_period_s = cfg.accel.period_s
+        self._lp_on = cfg.accel.lowpass_tau_s > 0.0
         self._count = dict.fromkeys(_COUNTER_NAMES, 0)
         self.nis: dict[str, list[float]] = {"vision": []}
         """Normalised innovation squared of every vision measurement at its (final) fusion, for consistency
@@ -390,13 +417,14 @@ class Estimator:
         self._cgx = self._cgy = self._cgz = 0.0
         self._sax = self._say = self._saz = 0.0
         self._sdt = 0.0
-        self._acc_window = [0.0] * 9  # f*dt (3), g*dt (3), dt, max|g|, |f_step|^2*dt
+        self._acc_window = [0.0] * 12  # f*dt (3), g*dt (3), dt, max|g|, |f_step|^2*dt, rotation while Q is None (3)
         self._acc_Q: tuple[float, ...] | None = None  # window start <- current body rotation (row-major)
         self._bias = (0.0, 0.0, 0.0)  # gyro bias of the latest step, plain floats
         self._g_last = (0.0, 0.0, 0.0)
         self._acc_g_start = (0.0, 0.0, 0.0)
         self._init_theta = [0.0, 0.0, 0.0, 0.0]  # integral of p, q; sums of those integrals
         self._acc_t_ns = 0
+        self._lp_reset()
         self._backwards_run = 0
         self._accel_gated_run = 0
         self._next_extra_var = 0.0
@@ -569,6 +597,11 @@ class Estimator:
         self._t_step_end_ns = t_ns + self._period_ns
         self._acc_t_ns = t_ns
         self._acc_g_start = self._g_last
+        # the levelling mean starts the low-pass (as that many windows of it) along the levelled gravity
+        f0 = math.sqrt(s[0] * s[0] + s[1] * s[1] + s[2] * s[2]) / n
+        sr, cr, sp, cp = math.sin(roll0), math.cos(roll0), math.sin(pitch0), math.cos(pitch0)
+        self._lp = (-sp * f0, sr * cp * f0, cr * cp * f0)
+        self._lp_n = max(int(self.cfg.timing.init_s / max(self._acc_period_s, 1e-9)), 1)
         return self._emit_initial(t_ns)
 
     def _emit_initial(self, t_ns: int) -> EstimatorState:
@@ -602,9 +635,10 @@ class Estimator:
         step.extra_var = (self.cfg.timing.gap_rate_sigma_rad_s * gap_s) ** 2
         step.flags |= FLAG_GAP
         self._t_last_ns = t_ns
-        self._acc_window = [0.0] * 9
+        self._acc_window = [0.0] * 12
         self._acc_Q = None
         self._acc_t_ns = t_ns
+        self._lp_reset()  # the rotation across the gap is unknown: the low-passed gravity is lost
         self._g_last = (gx, gy, gz)
         self._acc_g_start = self._g_last
         if self._band_s is not None:
@@ -647,9 +681,12 @@ class Estimator:
                 w[0] += self._sax
                 w[1] += self._say
                 w[2] += self._saz
+                w[9] += tx
+                w[10] += ty
+                w[11] += tz
             else:
-                if Q is None:
-                    Q = _EYE9
+                if Q is None:  # with the low-pass: the small rotations so far (first order) start the product
+                    Q = _compose_exp(_EYE9, w[9], w[10], w[11]) if self._lp_on and (w[9] or w[10] or w[11]) else _EYE9
                 fx, fy, fz = self._sax, self._say, self._saz
                 w[0] += Q[0] * fx + Q[1] * fy + Q[2] * fz
                 w[1] += Q[3] * fx + Q[4] * fy + Q[5] * fz
@@ -677,6 +714,16 @@ class Estimator:
         assert out is not None
         return out
 
+    def _lp_reset(self) -> None:
+        """Forget the low-passed specific force (start, reset, gap)."""
+        self._lp: tuple[float, float, float] | None = None  # low-passed specific force, current body frame
+        self._lp_n = 0  # windows in the low-pass so far (running mean until 1 / n < its weight)
+        self._lp_var = 0.0  # low-passed |window mean - low-passed vector|^2, m^2/s^4
+        self._lp_rate_up = 0.0  # low-passed body rate about the up direction, rad/s
+        self._lp_rate_h2 = 0.0  # low-passed squared body rate about horizontal axes, rad^2/s^2
+        self._lp_D = _ZERO9  # d(low-passed vector) / d(gyro bias that propagated it), row-major 3x3, s m/s^2
+        self._lp_b = (0.0, 0.0, 0.0)  # the gyro bias estimate when the low-passed vector was last formed
+
     def _make_accel_payload(self, step: _Step, t_ns: int) -> None:
         w = self._acc_window
         cfg = self.cfg.accel
@@ -701,7 +748,6 @@ class Estimator:
             omega = np.array([ox, oy, oz])
             alpha = (np.array(self._g_last) - np.array(self._acc_g_start)) / T
             fx, fy, fz = (np.array([fx, fy, fz]) - np.cross(alpha, r) - np.cross(omega, np.cross(omega, r))).tolist()
-        yaw_rate = oz
         speed_known = False
         od = self._odom
         if od is not None and abs(t_ns - od[0]) * 1e-9 <= cfg.odom_max_age_s:
@@ -711,32 +757,89 @@ class Estimator:
             if self._odom_prev is not None and od[0] > self._odom_prev[0]:
                 du = (od[1] - self._odom_prev[1]) / ((od[0] - self._odom_prev[0]) * 1e-9)
             # a_body = du/dt x_hat + omega x (u x_hat) = (du, r u, -q u)
-            fx, fy, fz = fx - du, fy - yaw_rate * u, fz - -oy * u
-        norm_dev = abs(math.sqrt(fx * fx + fy * fy + fz * fz) - GRAVITY_M_S2)
-        self._acc_window = [0.0] * 9
+            fx, fy, fz = fx - du, fy - oz * u, fz - -oy * u
+        win_norm_dev = abs(math.sqrt(fx * fx + fy * fy + fz * fz) - GRAVITY_M_S2)
+        # the low-pass in the gyro-propagated frame: the previous low-passed vector (body frame of the previous
+        # window's end) rotated into this window's end (R^T v, R = start <- current), then the window mean mixed in
+        L = self._lp
+        tau = cfg.lowpass_tau_s
+        n = self._lp_n + 1
+        if L is None or tau <= 0.0:
+            L = (fx, fy, fz)
+            n = 1
+            a_lp = 1.0
+            var_lin = 0.0
+        else:
+            R = Q if Q is not None else (_compose_exp(_EYE9, w[9], w[10], w[11]) if w[9] or w[10] or w[11] else _EYE9)
+            lx, ly, lz = L
+            D = self._lp_D
+            # the memory was propagated with older bias estimates: move it to the current one (first order)
+            pb = self._lp_b
+            ex, ey, ez = b[0] - pb[0], b[1] - pb[1], b[2] - pb[2]
+            lx += D[0] * ex + D[1] * ey + D[2] * ez
+            ly += D[3] * ex + D[4] * ey + D[5] * ez
+            lz += D[6] * ex + D[7] * ey + D[8] * ez
+            lx, ly, lz = (R[0] * lx + R[3] * ly + R[6] * lz, R[1] * lx + R[4] * ly + R[7] * lz,
+                          R[2] * lx + R[5] * ly + R[8] * lz)
+            a_lp = max(1.0 - math.exp(-T / tau), 1.0 / n)
+            dx, dy, dz = fx - lx, fy - ly, fz - lz
+            var_lin = self._lp_var + a_lp * (dx * dx + dy * dy + dz * dz - self._lp_var)
+            L = (lx + a_lp * dx, ly + a_lp * dy, lz + a_lp * dz)
+            # sensitivity to the bias: R^T v = v - theta x v with d theta / d b = -T I, so
+            # D <- (1 - a) (R^T D - T [R^T L]x); the new window's own (half-window) sensitivity is neglected
+            k = 1.0 - a_lp
+            RD = [R[0 + i] * D[j] + R[3 + i] * D[3 + j] + R[6 + i] * D[6 + j] for i in range(3) for j in range(3)]
+            kT = k * T
+            self._lp_D = (k * RD[0], k * RD[1] + kT * lz, k * RD[2] - kT * ly,
+                          k * RD[3] - kT * lz, k * RD[4], k * RD[5] + kT * lx,
+                          k * RD[6] + kT * ly, k * RD[7] - kT * lx, k * RD[8])
+        lx, ly, lz = L
+        ln = math.sqrt(lx * lx + ly * ly + lz * lz)
+        rate_up = (ox * lx + oy * ly + oz * lz) / ln if ln > 0.0 else oz
+        rate_h2 = max(ox * ox + oy * oy + oz * oz - rate_up * rate_up, 0.0)
+        rate_up = self._lp_rate_up + a_lp * (rate_up - self._lp_rate_up)
+        rate_h2 = self._lp_rate_h2 + a_lp * (rate_h2 - self._lp_rate_h2)
+        self._lp_rate_h2 = rate_h2
+        self._lp, self._lp_n, self._lp_var, self._lp_rate_up, self._lp_b = L, n, var_lin, rate_up, b
+        norm_dev = abs(ln - GRAVITY_M_S2)
+        self._acc_window = [0.0] * 12
         self._acc_Q = None
         self._acc_t_ns = t_ns
         self._acc_g_start = self._g_last
+        zr = self.cfg.zero_rate
+        if (zr.enabled and w[7] <= zr.gyro_max_rad_s and win_norm_dev <= zr.accel_dev_max_m_s2
+                and (not speed_known or abs(od[1]) <= zr.speed_max_m_s)):  # type: ignore[index]
+            step.zupt = (w[3] / T, w[4] / T, w[5] / T)
         if norm_dev > cfg.norm_gate_m_s2:
             cnt["accel_rejected_norm"] += 1
             step.flags |= FLAG_ACCEL_REJECTED
-        elif not speed_known and abs(yaw_rate) > cfg.turn_gate_rad_s:
+            return
+        s_adapt = cfg.spread_weight * math.sqrt(var_lin) / GRAVITY_M_S2
+        k_norm = 1.0 + cfg.norm_weight_per_m_s2 * norm_dev
+        # a vehicle's turn: a sustained rate about the vertical while it hardly rotates about the horizontal
+        # axes (a tumbling handheld IMU: no forward speed to make centripetal acceleration from)
+        turn_rate = max(abs(rate_up) - math.sqrt(rate_h2), 0.0) if tau > 0.0 else abs(oz)
+        if not speed_known and turn_rate > cfg.turn_gate_rad_s:
             cnt["accel_rejected_turn"] += 1
             step.flags |= FLAG_ACCEL_REJECTED
-        else:
-            # adaptive: the spread of the step means of f within the window measures the vibration and
-            # manoeuvre accelerations that the window mean does not average out
-            f_raw_mean2 = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]) / (T * T)
-            spread_m_s2 = math.sqrt(max(w[8] / T - f_raw_mean2, 0.0))
-            s_adapt = cfg.spread_weight * spread_m_s2 / GRAVITY_M_S2
-            sigma = math.sqrt(cfg.sigma_rad**2 + s_adapt * s_adapt) * (1.0 + cfg.norm_weight_per_m_s2 * norm_dev)
-            if not speed_known:
-                sigma *= 1.0 + cfg.turn_weight_per_rad_s * abs(yaw_rate)
-            step.accel = (np.array([fx, fy, fz]), sigma)
-            zr = self.cfg.zero_rate
-            if (zr.enabled and w[7] <= zr.gyro_max_rad_s and norm_dev <= zr.accel_dev_max_m_s2
-                    and (not speed_known or abs(od[1]) <= zr.speed_max_m_s)):  # type: ignore[index]
-                step.zupt = (w[3] / T, w[4] / T, w[5] / T)
+            return
+        k_turn = 1.0 if speed_known else 1.0 + cfg.turn_weight_per_rad_s * turn_rate
+        sigma = math.sqrt(cfg.sigma_rad**2 + s_adapt * s_adapt) * k_norm * k_turn
+        if sigma > cfg.max_sigma_rad:  # down-weighted out
+            cnt["accel_rejected_turn" if k_turn > k_norm else "accel_rejected_norm"] += 1
+            step.flags |= FLAG_ACCEL_REJECTED
+            return
+        # successive low-passed vectors share most of their input: the effective number of independent ones is
+        # a / (2 - a) per window (first-order low-pass of weight a)
+        sigma *= math.sqrt((2.0 - a_lp) / a_lp)
+        J_bias = None
+        if cfg.bias_coupling and a_lp < 1.0:
+            D = self._lp_D
+            jr, jp = tilt_jacobian(L)
+            # the true bias b would have given L + D (b - b_hat): z(b_hat) = tilt_true - J_L D (b - b_hat)
+            J_bias = -np.array([[jr[0] * D[j] + jr[1] * D[3 + j] + jr[2] * D[6 + j] for j in range(3)],
+                                [jp[0] * D[j] + jp[1] * D[3 + j] + jp[2] * D[6 + j] for j in range(3)]])
+        step.accel = (np.array(L), sigma, J_bias)
 
     def _finish_step(self, step: _Step, *, band: bool) -> EstimatorState | None:
         """Attach due vision measurements, run the step, store it, update the band model, emit."""

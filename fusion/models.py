@@ -62,6 +62,34 @@ def accel_tilt(x: np.ndarray, f_body_m_s2: np.ndarray) -> tuple[np.ndarray, np.n
     return innov, _H_ACCEL
 
 
+def tilt_jacobian(f_body_m_s2: tuple[float, float, float]) -> tuple[tuple[float, float, float],
+                                                                       tuple[float, float, float]]:
+    """Rows ``d roll / d f`` and ``d pitch / d f`` of :func:`fusion.conventions.roll_pitch_from_accel`, 1/(m/s^2)."""
+    fx, fy, fz = f_body_m_s2
+    h2 = max(fy * fy + fz * fz, 1e-12)
+    h = math.sqrt(h2)
+    n2 = fx * fx + h2
+    return (0.0, fz / h2, -fy / h2), (-h / n2, fx * fy / (h * n2), fx * fz / (h * n2))
+
+
+def accel_tilt_lowpassed(x: np.ndarray, f_body_m_s2: np.ndarray, J_bias: np.ndarray,
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Tilt of the gyro-propagated low-passed specific force against the state.
+
+    The low-passed vector was rotated with the estimated gyro bias, so its tilt depends on the true bias:
+    ``z = (roll, pitch) + J_bias (b - b_hat)`` with ``J_bias`` (2, 3) the tilt's sensitivity to the bias that
+    propagated it (see the estimator). At the linearisation point ``b = b_hat`` the innovation is that of
+    :func:`accel_tilt`; ``H`` (2, 7) has ``J_bias`` in the bias columns (the bias is observable through it
+    without a lag of the low-pass's time constant).
+    """
+    innov, _ = accel_tilt(x, f_body_m_s2)
+    H = np.zeros((2, N_STATE))
+    H[0, ROLL] = 1.0
+    H[1, PITCH] = 1.0
+    H[:, BX:BZ + 1] = J_bias
+    return innov, H
+
+
 def h_vision(x: np.ndarray) -> np.ndarray:
     """Predicted vision-chain roll ``roll + c``, rad."""
     return np.array([x[ROLL] + x[C]])

@@ -247,20 +247,29 @@ def up_from_roll_pitch(roll_rad: np.ndarray, pitch_rad: np.ndarray) -> np.ndarra
     return np.column_stack([-np.sin(p), np.cos(p) * np.sin(r), np.cos(p) * np.cos(r)])
 
 
-def run_ours_imu(rec: Recording) -> dict[str, Estimate]:
-    """Our ``imu`` estimator (gyro + accelerometer, + odometry when the log has it) with the default config.
+def run_ours_imu(rec: Recording, cfg: Any = None, name: str = "imu") -> dict[str, Estimate]:
+    """Our ``imu`` estimator (gyro + accelerometer, + odometry when the log has it) with ``cfg`` (default:
+    the default :class:`fusion.config.EstimatorConfig`).
 
-    Returns ``imu`` (vibration-free vehicle attitude) and ``imu_inst`` (instantaneous attitude)."""
+    Returns ``<name>`` (vibration-free vehicle attitude) and ``<name>_inst`` (instantaneous attitude)."""
     from fusion.offline import ImuArrays, run_filter
 
-    states, _ = run_filter(ImuArrays(rec.t_ns, rec.gyro_imu_rad_s, rec.accel_imu_m_s2), (), use_vision=False,
-                           odom=rec.odom, R_body_from_imu=rec.R_base_from_imu)
+    states, _ = run_filter(ImuArrays(rec.t_ns, rec.gyro_imu_rad_s, rec.accel_imu_m_s2), (), cfg=cfg,
+                           use_vision=False, odom=rec.odom, R_body_from_imu=rec.R_base_from_imu)
     t = np.array([s.t_ns for s in states], dtype=np.int64)
     r = np.array([s.roll_rad for s in states])
     p = np.array([s.pitch_rad for s in states])
     ri = np.array([s.roll_inst_rad for s in states])
     pi = np.array([s.pitch_inst_rad for s in states])
-    return {"imu": Estimate(t, up_from_roll_pitch(r, p)), "imu_inst": Estimate(t, up_from_roll_pitch(ri, pi))}
+    return {name: Estimate(t, up_from_roll_pitch(r, p)), f"{name}_inst": Estimate(t, up_from_roll_pitch(ri, pi))}
+
+
+def lowpass_config() -> Any:
+    """The estimator config of the ``imu_lowpass`` rows: defaults with the accelerometer's low-pass profile
+    (:meth:`fusion.config.AccelUpdate.lowpass`)."""
+    from fusion.config import AccelUpdate, EstimatorConfig
+
+    return EstimatorConfig(accel=AccelUpdate.lowpass())
 
 
 def _states_estimates(states: list[Any], name: str) -> dict[str, Estimate]:
@@ -532,6 +541,13 @@ def bench(data: Path, work: Path, *, sim_seeds: tuple[int, ...] = DEFAULT_SIM_SE
             wall["imu" if kind != "sim" else "fused"] = time.perf_counter() - t0
             if kind == "sim":
                 notes.append("ours: wall time of fused = the whole replay (vision tracker + imu + fused + smoothed)")
+        t0 = time.perf_counter()
+        try:  # the same imu estimator with the accelerometer's low-pass profile (a documented config)
+            est.update(run_ours_imu(rec, lowpass_config(), "imu_lowpass"))
+        except Exception as e:
+            errors["imu_lowpass"] = f"{type(e).__name__}: {e}"
+        else:
+            wall["imu_lowpass"] = time.perf_counter() - t0
         stats = evaluate(rec, est, warmup_s)
         if kind == "sim":
             m = rec.eval_mask(warmup_s)
@@ -578,6 +594,9 @@ def goals(results: list[dict[str, Any]]) -> dict[str, Any]:
             ours, vqf = e["imu_inst"]["tilt_rmse_deg"], e["vqf"]["tilt_rmse_deg"]
             g["imu_tilt_rmse_le_vqf"][r["name"]] = {"imu_inst": ours, "imu": e["imu"]["tilt_rmse_deg"], "vqf": vqf,
                                                    "ok": bool(ours is not None and vqf is not None and ours <= vqf)}
+            lp = e.get("imu_lowpass_inst", {}).get("tilt_rmse_deg")
+            g["imu_tilt_rmse_le_vqf"][r["name"]].update(
+                imu_lowpass_inst=lp, ok_lowpass=bool(lp is not None and vqf is not None and lp <= vqf))
         if r["kind"] == "sim":
             anchors = {k: v["roll_mean_abs_deg"] for k, v in e.items() if k in ANCHOR_NAMES}
             fused = e.get("fused", {}).get("roll_mean_abs_deg")
@@ -636,6 +655,9 @@ def format_text(res: dict[str, Any]) -> str:
         why = f" ({v['reason']})" if v.get("reason") else ""
         lines.append(f"  {rec}: imu_inst tilt RMSE {_fmt(v['imu_inst'])} vs VQF {_fmt(v['vqf'])} deg -> "
                      f"{'met' if v['ok'] else 'NOT met'}{why}")
+        if "imu_lowpass_inst" in v:
+            lines.append(f"  {rec}: imu_lowpass_inst (accel low-pass profile) {_fmt(v['imu_lowpass_inst'])} vs VQF "
+                         f"{_fmt(v['vqf'])} deg -> {'met' if v['ok_lowpass'] else 'NOT met'}")
     for rec, v in res["goals"]["fused_roll_beats_anchors_sim"].items():
         lines.append(f"  {rec}: fused roll mean abs {_fmt(v['fused'], 3)} vs best anchor {v['best_anchor']} "
                      f"{_fmt(v['best_anchor_deg'], 3)} deg -> {'met' if v['ok'] else 'NOT met'}")
