@@ -50,6 +50,9 @@ class CalibrationConfig:
     max_axis_mismatch_rad: float = math.radians(1.0)
     """The gyro-integrated rotation between the stands may differ by at most this from a turn about base_link z
     (it measures the gyro's integration error plus any change of the ground under the machine), rad."""
+    turn_angle_sigma_rel: float = 0.005
+    """Relative 1-sigma of the gyro-integrated turn angle (MEMS scale factor), propagated into the bias sigma
+    (the dominant term on a tilted pad: 1 deg of turn-angle error on a 1.5 deg pad is 0.002 m/s^2)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -165,13 +168,22 @@ def two_position_calibration(t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s
                          f"deg from a turn about the base_link z axis (limit "
                          f"{math.degrees(cfg.max_axis_mismatch_rad):.1f} deg): not turned on the same flat pad?")
     rv_angle = abs(psi)
+    if rv_angle < cfg.min_turn_rad:
+        raise ValueError(f"calibration log: the machine turned {math.degrees(rv_angle):.1f} deg between the stands "
+                         f"(at {(t[s1 - 1] - t[0]) * 1e-9:.1f}-{(t[e0] - t[0]) * 1e-9:.1f} s); "
+                         f"need >= {math.degrees(cfg.min_turn_rad):.0f} deg (180 ideal)")
     axis = ax
-    M = np.eye(3) - R.T
-    Mp = np.linalg.pinv(M, rcond=1e-6)
     P = np.eye(3) - np.outer(axis, axis)
     f1, f2 = a[s0:s1].mean(axis=0), a[e0:e1].mean(axis=0)
-    g1_perp = Mp @ (f1 - f2)
-    bias = P @ f1 - g1_perp
+
+    def solve(psi_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        Mp_ = np.linalg.pinv(np.eye(3) - _exp_so3(psi_rad * axis).T, rcond=1e-6)
+        g1p = Mp_ @ (f1 - f2)
+        return P @ f1 - g1p, g1p, Mp_
+
+    bias, g1_perp, Mp = solve(psi)
+    d_psi = cfg.turn_angle_sigma_rel * abs(psi)
+    db_dpsi = (solve(psi + 1e-3)[0] - solve(psi - 1e-3)[0]) / 2e-3
 
     def mean_cov(x: np.ndarray) -> np.ndarray:
         dt = float(np.median(np.diff(t))) * 1e-9
@@ -181,7 +193,7 @@ def two_position_calibration(t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s
         return np.cov(blocks.T) / max(m, 1) if m >= 2 else np.full((3, 3), math.nan)
 
     A1, A2 = P - Mp, Mp
-    C = A1 @ mean_cov(a[s0:s1]) @ A1.T + A2 @ mean_cov(a[e0:e1]) @ A2.T
+    C = A1 @ mean_cov(a[s0:s1]) @ A1.T + A2 @ mean_cov(a[e0:e1]) @ A2.T + np.outer(db_dpsi, db_dpsi) * d_psi**2
     g_norm = 9.80665
     along = math.sqrt(max(g_norm**2 - float(g1_perp @ g1_perp), 0.0)) * (1.0 if f1 @ axis >= 0 else -1.0)
     g1 = g1_perp + along * axis
