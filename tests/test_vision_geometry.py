@@ -19,7 +19,7 @@ from vision.geometry import (
     overlap_fraction,
     plane_induced_homography,
 )
-from vision.images import decode_image, ground_mask, impulse_fraction, preprocess
+from vision.images import IMPULSE_FRACTION, decode_image, ground_fraction, ground_mask, impulse_fraction, preprocess
 from vision.matching import estimate_homography, estimate_similarity
 
 ANGLE_TOL_DEG = 1e-6
@@ -130,6 +130,35 @@ def test_ground_mask_horizon() -> None:
     # right side down: the horizon rises on the right of the image
     first = [np.nonzero(rolled[:, c])[0][0] for c in (20, 620)]
     assert first[1] < first[0]
+
+
+GROUND_FRACTION_TOL = 0.01  # grid count every 4 px against the pixel count: at most one grid row (4/480)
+
+
+@pytest.mark.parametrize(("roll_deg", "pitch_deg", "margin_deg"), [(0, 0, 3), (10, -5, 3), (-25, 8, 0), (0, -14, 3),
+                                                                   (40, -30, 5), (0, 20, 3)])
+def test_ground_fraction_is_the_mask_fraction(roll_deg: float, pitch_deg: float, margin_deg: float) -> None:
+    R = R_world_from_body(math.radians(roll_deg), math.radians(pitch_deg)) @ R_BO
+    m = ground_mask((640, 480), K, R, margin_rad=math.radians(margin_deg))
+    got = ground_fraction((640, 480), K, R, margin_rad=math.radians(margin_deg))
+    assert got == pytest.approx(np.count_nonzero(m) / m.size, abs=GROUND_FRACTION_TOL)
+
+
+def test_median_auto_decision_equals_impulse_fraction_rule() -> None:
+    """preprocess("auto") filters exactly the frames whose impulse_fraction exceeds IMPULSE_FRACTION (its shortcut
+    for frames with few 0/255 pixels must not change the decision), around the threshold too."""
+    rng = np.random.default_rng(SEED)
+    base = cv2.GaussianBlur(rng.integers(0, 256, (240, 320), dtype=np.uint8), (5, 5), 0)
+    for frac in (0.0, 0.5 * IMPULSE_FRACTION, 0.9 * IMPULSE_FRACTION, 1.5 * IMPULSE_FRACTION, 4 * IMPULSE_FRACTION):
+        for saturated in (False, True):
+            img = base.copy()
+            if saturated:  # many 0/255 pixels that are not impulses (clipped sky / shadow): no filtering
+                img[:40] = 255
+            u = rng.random(img.shape)
+            img[u < frac / 2] = 0
+            img[(u >= frac / 2) & (u < frac)] = 255
+            filtered = not np.array_equal(preprocess(img), img)
+            assert filtered == (impulse_fraction(img) > IMPULSE_FRACTION), (frac, saturated)
 
 
 def test_median_auto_detects_impulse_noise() -> None:

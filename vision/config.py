@@ -161,6 +161,13 @@ class TrackerConfig:
         may be off by ~10 px in the near field when the speed changes).
     predict_max_shift_px : a tracked point that moves more than this from its predicted position is
         dropped (default 12 px).
+    predict_coarse_half : the predicted path's first (coarse) pass runs on half-resolution images and stops
+        one pyramid level above the full resolution (``vision.register.register_predicted``'s ``coarse_half``),
+        so only the second pass iterates on the full resolution. Default False: it cut the tracker's CPU time
+        per frame by 18 % (median 4.80 -> 3.93 ms, ``fieldroll bench registration --sections sim
+        --sim-modes keyframe``) but made it less accurate (frame-vs-keyframe roll error p95 0.0113 -> 0.0116
+        deg, max 0.022 -> 0.030 deg, NIS mean 0.84 -> 0.98, mean |drift| over 60 s 0.034 -> 0.066 deg; 4 seeds):
+        the full-resolution warp-track-refit is what sets the accuracy, and it then runs once instead of twice.
     """
 
     register: RegisterConfig = field(default_factory=RegisterConfig)
@@ -178,6 +185,7 @@ class TrackerConfig:
     predict_max_points: int = 300
     predict_levels: int = 2
     predict_max_shift_px: float = 12.0
+    predict_coarse_half: bool = False
 
     def __post_init__(self) -> None:
         if self.predict_max_points < 4:

@@ -108,10 +108,52 @@ def preprocess(gray: np.ndarray, *, median_prefilter: str | bool = "auto") -> np
     mode = {True: "on", False: "off"}.get(median_prefilter, median_prefilter)  # type: ignore[call-overload]
     if mode == "off":
         return g
+    if mode == "auto":
+        # impulses are 0/255 pixels of impulse_fraction's subsample: when even those are too few, no median
+        # is needed to know the frame is clean (the same decision, without the 3x3 median of the whole frame)
+        gs = g[::2, ::2]
+        if np.count_nonzero((gs == 0) | (gs == 255)) <= IMPULSE_FRACTION * gs.size:
+            return g
     m = cv2.medianBlur(g, 3)
     if mode == "on" or impulse_fraction(g, m) > IMPULSE_FRACTION:
         return m
     return g
+
+
+def _ground_test_grid(w: int, h: int, K: np.ndarray, R_world_from_optical: np.ndarray, margin_rad: float,
+                      D: np.ndarray | None, step: int) -> np.ndarray:
+    """``f = ray_z + sin(margin) |ray|`` (float32; < 0: ground) at the pixels ``(k step, l step)`` covering the
+    image (one node beyond its right and bottom edges)."""
+    us = np.arange(0, w + step, step, dtype=np.float64)
+    vs = np.arange(0, h + step, step, dtype=np.float64)
+    Kf = np.asarray(K, dtype=float)
+    Rz = np.asarray(R_world_from_optical, dtype=float)[2]
+    uu, vv = np.meshgrid(us, vs)
+    if D is not None and np.any(np.asarray(D, float) != 0):
+        pts = np.stack([uu.ravel(), vv.ravel()], 1).reshape(-1, 1, 2)
+        n = cv2.undistortPoints(pts, Kf, np.asarray(D, float).ravel()).reshape(uu.shape + (2,))
+        x, y = n[..., 0], n[..., 1]
+    else:
+        Kinv = np.linalg.inv(Kf)
+        x = Kinv[0, 0] * uu + Kinv[0, 1] * vv + Kinv[0, 2]
+        y = Kinv[1, 1] * vv + Kinv[1, 2]
+    return (Rz[0] * x + Rz[1] * y + Rz[2] + math.sin(margin_rad) * np.sqrt(x * x + y * y + 1.0)).astype(np.float32)
+
+
+GROUND_FRACTION_STEP_PX = 4
+"""Grid spacing of :func:`ground_fraction`, px."""
+
+
+def ground_fraction(image_size: tuple[int, int], K: np.ndarray, R_world_from_optical: np.ndarray, *,
+                    margin_rad: float = math.radians(3.0), D: np.ndarray | None = None) -> float:
+    """Fraction of the image that :func:`ground_mask` keeps (rays at least ``margin_rad`` below the horizon),
+    counted on a grid every :data:`GROUND_FRACTION_STEP_PX` px inside the image (within one grid row of the
+    mask's pixel fraction, without building the mask)."""
+    w, h = int(image_size[0]), int(image_size[1])
+    s = GROUND_FRACTION_STEP_PX
+    f = _ground_test_grid(w, h, K, R_world_from_optical, margin_rad, D, s)
+    inner = f[: (h - 1) // s + 1, : (w - 1) // s + 1]  # nodes at pixels 0 .. w-1, 0 .. h-1
+    return float(np.count_nonzero(inner < 0)) / inner.size
 
 
 def ground_mask(image_size: tuple[int, int], K: np.ndarray, R_world_from_optical: np.ndarray, *,
@@ -128,20 +170,7 @@ def ground_mask(image_size: tuple[int, int], K: np.ndarray, R_world_from_optical
     # the test function f = ray_z + sin(margin) |ray| (< 0: ground) is smooth: evaluate it on a grid every
     # STEP px and interpolate bilinearly (boundary error far below a pixel; 16x fewer evaluations, ~1 ms)
     step = 4
-    us = np.arange(0, w + step, step, dtype=np.float64)
-    vs = np.arange(0, h + step, step, dtype=np.float64)
-    Kf = np.asarray(K, dtype=float)
-    Rz = np.asarray(R_world_from_optical, dtype=float)[2]
-    uu, vv = np.meshgrid(us, vs)
-    if D is not None and np.any(np.asarray(D, float) != 0):
-        pts = np.stack([uu.ravel(), vv.ravel()], 1).reshape(-1, 1, 2)
-        n = cv2.undistortPoints(pts, Kf, np.asarray(D, float).ravel()).reshape(uu.shape + (2,))
-        x, y = n[..., 0], n[..., 1]
-    else:
-        Kinv = np.linalg.inv(Kf)
-        x = Kinv[0, 0] * uu + Kinv[0, 1] * vv + Kinv[0, 2]
-        y = Kinv[1, 1] * vv + Kinv[1, 2]
-    f = (Rz[0] * x + Rz[1] * y + Rz[2] + math.sin(margin_rad) * np.sqrt(x * x + y * y + 1.0)).astype(np.float32)
+    f = _ground_test_grid(w, h, K, R_world_from_optical, margin_rad, D, step)
     # grid node k sits at pixel k * step: an affine warp maps it exactly onto the full-resolution pixels
     M = np.array([[1.0 / step, 0.0, 0.0], [0.0, 1.0 / step, 0.0]])
     full = cv2.warpAffine(f, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)

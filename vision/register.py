@@ -230,7 +230,8 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
                        K: np.ndarray | None = None, R_body_from_cam: np.ndarray | None = None,
                        attitude_a_rad: tuple[float, float] = (0.0, 0.0), max_normal_error_rad: float = math.pi,
                        max_points: int = 300, max_level: int = 2, max_shift_px: float = 12.0,
-                       refine_passes: int = 1, max_point_scale: float = 2.0) -> Registration:
+                       refine_passes: int = 1, max_point_scale: float = 2.0, coarse_half: bool = False,
+                       half_a: np.ndarray | None = None) -> Registration:
     """Register B to A starting from a predicted homography, without detecting or matching features in B.
 
     The points ``xy_a_px`` (N, 2) of A (e.g. :func:`track_points`) that the prediction maps inside B (at
@@ -243,6 +244,11 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
     Points where the predicted mapping scales the image by more than ``max_point_scale`` (linear, either
     way; 0 = no limit) are not tracked: warping B back there is a strong downsampling whose aliasing
     biases the track.
+    ``coarse_half`` (with ``max_level >= 1`` and ``refine_passes >= 1``): the first, coarse pass runs on the
+    half-resolution images (``cv2.pyrDown``; ``half_a`` = that of A when the caller caches it) with one pyramid
+    level less, i.e. it stops at the full image's first pyramid level instead of iterating on the full
+    resolution twice: its result only seeds the full-resolution pass, whose error (about 0.1 px after the
+    coarse pass) it removes.
     The images are the *preprocessed* grays (:func:`prepare`), undistorted: ``H`` maps pixel coordinates
     of undistorted images (the tracker undistorts its frames first).
 
@@ -277,9 +283,22 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
                                 **base, time_s=time.perf_counter() - t0)  # type: ignore[arg-type]
     if len(pts) > max_points:
         pts = pts[np.linspace(0, len(pts) - 1, max_points).astype(int)]
-    ref = refine_homography_lk(gray_a, gray_b, Hp, pts, window_px=cfg.refine_window_px,
-                               threshold_px=cfg.refine_threshold_px, max_shift_px=max_shift_px, seed=cfg.seed,
-                               min_inliers=cfg.min_inliers, model=cfg.model, max_level=max_level)
+    if coarse_half and max_level >= 1 and refine_passes >= 1:
+        import cv2
+
+        S = np.diag([0.5, 0.5, 1.0])  # full -> half pixel coordinates (cv2.pyrDown: half pixel i = full pixel 2i)
+        S_inv = np.diag([2.0, 2.0, 1.0])
+        ha = cv2.pyrDown(gray_a) if half_a is None else half_a
+        ref = refine_homography_lk(ha, cv2.pyrDown(gray_b), S @ Hp @ S_inv, 0.5 * pts, window_px=cfg.refine_window_px,
+                                   threshold_px=0.5 * cfg.refine_threshold_px, max_shift_px=0.5 * max_shift_px,
+                                   seed=cfg.seed, min_inliers=cfg.min_inliers, model=cfg.model,
+                                   max_level=max_level - 1)
+        if ref.ok:
+            ref = RobustFit(True, "", S_inv @ ref.H_b_from_a @ S, ref.inlier_mask, ref.inliers, 2.0 * ref.rms_px)
+    else:
+        ref = refine_homography_lk(gray_a, gray_b, Hp, pts, window_px=cfg.refine_window_px,
+                                   threshold_px=cfg.refine_threshold_px, max_shift_px=max_shift_px, seed=cfg.seed,
+                                   min_inliers=cfg.min_inliers, model=cfg.model, max_level=max_level)
     if not ref.ok:
         return Registration(False, f"prediction: {ref.reason}", **base, matches=len(pts),  # type: ignore[arg-type]
                             inliers=ref.inliers, time_s=time.perf_counter() - t0)

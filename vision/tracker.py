@@ -33,6 +33,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 
 from fusion.conventions import NS_PER_S, R_world_from_body, euler_from_R
@@ -40,7 +41,7 @@ from fusion.types import RollMeasurement
 from vision.config import TrackerConfig, VarianceModel
 from vision.features import Features
 from vision.geometry import orthonormalize
-from vision.images import ground_mask, to_gray, undistort_image
+from vision.images import ground_fraction, ground_mask, to_gray, undistort_image
 from vision.register import Registration, detect_features, prepare, register_features, register_predicted, track_points
 
 MIN_GROUND_FRACTION = 0.05
@@ -56,16 +57,34 @@ def registration_variance_rad2(model: VarianceModel, reprojection_rms_px: float,
     return model.floor_rad ** 2 + s * s
 
 
-@dataclass(frozen=True, slots=True)
+class _LazyMask:
+    """The sky mask of one frame, computed on first use: a frame registered on the predicted path needs none
+    (only detection and the keyframe corners use it)."""
+
+    __slots__ = ("_fn", "_rp", "_mask", "_done")
+
+    def __init__(self, fn: Callable[[float, float], np.ndarray | None], rp: tuple[float, float]) -> None:
+        self._fn, self._rp = fn, rp
+        self._mask: np.ndarray | None = None
+        self._done = False
+
+    def get(self) -> np.ndarray | None:
+        if not self._done:
+            self._mask, self._done = self._fn(*self._rp), True
+        return self._mask
+
+
+@dataclass(slots=True)
 class _Keyframe:
     id: int
     t_ns: int
-    features: Features | None  # None until needed (a candidate tracked by prediction was never detected)
+    features: Features | None  # None until needed (detected on the first global registration against it)
     gray: np.ndarray  # preprocessed (undistorted) image, for the photometric steps
     R_world_from_body: np.ndarray
     roll_pitch_rad: tuple[float, float]  # attitude used for the ground-normal prior of this keyframe
-    mask: np.ndarray | None = None  # sky mask of the frame (for a lazy detection)
+    mask: _LazyMask | None = None  # sky mask of the frame (for a lazy detection)
     track_xy_px: np.ndarray | None = None  # corners tracked on the predicted path (track_points)
+    half: np.ndarray | None = None  # cv2.pyrDown(gray), made on first use by the predicted path's coarse pass
 
 
 class RollTracker:
@@ -140,6 +159,20 @@ class RollTracker:
         self._mask_cache = (key, m)
         return m
 
+    def _ground_fraction(self, roll_rad: float, pitch_rad: float) -> float:
+        """Fraction of the image below the masked horizon (1.0 without intrinsics: no mask)."""
+        if self._K is None:
+            return 1.0
+        R_wo = R_world_from_body(roll_rad, pitch_rad) @ self._Rbo
+        return ground_fraction(self._size, self._K, R_wo, margin_rad=self.config.sky_margin_rad)
+
+    def _features(self, kf: _Keyframe) -> Features:
+        """The keyframe's features, detected on first use (the predicted path needs none)."""
+        if kf.features is None:
+            kf.features = detect_features(kf.gray, self.config.register, mask=kf.mask.get() if kf.mask else None,
+                                          prepared=True)
+        return kf.features
+
     def _fail(self, t_ns: int, reason: str, **kw: float | int) -> RollMeasurement:
         kf = self._kf
         return RollMeasurement(
@@ -148,25 +181,22 @@ class RollTracker:
             keyframe_age_s=(t_ns - kf.t_ns) / NS_PER_S if kf is not None else 0.0, **kw,  # type: ignore[arg-type]
         )
 
-    def _track_points(self, gray: np.ndarray, mask: np.ndarray | None) -> np.ndarray | None:
+    def _track_points(self, gray: np.ndarray, mask: _LazyMask | None) -> np.ndarray | None:
         if not (self.config.predict and self.config.mode == "keyframe"):
             return None
-        return track_points(gray, mask=mask, max_points=self.config.predict_max_points)
+        return track_points(gray, mask=mask.get() if mask is not None else None,
+                            max_points=self.config.predict_max_points)
 
     def _new_keyframe(self, t_ns: int, feats: Features, gray: np.ndarray, R_wb: np.ndarray,
-                      rp: tuple[float, float], mask: np.ndarray | None = None) -> None:
+                      rp: tuple[float, float], mask: _LazyMask | None = None) -> None:
         self._kf = _Keyframe(self._next_id, int(t_ns), feats, gray, orthonormalize(R_wb), rp, mask,
                              self._track_points(gray, mask))
         self._next_id += 1
 
     def _promote(self, cand: _Keyframe) -> _Keyframe:
-        """``cand`` as a keyframe with the next id (taken when adopted) and its features (detected now when it
-        has none)."""
-        feats = cand.features
-        if feats is None:
-            feats = detect_features(cand.gray, self.config.register, mask=cand.mask, prepared=True)
-        return _Keyframe(self._next_id, cand.t_ns, feats, cand.gray, cand.R_world_from_body, cand.roll_pitch_rad,
-                         cand.mask, self._track_points(cand.gray, cand.mask))
+        """``cand`` as a keyframe with the next id (taken when adopted); its features stay lazy (:meth:`_features`)."""
+        return _Keyframe(self._next_id, cand.t_ns, cand.features, cand.gray, cand.R_world_from_body,
+                         cand.roll_pitch_rad, cand.mask, self._track_points(cand.gray, cand.mask))
 
     # ------------------------------------------------------------------ main entry
     def feed(self, t_ns: int, gray: np.ndarray, attitude_hint: tuple[float, float] | None = None) -> RollMeasurement:
@@ -185,15 +215,15 @@ class RollTracker:
         else:
             r0, p0, _ = euler_from_R(self._R_wb_last)
             rp = (r0, p0)
-        mask = self._mask(*rp)
-        if mask is not None and np.count_nonzero(mask) < MIN_GROUND_FRACTION * mask.size:
+        mask = _LazyMask(self._mask, rp)
+        if self._ground_fraction(*rp) < MIN_GROUND_FRACTION:
             return self._fail(t_ns, "no ground below the horizon in view (sky mask)")
         if self._D is not None:
             assert self._K is not None
             g = undistort_image(g, self._K, self._D)
         g = prepare(g, self.config.register)
         if self.config.mode == "paper":
-            feats = detect_features(g, self.config.register, mask=mask, prepared=True)
+            feats = detect_features(g, self.config.register, mask=mask.get(), prepared=True)
             m = self._feed_paper(t_ns, feats, g)
             m.extra["features"] = float(len(feats))
         else:
@@ -201,7 +231,7 @@ class RollTracker:
         m.extra["time_s"] = time.perf_counter() - t_start
         return m
 
-    def _feed_keyframe(self, t_ns: int, g: np.ndarray, mask: np.ndarray | None, rp: tuple[float, float],
+    def _feed_keyframe(self, t_ns: int, g: np.ndarray, mask: _LazyMask, rp: tuple[float, float],
                        hinted: bool) -> RollMeasurement:
         cfg = self.config
         need = cfg.register.min_inliers
@@ -210,7 +240,7 @@ class RollTracker:
         def detected() -> Features:
             nonlocal feats
             if feats is None:
-                feats = detect_features(g, cfg.register, mask=mask, prepared=True)
+                feats = detect_features(g, cfg.register, mask=mask.get(), prepared=True)
             return feats
 
         if self._kf is None:
@@ -233,11 +263,14 @@ class RollTracker:
         H_pred = None
         if cfg.predict and self._H_last is not None:
             H_pred = self._H_step @ self._H_last
-        r, predicted = self._register(self._kf, g, H_pred, detected)
+        cand = self._candidate
+        can_promote = cand is not None and cand.t_ns != self._kf.t_ns
+        # with a candidate to promote, a weak predicted registration is not retried globally against the old
+        # keyframe: the candidate (the last good frame) is registered instead, as it would be after a weak result
+        r, predicted = self._register(self._kf, g, H_pred, detected, accept_weak=can_promote)
         weak = (not r.ok) or self._weak(r, t_ns, self._kf)
         promoted = False
-        cand = self._candidate
-        if weak and cand is not None and cand.t_ns != self._kf.t_ns:
+        if weak and cand is not None and can_promote:
             # the last good frame becomes the keyframe (its link to the old keyframe was strong), and this
             # frame is registered against it: every link of the chain keeps >= min_inliers_keep inliers
             ckf = self._promote(cand)
@@ -306,22 +339,24 @@ class RollTracker:
         return m
 
     def _register(self, kf: _Keyframe, g: np.ndarray, H_pred: np.ndarray | None,
-                  detected: Callable[[], Features]) -> tuple[Registration, bool]:
+                  detected: Callable[[], Features], accept_weak: bool = False) -> tuple[Registration, bool]:
         """Register ``g`` against ``kf``: the predicted (local) path first when a prediction exists, the
-        global descriptor path (features detected in ``g``) when that fails. Returns (result, predicted)."""
+        global descriptor path (features detected in ``g``) when that fails, or when it is weak (fewer than
+        ``min_inliers_keep`` inliers) unless ``accept_weak``. Returns (result, predicted)."""
         cfg = self.config
         kw = {"K": self._K, "R_body_from_cam": self._Rbo, "attitude_a_rad": kf.roll_pitch_rad,
               "max_normal_error_rad": cfg.normal_check_rad}
-        kf_feats = kf.features
-        assert kf_feats is not None
         rp = None
         if H_pred is not None and kf.track_xy_px is not None:
+            if cfg.predict_coarse_half and kf.half is None:
+                kf.half = cv2.pyrDown(kf.gray)
             rp = register_predicted(kf.track_xy_px, kf.gray, g, H_pred, self._size, self._size, config=cfg.register,
                                     max_points=cfg.predict_max_points, max_level=cfg.predict_levels,
-                                    max_shift_px=cfg.predict_max_shift_px, **kw)  # type: ignore[arg-type]
-            if rp.ok and rp.inliers >= cfg.min_inliers_keep:
+                                    max_shift_px=cfg.predict_max_shift_px, coarse_half=cfg.predict_coarse_half,
+                                    half_a=kf.half, **kw)  # type: ignore[arg-type]
+            if rp.ok and (accept_weak or rp.inliers >= cfg.min_inliers_keep):
                 return rp, True
-        r = register_features(kf_feats, detected(), self._size, self._size, config=cfg.register,
+        r = register_features(self._features(kf), detected(), self._size, self._size, config=cfg.register,
                               images=(kf.gray, g), **kw)  # type: ignore[arg-type]
         if rp is not None and rp.ok and (not r.ok or r.inliers < rp.inliers):
             return rp, True  # weak but better than the global match (e.g. an old keyframe's near field)
