@@ -8,6 +8,13 @@
 * ``smoothed``: RTS smoothing of the fused filter's stored steps (after all delayed re-runs, so every vision
   measurement sits at its capture time), minus the RTS-smoothed vibration of the band model.
 
+Offline re-levelling of the chain (:func:`level_chain`, :func:`levelled_offline`, ``run_all(relevel=True)``): the
+chain's absolute level comes from the IMU-levelled attitude at its first frame; its error is a fixed tilt of
+the chain's world frame, a constant roll offset while driving straight that rotates into pitch and then into
+the opposite roll through a headland turn (the fused filter's chain-offset model, constant within a keyframe,
+cannot follow that, and the smoother inherits the chain's turn-shaped error). Fitting that tilt to the
+accelerometer's gravity direction over the whole recording removes it for the two offline estimators.
+
 Also a small synthetic scenario generator (:func:`synthetic_scenario`) for tests and benchmarks that need
 known truth without images: base attitude + vibration modes, MEMS gyro/accel errors and a keyframe-chain
 vision measurement model with per-keyframe offset jumps.
@@ -23,7 +30,7 @@ import numpy as np
 
 from fusion import ekf
 from fusion.config import EstimatorConfig
-from fusion.conventions import G_WORLD_M_S2, NS_PER_S, R_world_from_body
+from fusion.conventions import G_WORLD_M_S2, GRAVITY_M_S2, NS_PER_S, R_world_from_body, euler_from_R
 from fusion.estimator import FLAG_GAP, Estimator, EstimatorState
 from fusion.models import PITCH, ROLL
 from fusion.smoother import rts_smooth
@@ -177,17 +184,204 @@ def smoothed_series(est: Estimator) -> Series:
                   np.sqrt(var_p + bv), np.sqrt(var_y), roll_i, pitch_i, np.zeros(len(t), dtype=np.int64))
 
 
+# -------------------------------------------------------------------------------------------------------------
+# Levelling the vision chain against the accelerometer (offline)
+# -------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class ChainLevel:
+    """Levelling correction of the vision chain: the chain's attitude is ``R_corr @ R_chain`` with ``R_corr`` the
+    rotation by ``(tilt_x_rad, tilt_y_rad, 0)`` about the *world* axes of the chain's first keyframe.
+
+    Why a world-frame tilt: the chain composes registrations from an initial attitude (the IMU-levelled attitude
+    at the first frame). An error of that initial level is a fixed tilt of the chain's world frame; in body
+    coordinates it is a roll error while driving straight and turns into a pitch error and then the opposite
+    roll error through a 180 deg headland turn. ``n_windows`` accelerometer windows were used;
+    ``residual_rms_rad`` is the RMS tilt residual after the correction."""
+
+    tilt_x_rad: float
+    tilt_y_rad: float
+    n_windows: int
+    residual_rms_rad: float
+
+    def R_corr(self) -> np.ndarray:
+        return _R_from_rotvec(np.array([self.tilt_x_rad, self.tilt_y_rad, 0.0]))
+
+
+def _R_from_rotvec(v: np.ndarray) -> np.ndarray:
+    """Rodrigues: rotation matrix of a rotation vector (rad)."""
+    th = float(np.linalg.norm(v))
+    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + math.sin(th) / th * K + (1.0 - math.cos(th)) / (th * th) * (K @ K)
+
+
+def accel_gravity_windows(imu: ImuArrays, *, R_body_from_imu: np.ndarray | None = None,
+                          p_imu_in_body_m: np.ndarray | None = None, odom: Sequence[tuple[int, float]] = (),
+                          accel_bias_m_s2: Sequence[float] = (0.0, 0.0, 0.0), window_s: float = 1.0,
+                          max_norm_dev_m_s2: float = 0.5,
+                          max_rate_rad_s: float = math.radians(30.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Measured gravity direction in base_link over consecutive windows: ``(t_ns (M,), unit (M, 3))``.
+
+    Each window's mean specific force (bias subtracted, rotated into base_link) minus the kinematic
+    acceleration that is known: forward acceleration and centripetal ``u r`` from odometry (when given), the
+    lever arm's ``omega x (omega x r)`` and ``alpha x r`` from the gyro. Windows whose mean |f| is off g by more
+    than ``max_norm_dev_m_s2`` or that rotate faster than ``max_rate_rad_s`` are dropped. The stamp is the
+    window's mid time (its mean attitude)."""
+    t = imu.t_ns
+    if len(t) < 2:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+    R = np.eye(3) if R_body_from_imu is None else np.asarray(R_body_from_imu, dtype=float)
+    f = (imu.accel_m_s2 - np.asarray(accel_bias_m_s2, dtype=float)) @ R.T
+    w = imu.gyro_rad_s @ R.T
+    r = np.zeros(3) if p_imu_in_body_m is None else np.asarray(p_imu_in_body_m, dtype=float)
+    dt_s = float(np.median(np.diff(t))) * 1e-9
+    nb = max(int(round(window_s / dt_s)), 2)
+    m = len(t) // nb
+    if m == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+    od = np.array(sorted(odom), dtype=float).reshape(-1, 2)
+    out_t, out_g = [], []
+    for k in range(m):
+        sl = slice(k * nb, (k + 1) * nb)
+        tk = t[sl]
+        fk = f[sl].mean(axis=0)
+        wk = w[sl].mean(axis=0)
+        T = (tk[-1] - tk[0]) * 1e-9
+        if not (np.all(np.isfinite(fk)) and np.all(np.isfinite(wk))) or T <= 0:
+            continue
+        if np.linalg.norm(wk) > max_rate_rad_s:
+            continue
+        alpha = (w[sl][-1] - w[sl][0]) / T
+        fk = fk - np.cross(alpha, r) - np.cross(wk, np.cross(wk, r))
+        t_mid = int(tk[0] + (tk[-1] - tk[0]) // 2)
+        if len(od):
+            u0 = float(np.interp(tk[0], od[:, 0], od[:, 1]))
+            u1 = float(np.interp(tk[-1], od[:, 0], od[:, 1]))
+            u = 0.5 * (u0 + u1)
+            fk = fk - np.array([(u1 - u0) / T, wk[2] * u, -wk[1] * u])
+        nf = float(np.linalg.norm(fk))
+        if abs(nf - GRAVITY_M_S2) > max_norm_dev_m_s2:
+            continue
+        out_t.append(t_mid)
+        out_g.append(fk / nf)
+    return np.array(out_t, dtype=np.int64), np.array(out_g, dtype=float).reshape(-1, 3)
+
+
+def _chain_R(rolls: Sequence[RollMeasurement], t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Chain attitude (N, 3, 3) interpolated (Euler angles, yaw unwrapped) at ``t_ns`` and a validity mask
+    (chain measurements on both sides, at most 0.6 s apart)."""
+    ok = [m for m in rolls if m.ok and math.isfinite(m.roll_rad) and math.isfinite(m.pitch_rad)
+          and math.isfinite(m.yaw_rad)]
+    if not ok:
+        return np.zeros((len(t_ns), 3, 3)), np.zeros(len(t_ns), dtype=bool)
+    tm = np.array([m.t_ns for m in ok], dtype=np.int64)
+    ang = np.array([(m.roll_rad, m.pitch_rad, m.yaw_rad) for m in ok])
+    ang[:, 2] = np.unwrap(ang[:, 2])
+    tf = np.asarray(t_ns, dtype=np.int64)
+    j = np.searchsorted(tm, tf)
+    gap_ns = 600_000_000
+    valid = (j > 0) & (j < len(tm))
+    jj = np.clip(j, 1, len(tm) - 1)
+    valid &= (tm[jj] - tm[jj - 1]) <= gap_ns
+    a = np.stack([np.interp(tf.astype(float), tm.astype(float), ang[:, i]) for i in range(3)], axis=1)
+    Rs = np.array([R_world_from_body(*row) for row in a])
+    return Rs, valid
+
+
+def chain_level(rolls: Sequence[RollMeasurement], t_ns: np.ndarray, gdir_body: np.ndarray) -> ChainLevel | None:
+    """Least-squares world-frame tilt correction of the chain from measured gravity directions (see
+    :class:`ChainLevel`): ``g_body = (R_corr R_chain)^T e_z`` linearised in the two tilt angles (iterated
+    twice). None when fewer than 3 windows overlap the chain."""
+    Rs, valid = _chain_R(rolls, t_ns)
+    Rs, g = Rs[valid], np.asarray(gdir_body, dtype=float)[valid]
+    if len(Rs) < 3:
+        return None
+    c = np.zeros(2)
+    for _ in range(2):
+        Rc = _R_from_rotvec(np.array([c[0], c[1], 0.0]))
+        Rn = np.einsum("ij,njk->nik", Rc, Rs)
+        pred = Rn[:, 2, :]  # (R^T e_z) = third row of R
+        # R_c^T e_z = e_z - c x e_z = (-c_y, c_x, 1) to first order, so d g / d c_x = R^T e_y, d g / d c_y = -R^T e_x
+        Jx = np.einsum("nji,j->ni", Rn, np.array([0.0, 1.0, 0.0]))
+        Jy = np.einsum("nji,j->ni", Rn, np.array([-1.0, 0.0, 0.0]))
+        A = np.stack([Jx, Jy], axis=2).reshape(-1, 2)
+        b = (g - pred).reshape(-1)
+        dc, *_ = np.linalg.lstsq(A, b, rcond=None)
+        c = c + dc
+    Rc = _R_from_rotvec(np.array([c[0], c[1], 0.0]))
+    Rn = np.einsum("ij,njk->nik", Rc, Rs)
+    res = np.linalg.norm(g - Rn[:, 2, :], axis=1)
+    return ChainLevel(float(c[0]), float(c[1]), int(len(Rs)), float(np.sqrt(np.mean(res * res))))
+
+
+def relevel_chain(rolls: Sequence[RollMeasurement], level: ChainLevel) -> list[RollMeasurement]:
+    """The measurements with the chain's attitude replaced by ``level.R_corr() @ R_chain`` (roll, pitch, yaw;
+    the within-keyframe deltas, variances and keyframes are unchanged). Failed measurements pass through."""
+    import dataclasses
+
+    Rc = level.R_corr()
+    out = []
+    for m in rolls:
+        if not (m.ok and math.isfinite(m.roll_rad) and math.isfinite(m.pitch_rad) and math.isfinite(m.yaw_rad)):
+            out.append(m)
+            continue
+        r, p, y = euler_from_R(Rc @ R_world_from_body(m.roll_rad, m.pitch_rad, m.yaw_rad))
+        out.append(dataclasses.replace(m, roll_rad=r, pitch_rad=p, yaw_rad=y))
+    return out
+
+
+def level_chain(imu: ImuArrays, rolls: Sequence[RollMeasurement], *, cfg: EstimatorConfig | None = None,
+                odom: Sequence[tuple[int, float]] = (), R_body_from_imu: np.ndarray | None = None,
+                p_imu_in_body_m: np.ndarray | None = None) -> tuple[list[RollMeasurement], ChainLevel | None]:
+    """The chain re-levelled against the accelerometer over the whole recording (offline): the paper's initial
+    angle theta_0 chosen by averaging the (calibrated: ``cfg.imu.accel_bias_m_s2``) accelerometer over every
+    window of the drive instead of the first second, the chain removing the attitude changes between windows.
+    Returns the measurements unchanged and None when too few windows overlap the chain."""
+    cfg = cfg or EstimatorConfig()
+    tw, gw = accel_gravity_windows(imu, R_body_from_imu=R_body_from_imu, p_imu_in_body_m=p_imu_in_body_m, odom=odom,
+                                   accel_bias_m_s2=cfg.imu.accel_bias_m_s2)
+    lv = chain_level(rolls, tw, gw)
+    if lv is None:
+        return list(rolls), None
+    return relevel_chain(rolls, lv), lv
+
+
+def levelled_offline(imu: ImuArrays, rolls: Sequence[RollMeasurement], *, cfg: EstimatorConfig | None = None,
+                     odom: Sequence[tuple[int, float]] = (), R_body_from_imu: np.ndarray | None = None,
+                     p_imu_in_body_m: np.ndarray | None = None,
+                     latency_s: float | None = None) -> tuple[Series, Series, ChainLevel | None]:
+    """The two offline estimators with the re-levelled chain (:func:`level_chain`): ``(vision, smoothed,
+    level)``; the smoothed one re-runs the fused filter over the re-levelled measurements (the causal fused
+    output cannot use them: the levelling needs the whole recording)."""
+    cfg = cfg or EstimatorConfig()
+    kw = {"cfg": cfg, "odom": odom, "R_body_from_imu": R_body_from_imu, "p_imu_in_body_m": p_imu_in_body_m}
+    lev, lv = level_chain(imu, rolls, **kw)  # type: ignore[arg-type]
+    _, est = run_filter(imu, lev, use_vision=True, latency_s=latency_s, store_history=True,
+                        **kw)  # type: ignore[arg-type]
+    return vision_series(lev, cfg), smoothed_series(est), lv
+
+
 def run_all(imu: ImuArrays, rolls: Sequence[RollMeasurement], *, cfg: EstimatorConfig | None = None,
             odom: Sequence[tuple[int, float]] = (), R_body_from_imu: np.ndarray | None = None,
-            p_imu_in_body_m: np.ndarray | None = None, latency_s: float | None = None) -> OfflineResult:
-    """All four estimators of one recording."""
+            p_imu_in_body_m: np.ndarray | None = None, latency_s: float | None = None,
+            relevel: bool = False) -> OfflineResult:
+    """All four estimators of one recording. ``relevel``: the offline ``vision`` and ``smoothed`` estimators use
+    the chain re-levelled against the accelerometer (:func:`levelled_offline`); ``imu`` and ``fused`` stay
+    causal."""
     cfg = cfg or EstimatorConfig()
     kw = {"cfg": cfg, "odom": odom, "R_body_from_imu": R_body_from_imu, "p_imu_in_body_m": p_imu_in_body_m}
     imu_states, _ = run_filter(imu, (), use_vision=False, **kw)  # type: ignore[arg-type]
     fused_states, est = run_filter(imu, rolls, use_vision=True, latency_s=latency_s, store_history=True,
                                    **kw)  # type: ignore[arg-type]
-    series = {"vision": vision_series(rolls, cfg), "imu": _series("imu", imu_states),
-              "fused": _series("fused", fused_states), "smoothed": smoothed_series(est)}
+    if relevel:
+        vis, smo, _ = levelled_offline(imu, rolls, latency_s=latency_s, **kw)  # type: ignore[arg-type]
+    else:
+        vis, smo = vision_series(rolls, cfg), smoothed_series(est)
+    series = {"vision": vis, "imu": _series("imu", imu_states), "fused": _series("fused", fused_states),
+              "smoothed": smo}
     return OfflineResult(series, fused_states, imu_states)
 
 
@@ -323,5 +517,6 @@ def interp_at(series_t_ns: np.ndarray, values: np.ndarray, t_ns: np.ndarray) -> 
     return out
 
 
-__all__ = ["ESTIMATORS", "FLAG_GAP", "ImuArrays", "OfflineResult", "Series", "SyntheticScenario", "interp_at",
+__all__ = ["ESTIMATORS", "FLAG_GAP", "ChainLevel", "ImuArrays", "OfflineResult", "Series", "SyntheticScenario",
+           "accel_gravity_windows", "chain_level", "interp_at", "level_chain", "levelled_offline", "relevel_chain",
            "run_all", "run_filter", "smoothed_series", "states_series", "synthetic_scenario", "vision_series"]
