@@ -8,7 +8,10 @@ max + 0.1 deg; smoothed mean <= 0.10 deg; vision mean <= 0.30 deg. Three row set
 accelerometer calibration), ``accuracy_two_position_calibration`` (the installation procedure: a simulated
 calibration log of the same IMU, ``fieldroll simulate --calibration``, through ``fieldroll calibrate``'s
 estimator; no truth used) and ``accuracy_accel_calibrated`` (oracle: the simulator's true bias subtracted; a
-comparison, never a result; ``--no-oracle`` skips it). Goals are judged on the first two.
+comparison, never a result; ``--no-oracle`` skips it). Goals are judged on the first two. The first two also
+carry ``vision_levelled_*``/``smoothed_levelled_*``: the offline estimators with the vision chain re-levelled
+against the accelerometer over the whole log (:func:`fusion.offline.levelled_offline`; not yet in the replay
+output).
 
 Delay: the fused filter with vision delivered ``latency`` after capture and fused at capture time, against the
 same measurements fused as if taken on arrival (error of the instantaneous roll against the exact one).
@@ -106,11 +109,12 @@ CALIBRATIONS = {
 
 
 def accuracy(workdir: str, duration_s: float, cases: list[dict[str, Any]], *, calibrated: bool = False,
-             calibration: str | None = None) -> list[dict[str, Any]]:
+             calibration: str | None = None, levelled: bool = False) -> list[dict[str, Any]]:
     """Replay + evaluate each case. ``calibration``: ``none`` (default), ``procedure`` (bias from the simulated
     calibration log, see :func:`procedure_config`) or ``oracle`` (the simulator's true bias; ``calibrated=True``
     is the same, kept for callers of the old signature). Goals are judged on ``none`` and ``procedure`` rows;
-    an ``oracle`` row's goals are None."""
+    an ``oracle`` row's goals are None. ``levelled``: also the offline vision/smoothed estimators with the chain
+    re-levelled against the accelerometer (:func:`offline_levelled`, columns ``*_levelled_*``)."""
     from tools.evaluate import evaluate_log
     from tools.replay import ReplayConfig, replay
 
@@ -148,11 +152,48 @@ def accuracy(workdir: str, duration_s: float, cases: list[dict[str, Any]], *, ca
             row["goal_fused_max"] = row["fused_max_deg"] <= 1.3 * f_max + 0.1
         row["goal_smoothed_mean"] = row.get("smoothed_mean_deg", math.inf) <= 0.10
         row["goal_vision_mean"] = row.get("vision_mean_deg", math.inf) <= 0.30
+        if levelled:
+            row.update(offline_levelled(p, cfg))
         if mode == "oracle":  # goals are judged on the plain and procedure rows only; this row is a comparison
             for k in [k for k in row if k.startswith("goal_")]:
                 row[k] = None
         rows.append(row)
     return rows
+
+
+def offline_levelled(path: str, cfg: Any) -> dict[str, Any]:
+    """The offline vision and smoothed estimators with the chain re-levelled against the (calibrated)
+    accelerometer over the whole log (:func:`fusion.offline.levelled_offline`), evaluated at the inclinometer
+    points exactly as ``fieldroll evaluate`` does (linear interpolation). ``fieldroll replay`` does not write these
+    yet: the tracker runs again here (:func:`tools.replay.compute_estimates`) and the fusion offline."""
+    import numpy as np
+
+    from fusion.offline import ImuArrays, interp_at, levelled_offline
+    from logs import contract as lc
+    from logs.reader import read_records
+    from tools.evaluate import error_stats
+    from tools.replay import _mounts, compute_estimates
+
+    res = compute_estimates(path, cfg)
+    recs = read_records(path, ["/imu/data_raw", "/odom", "/tf_static", lc.TOPIC_TRUTH])
+    imu = [r.value for r in recs if r.topic == "/imu/data_raw"]
+    arr = ImuArrays(np.array([s.t_ns for s in imu]), np.array([s.gyro_rad_s for s in imu]),
+                    np.array([s.accel_m_s2 for s in imu]))
+    odom = [(r.t_ns, r.value.speed_m_s) for r in recs if r.topic == "/odom"]
+    R, lever, _ = _mounts([x for r in recs if r.topic == "/tf_static" for x in r.value])
+    truth = np.array([(r.t_ns, r.value.x) for r in recs if r.topic == lc.TOPIC_TRUTH])
+    tt = truth[:, 0].astype(np.int64)
+    vis, smo, lv = levelled_offline(arr, [m for m in res.vision if m.ok], cfg=cfg.estimator, odom=odom,
+                                    R_body_from_imu=R, p_imu_in_body_m=lever)
+    out: dict[str, Any] = {"chain_level_tilt_deg": None if lv is None else [math.degrees(lv.tilt_x_rad),
+                                                                              math.degrees(lv.tilt_y_rad)]}
+    for name, se in (("vision", vis), ("smoothed", smo)):
+        st = error_stats(interp_at(se.t_ns, se.roll_rad, tt) - truth[:, 1])
+        out[f"{name}_levelled_mean_deg"] = st["mean_abs_deg"]
+        out[f"{name}_levelled_max_deg"] = st["max_abs_deg"]
+    out["goal_smoothed_levelled_mean"] = out["smoothed_levelled_mean_deg"] <= 0.10
+    out["goal_vision_levelled_mean"] = out["vision_levelled_mean_deg"] <= 0.30
+    return out
 
 
 def delay_gain(workdir: str, duration_s: float, latency_s: float = 0.15) -> dict[str, Any]:
@@ -291,9 +332,9 @@ def run(args: argparse.Namespace) -> int:
     res: dict[str, Any] = {"note": "timings are CPU time of this process; the machine may be shared"}
     res["throughput"] = [throughput(imu_hz=200.0), throughput(imu_hz=400.0)]
     if not args.skip_accuracy:
-        res["accuracy"] = accuracy(args.workdir, args.duration_s, CASES[: args.cases])
+        res["accuracy"] = accuracy(args.workdir, args.duration_s, CASES[: args.cases], levelled=True)
         res["accuracy_two_position_calibration"] = accuracy(args.workdir, args.duration_s, CASES[: args.cases],
-                                                            calibration="procedure")
+                                                            calibration="procedure", levelled=True)
         if not args.no_oracle:
             res["accuracy_accel_calibrated"] = accuracy(args.workdir, args.duration_s, CASES[: args.cases],
                                                         calibration="oracle")
@@ -318,6 +359,11 @@ def run(args: argparse.Namespace) -> int:
                           for e in ("vision", "imu", "fused", "smoothed"))
               + f"  goals: fused mean {row.get('goal_fused_mean')} max {row.get('goal_fused_max')} smoothed "
               f"{row['goal_smoothed_mean']} vision {row['goal_vision_mean']}")
+        if "smoothed_levelled_mean_deg" in row:
+            print(f"    chain re-levelled against the accelerometer (offline): vision "
+                  f"{row['vision_levelled_mean_deg']:.3f}/{row['vision_levelled_max_deg']:.3f} smoothed "
+                  f"{row['smoothed_levelled_mean_deg']:.3f}/{row['smoothed_levelled_max_deg']:.3f}  goals: smoothed "
+                  f"{row['goal_smoothed_levelled_mean']} vision {row['goal_vision_levelled_mean']}")
     if "delay" in res:
         d = res["delay"]
         print(f"delay {d['latency_s']} s: instantaneous roll error {d['inst_roll_mean_abs_deg_at_capture']:.3f} deg "
