@@ -105,10 +105,25 @@ def _cdr_header(t_ns: int, frame_id: str) -> bytes:
     return _CDR_LE + body + b"\x00" * (-len(body) % 8)
 
 
+_VECTOR3_STRUCTS: dict[str, tuple[struct.Struct, bytes]] = {}
+
+
+def _vector3_struct(frame_id: str) -> tuple[struct.Struct, bytes]:
+    """One ``struct`` for a whole ``Vector3Stamped`` with this frame id (stamp, frame id, padding, x y z)."""
+    got = _VECTOR3_STRUCTS.get(frame_id)
+    if got is None:
+        fid = frame_id.encode() + b"\x00"
+        pad = -(12 + len(fid)) % 8
+        got = _VECTOR3_STRUCTS[frame_id] = (struct.Struct(f"<4siII{len(fid)}s{pad}x3d"), fid)
+    return got
+
+
 def encode_vector3_stamped(t_ns: int, frame_id: str, xyz: Sequence[float]) -> bytes:
     """CDR bytes of a ``geometry_msgs/Vector3Stamped`` (the same bytes as mcap_ros2's dynamic encoder,
     about 20x faster; tested in tests/test_replay.py)."""
-    return _cdr_header(t_ns, frame_id) + struct.pack("<3d", float(xyz[0]), float(xyz[1]), float(xyz[2]))
+    st, fid = _vector3_struct(frame_id)
+    sec, nanosec = divmod(int(t_ns), 1_000_000_000)
+    return st.pack(_CDR_LE, sec, nanosec, len(fid), fid, float(xyz[0]), float(xyz[1]), float(xyz[2]))
 
 
 def encode_imu(t_ns: int, frame_id: str, orientation_xyzw: Sequence[float], orientation_cov: Sequence[float],
@@ -203,6 +218,7 @@ class LogWriter:
         self._raw_channels: dict[tuple[str, int, str], int] = {}
         self._msgdef_bytes: dict[str, bytes] = {}
         self._fast: _FastMessages | None = None
+        self._encoded_channels: dict[tuple[str, str], int] = {}  # (topic, contract type) -> channel id
         self.counts: dict[str, int] = {}
 
     # -- lifecycle -----------------------------------------------------------------------------------
@@ -263,6 +279,25 @@ class LogWriter:
         schema, message_encoding)``; an empty ``schema_name`` means a schemaless channel (schema id 0). The
         chunk-flush interval applies as for :meth:`write`.
         """
+        ch = self._channel(topic, schema_name, schema_encoding, schema_data, message_encoding)
+        self._add(topic, ch, data, int(log_time_ns), int(publish_time_ns))
+
+    def channel_id(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                   message_encoding: str) -> int:
+        """The output channel of ``topic`` with this schema (registered on first use; as :meth:`write_raw`),
+        for :meth:`write_channel`."""
+        return self._channel(topic, schema_name, schema_encoding, schema_data, message_encoding)
+
+    def write_channel(self, topic: str, channel_id: int, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+        """:meth:`write_raw` to a channel from :meth:`channel_id` (``topic`` = that channel's topic): the copy
+        loop's fast path, without the per-message schema and channel look-up."""
+        if self._w is None:
+            raise LogWriteError("writer used outside its with-block", path=self.path)
+        self._add(topic, channel_id, data, int(log_time_ns), int(publish_time_ns))
+
+    def _channel(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                 message_encoding: str) -> int:
+        """The channel id of ``topic`` with this schema (registered on first use)."""
         if self._w is None:
             raise LogWriteError("writer used outside its with-block", path=self.path)
         mw = self._w._writer  # the mcap Writer behind mcap_ros2's (its public API encodes dicts only)
@@ -276,12 +311,17 @@ class LogWriter:
         if ch is None:
             ch = mw.register_channel(topic, message_encoding, sid)
             self._raw_channels[ckey] = ch
+        return ch
+
+    def _add(self, topic: str, ch: int, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+        """One encoded message on channel ``ch`` (sequence = messages written on the topic so far)."""
         if self._fast is not None:
-            self._fast.add(ch, int(log_time_ns), data, int(publish_time_ns), self.counts.get(topic, 0))
+            self._fast.add(ch, log_time_ns, data, publish_time_ns, self.counts.get(topic, 0))
         else:
-            mw.add_message(ch, log_time=int(log_time_ns), data=data, publish_time=int(publish_time_ns),
-                           sequence=self.counts.get(topic, 0))
-        self._written(topic, int(log_time_ns))
+            assert self._w is not None
+            self._w._writer.add_message(ch, log_time=log_time_ns, data=data, publish_time=publish_time_ns,
+                                        sequence=self.counts.get(topic, 0))
+        self._written(topic, log_time_ns)
 
     def _written(self, topic: str, log_time_ns: int) -> None:
         self.counts[topic] = self.counts.get(topic, 0) + 1
@@ -374,10 +414,14 @@ class LogWriter:
 
     def _write_encoded(self, topic: str, type_name: str, data: bytes, log_time_ns: int) -> None:
         """A contract message already encoded to CDR (the typed helpers' fast path), schema from the contract."""
-        text = self._msgdef_bytes.get(type_name)
-        if text is None:
-            text = self._msgdef_bytes[type_name] = c.msgdef(type_name).encode()
-        self.write_raw(topic, type_name, "ros2msg", text, "cdr", data, log_time_ns, log_time_ns)
+        ch = self._encoded_channels.get((topic, type_name))
+        if ch is None:
+            text = self._msgdef_bytes.get(type_name)
+            if text is None:
+                text = self._msgdef_bytes[type_name] = c.msgdef(type_name).encode()
+            ch = self._encoded_channels[(topic, type_name)] = self._channel(topic, type_name, "ros2msg", text, "cdr")
+        t = int(log_time_ns)
+        self._add(topic, ch, data, t, t)
 
     def write_odometry(self, topic: str, t_ns: int, speed_m_s: float, yaw_rate_rad_s: float, *,
                        frame_id: str = "odom", child_frame_id: str = c.FRAME_BASE) -> None:

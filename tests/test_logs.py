@@ -175,14 +175,18 @@ def _write_mixed_log(path: Path, *, fast: bool) -> None:
             w.write_imu("/imu/data_raw", t, rng.normal(size=3), rng.normal(size=3))
             if k % 10 == 0:
                 w.write_vector3("/truth/attitude", t, rng.normal(size=3))
-                w.write_raw("/raw/blob", "", "", b"", "cdr", bytes(rng.integers(0, 255, k % 50, dtype=np.uint8)), t, t)
+                blob = bytes(rng.integers(0, 255, k % 50, dtype=np.uint8))
+                if fast:  # the copy loop's path: channel resolved once
+                    w.write_channel("/raw/blob", w.channel_id("/raw/blob", "", "", b"", "cdr"), blob, t, t)
+                else:
+                    w.write_raw("/raw/blob", "", "", b"", "cdr", blob, t, t)
             if k % 50 == 0:
                 w.write_diagnostics("/diag", t, "x", 0, "ok", {"k": k})
                 w.write_float64("/f", t, float(k))
 
 
 def test_fast_message_path_writes_the_same_bytes_as_mcap(tmp_path):
-    """LogWriter's direct chunk appends (_FastMessages) give exactly mcap's add_message output."""
+    """LogWriter's direct chunk appends (_FastMessages, write_channel) give exactly mcap's add_message output."""
     a, b = tmp_path / "fast.mcap", tmp_path / "slow.mcap"
     _write_mixed_log(a, fast=True)
     _write_mixed_log(b, fast=False)

@@ -132,7 +132,7 @@ def test_ground_mask_horizon() -> None:
     assert first[1] < first[0]
 
 
-GROUND_FRACTION_TOL = 0.01  # grid count every 4 px against the pixel count: at most one grid row (4/480)
+GROUND_FRACTION_TOL = 0.02  # grid count every 8 px against the pixel count: at most one grid row (8/480)
 
 
 @pytest.mark.parametrize(("roll_deg", "pitch_deg", "margin_deg"), [(0, 0, 3), (10, -5, 3), (-25, 8, 0), (0, -14, 3),

@@ -141,7 +141,9 @@ class ReplayResult:
     counters: dict[str, int]
     warnings: list[str] = field(default_factory=list)
     timing_s: dict[str, float] = field(default_factory=dict)
-    """CPU time of parts of the run (``vision_cpu_s``: decode + tracker, thread CPU), s."""
+    """CPU time of parts of the run (thread CPU), s: ``vision_cpu_s`` decode + tracker, ``decode_cpu_s`` of it the
+    image decoding, ``smoother_cpu_s`` the RTS smoother (the estimators' IMU steps are not timed one by one:
+    a clock read per sample would cost ~5 % of their time)."""
     nonfinite_replaced: dict[str, int] = field(default_factory=dict)
     """Output messages per topic in which a non-finite value was replaced (filled by :func:`write_output`)."""
 
@@ -210,7 +212,7 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     fused_states: list[EstimatorState] = []
     vision: list[RollMeasurement] = []
     vision_wall: list[float] = []
-    vision_cpu = [0.0]  # thread CPU time of decoding + tracking, s
+    vision_cpu = [0.0, 0.0]  # thread CPU time of decoding + tracking, of decoding alone, s
     warnings_: list[str] = []
     n_imu = n_img = 0
     t_first = t_last = None
@@ -232,6 +234,7 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
         except ImageDecodeError as e:
             m = RollMeasurement(t_ns=fr.t_ns, ok=False, reason=f"decode: {e}")
         else:
+            vision_cpu[1] += time.thread_time() - c0
             m = tracker.feed(fr.t_ns, gray, attitude_hint=hint_at(fr.t_ns))
             if not m.ok and (m.extra.get("reanchored") or "re-anchored" in (m.reason or "")
                              or (last_kf[0] is not None and m.keyframe_id != last_kf[0])):
@@ -334,11 +337,13 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
         warnings_.append("images but no camera_info or too short to level: vision not run")
     while queue:
         fused_est.feed_roll(queue.popleft()[1])
+    cs = time.thread_time()
     smoothed = smoothed_series(fused_est)
+    cs = time.thread_time() - cs
     dur = ((t_last or 0) - (t_first or 0)) / NS_PER_S
     counters = dict(fused_est.counters._asdict())
     counters["imu_clock_steps"] = len(clock.steps)
-    timing = {"vision_cpu_s": vision_cpu[0]}
+    timing = {"vision_cpu_s": vision_cpu[0], "decode_cpu_s": vision_cpu[1], "smoother_cpu_s": cs}
     return ReplayResult(imu_states, fused_states, smoothed, vision, vision_wall, n_imu, n_img, dur, counters,
                         warnings_, timing_s=timing)
 
@@ -360,14 +365,16 @@ def _copier(w: Any) -> tuple[RawSink, list[int]]:
     """A raw sink copying each input message into writer ``w`` (no re-encoding; the reader yields cdr
     channels), and a one-element list counting the messages copied."""
     n = [0]
+    channels: dict[tuple[str, int], int] = {}  # (topic, input channel id) -> output channel id
 
     def sink(item: tuple[str, str, Any, Any]) -> None:
         topic, _type_name, msg, schema = item
-        if schema is None:
-            w.write_raw(topic, "", "", b"", "cdr", msg.data, msg.log_time, msg.publish_time)
-        else:
-            w.write_raw(topic, schema.name, schema.encoding, schema.data, "cdr", msg.data, msg.log_time,
-                        msg.publish_time)
+        key = (topic, msg.channel_id)
+        ch = channels.get(key)
+        if ch is None:
+            ch = channels[key] = (w.channel_id(topic, "", "", b"", "cdr") if schema is None else
+                                  w.channel_id(topic, schema.name, schema.encoding, schema.data, "cdr"))
+        w.write_channel(topic, ch, msg.data, msg.log_time, msg.publish_time)
         n[0] += 1
 
     return sink, n
@@ -556,6 +563,7 @@ def replay(in_path: str, out_path: str, cfg: ReplayConfig | None = None, *, rema
             "images": res.n_images, "vision_ok": n_ok, "vision_failed": len(res.vision) - n_ok,
             "wall_s": t2 - t0, "compute_wall_s": t1 - t0, "write_wall_s": t2 - t1,
             "cpu_s": {"read_copy_estimate_track": c1 - c0, "vision_decode_track": res.timing_s["vision_cpu_s"],
+                      "vision_decode": res.timing_s["decode_cpu_s"], "smoother": res.timing_s["smoother_cpu_s"],
                       "write_estimates": c2 - c1, "total": c2 - c0},
             "realtime_factor": res.duration_s / (t2 - t0) if t2 > t0 else math.nan,
             "vision_wall_s_mean": float(np.mean(res.vision_wall_s)) if res.vision_wall_s else math.nan,

@@ -56,7 +56,7 @@ def image_corners_px(width: int, height: int) -> np.ndarray:
 
 
 def _project(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    p = np.c_[xy, np.ones(len(xy))] @ np.asarray(H, float).T
+    p = np.column_stack((xy, np.ones(len(xy)))) @ np.asarray(H, float).T
     return p[:, :2] / p[:, 2:3]
 
 
@@ -75,7 +75,7 @@ def homography_problem(H_b_from_a: np.ndarray, size_a: tuple[int, int], *, max_s
         return "degenerate homography (not finite)"
     w, h = size_a
     corners = image_corners_px(w, h) if corners_a_px is None else np.asarray(corners_a_px, float).reshape(4, 2)
-    wz = np.c_[corners, np.ones(4)] @ H[2]
+    wz = np.column_stack((corners, np.ones(4))) @ H[2]
     if np.any(wz <= 1e-9 * np.abs(H).max()):
         return "degenerate homography (frame corner mapped beyond the horizon)"
     J = jacobian_px(H, (0.5 * (w - 1), 0.5 * (h - 1)))
@@ -214,7 +214,7 @@ def decompose_ground_homography(H_b_from_a: np.ndarray, K: np.ndarray, n_expecte
     rays = None
     if points_a_px is not None and len(points_a_px):
         pa = np.asarray(points_a_px, float).reshape(-1, 2)
-        rays = np.c_[pa, np.ones(len(pa))] @ np.linalg.inv(K).T
+        rays = np.column_stack((pa, np.ones(len(pa)))) @ np.linalg.inv(K).T
     best = None
     valid = 0
     for R, t, n in zip(Rs, ts, ns, strict=False):

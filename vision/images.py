@@ -140,7 +140,7 @@ def _ground_test_grid(w: int, h: int, K: np.ndarray, R_world_from_optical: np.nd
     return (Rz[0] * x + Rz[1] * y + Rz[2] + math.sin(margin_rad) * np.sqrt(x * x + y * y + 1.0)).astype(np.float32)
 
 
-GROUND_FRACTION_STEP_PX = 4
+GROUND_FRACTION_STEP_PX = 8
 """Grid spacing of :func:`ground_fraction`, px."""
 
 

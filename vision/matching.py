@@ -113,7 +113,7 @@ def _fail(n: int, reason: str) -> RobustFit:
 def transfer_errors_px(H_b_from_a: np.ndarray, xy_a_px: np.ndarray, xy_b_px: np.ndarray) -> np.ndarray:
     """Forward transfer error ``|H(a) - b|`` (N,) px."""
     a = np.asarray(xy_a_px, float)
-    p = np.c_[a, np.ones(len(a))] @ np.asarray(H_b_from_a, float).T
+    p = np.column_stack((a, np.ones(len(a)))) @ np.asarray(H_b_from_a, float).T
     with np.errstate(divide="ignore", invalid="ignore"):
         q = p[:, :2] / p[:, 2:3]
     e = np.linalg.norm(q - np.asarray(xy_b_px, float), axis=1)
@@ -304,7 +304,7 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
     keep = st & (d < max_shift_px) & np.all(np.isfinite(p1), axis=1)
     if keep.sum() < min_inliers:
         return _fail(len(xy_a_px), f"refinement: too few tracked points ({int(keep.sum())})")
-    q = np.c_[p1[keep], np.ones(int(keep.sum()))] @ H.T
+    q = np.column_stack((p1[keep], np.ones(int(keep.sum())))) @ H.T
     xy_b = (q[:, :2] / q[:, 2:3]).astype(np.float32)
     return estimate_transform(p0[keep], xy_b, model=model, estimator="msac", threshold_px=threshold_px, seed=seed,
                               min_inliers=min_inliers)

@@ -274,7 +274,7 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
         # local area scale of the mapping at each point, det J = det H / w^3: where B magnifies A strongly
         # (the near field long after the keyframe), warping B back means heavy downsampling, whose aliasing
         # biases the tracking; such points are left out
-        wz = np.c_[pts, np.ones(len(pts))] @ (Hp[2] / Hp[2, 2] if abs(Hp[2, 2]) > 1e-12 else Hp[2])
+        wz = np.column_stack((pts, np.ones(len(pts)))) @ (Hp[2] / Hp[2, 2] if abs(Hp[2, 2]) > 1e-12 else Hp[2])
         with np.errstate(divide="ignore", invalid="ignore"):
             sc = np.sqrt(np.abs(np.linalg.det(Hp / (Hp[2, 2] if abs(Hp[2, 2]) > 1e-12 else 1.0))) / np.abs(wz) ** 3)
         pts = pts[(sc <= max_point_scale) & (sc >= 1.0 / max_point_scale)]
@@ -361,7 +361,7 @@ def _inside(xy_a_px: np.ndarray, H: np.ndarray, size_b: tuple[int, int], *, marg
     """The points of A whose image under ``H`` lies inside B at least ``margin_px`` from its border."""
     if len(xy_a_px) == 0:
         return xy_a_px.astype(np.float32)
-    q = np.c_[xy_a_px, np.ones(len(xy_a_px))] @ np.asarray(H, float).T
+    q = np.column_stack((xy_a_px, np.ones(len(xy_a_px)))) @ np.asarray(H, float).T
     with np.errstate(divide="ignore", invalid="ignore"):
         u, v = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
     ok = (q[:, 2] > 0) & (u >= margin_px) & (v >= margin_px) & (u < size_b[0] - margin_px) & (v < size_b[1] - margin_px)

@@ -85,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
               f"{bare['cpu_s']:.2f} s CPU ({bare['registered']}/{bare['frames']} registered); "
               f"replay/bare = {res['replay_vs_bare_cpu']:.2f}")
         sp = summ["cpu_s"]
-        print(f"replay CPU split (main thread): decode+track {sp['vision_decode_track']:.2f} s, rest of the pass "
-              f"(read, copy, estimators) {sp['read_copy_estimate_track'] - sp['vision_decode_track']:.2f} s, "
-              f"writing estimates {sp['write_estimates']:.2f} s")
+        rest = sp["read_copy_estimate_track"] - sp["vision_decode_track"] - sp["smoother"]
+        print(f"replay CPU split (main thread): decode {sp['vision_decode']:.2f} s + track "
+              f"{sp['vision_decode_track'] - sp['vision_decode']:.2f} s, smoother {sp['smoother']:.2f} s, "
+              f"read + copy + imu/fused estimators {rest:.2f} s, writing estimates {sp['write_estimates']:.2f} s")
     return 0
