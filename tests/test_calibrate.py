@@ -177,3 +177,18 @@ def test_cli_one_line_error_for_a_field_log_without_stands(tmp_path: Path) -> No
     with pytest.raises(ValueError, match=r"field\.mcap: calibration log: found 0 stand"):
         calibrate.run(_args(str(p), "-o", str(tmp_path / "x.toml")))
     assert not (tmp_path / "x.toml").exists()
+
+
+def test_simulate_cli_calibration_flag(cal_logs: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from tools import simulate
+
+    p = argparse.ArgumentParser()
+    simulate.configure(p)
+    out = tmp_path / "cal.mcap"
+    assert simulate.run(p.parse_args([str(out), "--calibration", "--seed", "5", "--duration-s", str(DURATION_S)])) == 0
+    assert "wrote" in capsys.readouterr().out
+    meta = read_metadata(str(out))
+    assert sim.METADATA_CALIBRATION in meta
+    assert sim.SimConfig.from_metadata(meta[sim.METADATA_NAME]) == sim.SimConfig(duration_s=DURATION_S, seed=5)
+    # the CLI log is the API's log of the same configuration (the "level" fixture: seed 5, same duration)
+    assert calibrate.calibrate_log(str(out)) == calibrate.calibrate_log(str(cal_logs["level"][1]))
