@@ -96,13 +96,17 @@ def _series(name: str, states: Sequence[EstimatorState]) -> Series:
                   col("roll_inst_rad"), col("pitch_inst_rad"), np.array([s.flags for s in states], dtype=np.int64))
 
 
-def vision_series(rolls: Iterable[RollMeasurement], cfg: EstimatorConfig | None = None) -> Series:
+def vision_series(rolls: Iterable[RollMeasurement], cfg: EstimatorConfig | None = None, *,
+                  level_sigma_rad: float | None = None) -> Series:
     """The vision-only estimator: the chain's roll/pitch/yaw at each successful frame. The roll and pitch
     sigma is the within-keyframe sigma plus the accumulated keyframe-jump and initial-levelling uncertainty
     (the chain composes pitch exactly as roll, so they share the model); the yaw sigma has no levelling term
     (yaw is relative to the first keyframe) and the same within-keyframe and keyframe-jump terms. A frame
-    without a finite ``var_rad2`` gets ``sigma_max_rad`` (the largest sigma the estimator accepts)."""
+    without a finite ``var_rad2`` gets ``sigma_max_rad`` (the largest sigma the estimator accepts).
+    ``level_sigma_rad``: 1-sigma of the chain's initial level (default ``vision.offset_sigma0_rad``, the
+    accelerometer-levelled guess at the first frame; :attr:`ChainLevel.sigma_rad` for a re-levelled chain)."""
     cfg = cfg or EstimatorConfig()
+    s0 = cfg.vision.offset_sigma0_rad if level_sigma_rad is None else float(level_sigma_rad)
     rows = []
     n_kf = 0
     last_kf: int | None = None
@@ -114,7 +118,7 @@ def vision_series(rolls: Iterable[RollMeasurement], cfg: EstimatorConfig | None 
         last_kf = m.keyframe_id
         var = (max(m.var_rad2, 0.0) if math.isfinite(m.var_rad2) else cfg.vision.sigma_max_rad**2)
         var += n_kf * cfg.vision.keyframe_jump_sigma_rad**2
-        rows.append((m.t_ns, m.roll_rad, m.pitch_rad, m.yaw_rad, math.sqrt(var + cfg.vision.offset_sigma0_rad**2),
+        rows.append((m.t_ns, m.roll_rad, m.pitch_rad, m.yaw_rad, math.sqrt(var + s0**2),
                      math.sqrt(var)))
     a = np.array(rows, dtype=float).reshape(-1, 6)
     return Series("vision", a[:, 0].astype(np.int64), a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 4].copy(),
@@ -205,6 +209,12 @@ class ChainLevel:
     n_windows: int
     residual_rms_rad: float
 
+    @property
+    def sigma_rad(self) -> float:
+        """1-sigma of each levelling angle: the residual over sqrt(windows), doubled because neighbouring
+        windows share chassis vibration and chain drift (not independent), rad."""
+        return 2.0 * self.residual_rms_rad / math.sqrt(max(self.n_windows, 1))
+
     def R_corr(self) -> np.ndarray:
         return _R_from_rotvec(np.array([self.tilt_x_rad, self.tilt_y_rad, 0.0]))
 
@@ -221,15 +231,16 @@ def _R_from_rotvec(v: np.ndarray) -> np.ndarray:
 def accel_gravity_windows(imu: ImuArrays, *, R_body_from_imu: np.ndarray | None = None,
                           p_imu_in_body_m: np.ndarray | None = None, odom: Sequence[tuple[int, float]] = (),
                           accel_bias_m_s2: Sequence[float] = (0.0, 0.0, 0.0), window_s: float = 1.0,
-                          max_norm_dev_m_s2: float = 0.5,
-                          max_rate_rad_s: float = math.radians(30.0)) -> tuple[np.ndarray, np.ndarray]:
+                          max_norm_dev_m_s2: float = 0.5, max_rate_rad_s: float = math.radians(30.0),
+                          max_yaw_rate_no_speed_rad_s: float = math.radians(3.0)) -> tuple[np.ndarray, np.ndarray]:
     """Measured gravity direction in base_link over consecutive windows: ``(t_ns (M,), unit (M, 3))``.
 
     Each window's mean specific force (bias subtracted, rotated into base_link) minus the kinematic
     acceleration that is known: forward acceleration and centripetal ``u r`` from odometry (when given), the
     lever arm's ``omega x (omega x r)`` and ``alpha x r`` from the gyro. Windows whose mean |f| is off g by more
-    than ``max_norm_dev_m_s2`` or that rotate faster than ``max_rate_rad_s`` are dropped. The stamp is the
-    window's mid time (its mean attitude)."""
+    than ``max_norm_dev_m_s2`` or that rotate faster than ``max_rate_rad_s`` are dropped, and without odometry
+    those turning faster than ``max_yaw_rate_no_speed_rad_s`` (their centripetal acceleration is unknown). The
+    stamp is the window's mid time (its mean attitude)."""
     t = imu.t_ns
     if len(t) < 2:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
@@ -252,7 +263,7 @@ def accel_gravity_windows(imu: ImuArrays, *, R_body_from_imu: np.ndarray | None 
         T = (tk[-1] - tk[0]) * 1e-9
         if not (np.all(np.isfinite(fk)) and np.all(np.isfinite(wk))) or T <= 0:
             continue
-        if np.linalg.norm(wk) > max_rate_rad_s:
+        if np.linalg.norm(wk) > max_rate_rad_s or (not len(od) and abs(wk[2]) > max_yaw_rate_no_speed_rad_s):
             continue
         alpha = (w[sl][-1] - w[sl][0]) / T
         fk = fk - np.cross(alpha, r) - np.cross(wk, np.cross(wk, r))
@@ -361,7 +372,7 @@ def levelled_offline(imu: ImuArrays, rolls: Sequence[RollMeasurement], *, cfg: E
     lev, lv = level_chain(imu, rolls, **kw)  # type: ignore[arg-type]
     _, est = run_filter(imu, lev, use_vision=True, latency_s=latency_s, store_history=True,
                         **kw)  # type: ignore[arg-type]
-    return vision_series(lev, cfg), smoothed_series(est), lv
+    return vision_series(lev, cfg, level_sigma_rad=None if lv is None else lv.sigma_rad), smoothed_series(est), lv
 
 
 def run_all(imu: ImuArrays, rolls: Sequence[RollMeasurement], *, cfg: EstimatorConfig | None = None,

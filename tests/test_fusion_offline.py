@@ -96,6 +96,8 @@ def test_gravity_windows_subtract_bias_and_centripetal() -> None:
     np.testing.assert_allclose(gw, np.tile(g_dir, (10, 1)), atol=WINDOW_DIR_TOL)
     _, gw_raw = off.accel_gravity_windows(imu, odom=odom)  # without the calibration the direction is off
     assert np.abs(gw_raw - g_dir).max() > 0.002
+    tw_no, _ = off.accel_gravity_windows(imu, accel_bias_m_s2=bias)  # turning, speed unknown: nothing usable
+    assert len(tw_no) == 0
 
 
 def test_level_chain_uses_the_configured_accelerometer_bias() -> None:
@@ -113,3 +115,16 @@ def test_level_chain_uses_the_configured_accelerometer_bias() -> None:
     assert lv is not None and abs(lv.tilt_x_rad) < EXACT_TILT_TOL_RAD * 10
     _, lv_raw = off.level_chain(imu, chain)  # uncalibrated: the bias is taken for a tilt (b_y / g rad of roll)
     assert lv_raw is not None and abs(abs(lv_raw.tilt_x_rad) - 0.06 / GRAVITY_M_S2) < 1e-4
+
+
+def test_levelled_vision_sigma_uses_the_level_uncertainty() -> None:
+    t, att = _drive(rate_hz=5.0)
+    chain = _chain(t, att, (0.0, 0.0))
+    default = off.vision_series(chain)
+    lv = off.ChainLevel(0.0, 0.0, 59, math.radians(0.4))
+    levelled = off.vision_series(chain, level_sigma_rad=lv.sigma_rad)
+    # the within-keyframe and keyframe-jump terms are the same; only the level term differs
+    diff = default.sigma_roll_rad**2 - levelled.sigma_roll_rad**2
+    expect = EstimatorConfig().vision.offset_sigma0_rad ** 2 - (2 * math.radians(0.4) / math.sqrt(59)) ** 2
+    np.testing.assert_allclose(diff, expect, rtol=1e-9)
+    np.testing.assert_array_equal(levelled.sigma_yaw_rad, default.sigma_yaw_rad)  # yaw has no level term
