@@ -192,3 +192,21 @@ def test_simulate_cli_calibration_flag(cal_logs: dict, tmp_path: Path, capsys: p
     assert sim.SimConfig.from_metadata(meta[sim.METADATA_NAME]) == sim.SimConfig(duration_s=DURATION_S, seed=5)
     # the CLI log is the API's log of the same configuration (the "level" fixture: seed 5, same duration)
     assert calibrate.calibrate_log(str(out)) == calibrate.calibrate_log(str(cal_logs["level"][1]))
+
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "mcap_samples" / "converted_real_imu"
+
+
+def test_real_outdoor_drive_is_refused_not_miscalibrated(tmp_path: Path) -> None:
+    """A real Clearpath Husky recording (IMU mounted y-up, 395 s outdoors): it has stands, but the first and the
+    last are 270 s of driving apart, on different ground and with the gyro integrated over the whole drive; the
+    procedure must refuse it rather than write a bias."""
+    log = REAL / "robot_localization_test1" / "robot_localization_test1.mcap"
+    out = tmp_path / "imu.toml"
+    with pytest.raises(ValueError, match=r"robot_localization_test1\.mcap: calibration log: the rotation between the "
+                                         r"stands differs by"):
+        calibrate.run(_args(str(log), "-o", str(out), "--remap", "/imu/data:=/imu/data_raw", "--up-axis", "0", "1",
+                            "0"))
+    assert not out.exists()
+    with pytest.raises(ValueError, match="found 0 stand"):  # hand-moved sensor: never still for 5 s
+        calibrate.calibrate_log(str(REAL / "sparkfun_razor" / "sparkfun_razor.mcap"))

@@ -210,9 +210,10 @@ def two_position_calibration(t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s
         roll1_rad=roll1, pitch1_rad=pitch1)  # type: ignore[arg-type]
 
 
-def calibrate_log(path: str, *, remap: dict[str, str] | None = None,
-                  cfg: CalibrationConfig | None = None) -> AccelCalibration:
-    """:func:`two_position_calibration` of the IMU topic of a log."""
+def calibrate_log(path: str, *, remap: dict[str, str] | None = None, cfg: CalibrationConfig | None = None,
+                  axis_imu: tuple[float, float, float] | None = None) -> AccelCalibration:
+    """:func:`two_position_calibration` of the IMU topic of a log; the turn axis (base_link z in the IMU frame)
+    from the log's ``/tf_static`` IMU mount, else ``axis_imu``, else IMU z."""
     from fusion.conventions import R_from_quat_xyzw
     from logs import contract as c
     from logs.errors import LogFormatError
@@ -222,6 +223,7 @@ def calibrate_log(path: str, *, remap: dict[str, str] | None = None,
     topic = tp.imu
     rows = []
     axis = np.array([0.0, 0.0, 1.0])
+    from_tf = False
     for r in LogReader(path, remap=remap).records([topic, tp.tf_static]):
         if r.topic == topic:
             rows.append(r.value)
@@ -229,8 +231,13 @@ def calibrate_log(path: str, *, remap: dict[str, str] | None = None,
         for tr in r.value:
             if tr.parent == c.FRAME_BASE and (tr.child == c.FRAME_IMU or "imu" in tr.child):
                 axis = R_from_quat_xyzw(np.asarray(tr.quat_xyzw, dtype=float)).T @ np.array([0.0, 0.0, 1.0])
+                from_tf = True
     if not rows:
         raise LogFormatError("no IMU samples; use --remap OLD:=NEW", path=path, topic=topic)
+    if axis_imu is not None and not from_tf:
+        axis = np.asarray(axis_imu, dtype=float)
+        if axis.shape != (3,) or not np.all(np.isfinite(axis)) or np.linalg.norm(axis) == 0:
+            raise ValueError(f"{path}: --up-axis must be three finite numbers, not all zero")
     t = np.array([s.t_ns for s in rows], dtype=np.int64)
     try:
         return two_position_calibration(t, np.array([s.gyro_rad_s for s in rows]),
@@ -267,6 +274,8 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="replay configuration to write (use with fieldroll replay --config)")
     p.add_argument("--base", metavar="BASE.toml", help="replay configuration to start from (written out whole)")
     p.add_argument("--remap", action="append", default=[], metavar="OLD:=NEW", help="rename an input topic")
+    p.add_argument("--up-axis", nargs=3, type=float, metavar=("X", "Y", "Z"), default=None,
+                   help="base_link z (up) in the IMU frame when the log has no /tf_static IMU mount (default 0 0 1)")
     p.add_argument("--force", action="store_true", help="overwrite OUT.toml")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -283,7 +292,8 @@ def run(args: argparse.Namespace) -> int:
     if os.path.exists(args.output) and not args.force:
         raise CliError(f"{args.output}: exists; pass --force to overwrite")
     base = load_config(args.base, ReplayConfig) if args.base else None
-    cal = calibrate_log(args.log, remap=parse_remap(args.remap))
+    cal = calibrate_log(args.log, remap=parse_remap(args.remap),
+                        axis_imu=None if args.up_axis is None else tuple(args.up_axis))
     text = config_toml(cal, base, source=os.path.basename(args.log))
     loads_config(text, ReplayConfig, src=args.output)  # what we write must load
     tmp = f"{args.output}.tmp-{os.getpid()}"
