@@ -366,7 +366,8 @@ def levelled_offline(imu: ImuArrays, rolls: Sequence[RollMeasurement], *, cfg: E
                      latency_s: float | None = None) -> tuple[Series, Series, ChainLevel | None]:
     """The two offline estimators with the re-levelled chain (:func:`level_chain`): ``(vision, smoothed,
     level)``; the smoothed one re-runs the fused filter over the re-levelled measurements (the causal fused
-    output cannot use them: the levelling needs the whole recording)."""
+    output cannot use them: the levelling needs the whole recording). ``rolls``: every tracker result in
+    capture order, failed ones included (they carry the re-anchor events the filter uses)."""
     cfg = cfg or EstimatorConfig()
     kw = {"cfg": cfg, "odom": odom, "R_body_from_imu": R_body_from_imu, "p_imu_in_body_m": p_imu_in_body_m}
     lev, lv = level_chain(imu, rolls, **kw)  # type: ignore[arg-type]

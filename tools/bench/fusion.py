@@ -183,7 +183,7 @@ def offline_levelled(path: str, cfg: Any) -> dict[str, Any]:
     R, lever, _ = _mounts([x for r in recs if r.topic == "/tf_static" for x in r.value])
     truth = np.array([(r.t_ns, r.value.x) for r in recs if r.topic == lc.TOPIC_TRUTH])
     tt = truth[:, 0].astype(np.int64)
-    vis, smo, lv = levelled_offline(arr, [m for m in res.vision if m.ok], cfg=cfg.estimator, odom=odom,
+    vis, smo, lv = levelled_offline(arr, res.vision, cfg=cfg.estimator, odom=odom,
                                     R_body_from_imu=R, p_imu_in_body_m=lever)
     out: dict[str, Any] = {"chain_level_tilt_deg": None if lv is None else [math.degrees(lv.tilt_x_rad),
                                                                               math.degrees(lv.tilt_y_rad)]}
