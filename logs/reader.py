@@ -22,7 +22,7 @@ import warnings
 import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile
@@ -202,9 +202,10 @@ _INNER_HEAD = struct.Struct("<BQ")
 _INNER_MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 
-def _chunk_records(chunk: Chunk) -> list[Any]:
+def _chunk_records(chunk: Chunk, offsets: list[int] | None = None) -> list[Any]:
     """The Schema, Channel and Message records of a chunk (decompressed and CRC-checked by mcap's
-    ``get_chunk_data_stream``), as ``mcap.stream_reader.breakup_chunk`` returns them.
+    ``get_chunk_data_stream``), as ``mcap.stream_reader.breakup_chunk`` returns them; ``offsets`` (when given)
+    receives the byte offset of each returned record in the uncompressed chunk (for message indexes).
 
     Message records, nearly all of a chunk, are unpacked with one ``struct`` call each instead of mcap's
     field-by-field stream reads; Schema and Channel records are parsed by mcap's own record classes. A record
@@ -230,9 +231,13 @@ def _chunk_records(chunk: Chunk) -> list[Any]:
             cid, seq, log_time, pub_time = msg_head.unpack_from(data, start)
             out.append(Message(channel_id=cid, log_time=log_time, data=data[start + 22:end],
                                publish_time=pub_time, sequence=seq))
+            if offsets is not None:
+                offsets.append(pos)
         elif opcode in (Opcode.CHANNEL, Opcode.SCHEMA):
             rs = _StrictStream(io.BytesIO(data[start:end]))
             out.append(Channel.read(rs) if opcode == Opcode.CHANNEL else Schema.read(rs))
+            if offsets is not None:
+                offsets.append(pos)
         pos = end
     return out
 
@@ -435,6 +440,20 @@ def _same(a: Any, b: Any) -> bool:
     return type(a) is type(b) and bool(a == b)
 
 
+class RawCopier(Protocol):
+    """Receives a log as :meth:`LogReader.iter_raw` reads it (see its ``copy_to``)."""
+
+    def chunk(self, chunk: Chunk, records: list[Any], offsets: list[int], channels: dict[int, Channel],
+              schemas: dict[int, Schema], remap: dict[str, str]) -> bool:
+        """Take a whole good chunk (``records`` parsed from it, ``offsets`` their byte offsets in it; the
+        channels and schemas known so far, its own included); False: send its messages one by one."""
+        ...
+
+    def message(self, item: tuple[str, str, Message, Schema | None]) -> None:
+        """One ``(topic, type_name, message, schema)`` of any topic."""
+        ...
+
+
 class LogReader:
     """Iterate the messages of one MCAP field log.
 
@@ -463,8 +482,13 @@ class LogReader:
     def _warn(self, msg: str) -> None:
         warnings.warn(LogWarning(f"{self.path}: {msg}"), stacklevel=3)
 
-    def iter_raw(self, topics: set[str] | None = None) -> Iterator[tuple[str, str, Message, Schema | None]]:
+    def iter_raw(self, topics: set[str] | None = None, *,
+                 copy_to: RawCopier | None = None) -> Iterator[tuple[str, str, Message, Schema | None]]:
         """Yield ``(topic, type_name, message, schema)`` in file order (topics after remapping).
+
+        ``copy_to`` receives the whole input in the same pass (e.g. to copy it into another log): each good chunk
+        is offered whole to ``copy_to.chunk(...)``; when that returns False (or outside chunks), every message
+        on a known channel of every topic goes to ``copy_to.message(item)``.
 
         Recovery rules (each counted in :attr:`stats` and reported by one :class:`LogWarning`):
 
@@ -530,9 +554,11 @@ class LogReader:
                 rec, nbytes = rec_or_err
                 rec_pos, pos = pos, pos + nbytes
                 st.bytes_read = pos
+                copied = False
                 if isinstance(rec, Chunk):
                     try:
-                        inner: list[Any] = _chunk_records(rec)
+                        offsets: list[int] = []
+                        inner: list[Any] = _chunk_records(rec, offsets)
                     except Exception as e:  # zstd/lz4/CRC/struct errors all mean: this chunk is unusable
                         st.chunks_bad += 1
                         st.bytes_lost += nbytes
@@ -544,6 +570,14 @@ class LogReader:
                         continue
                     st.chunks_ok += 1
                     records: list[Any] = inner
+                    if copy_to is not None:
+                        for r in inner:  # the chunk's own definitions, before it is offered
+                            if isinstance(r, Schema):
+                                schemas[r.id] = r
+                            elif isinstance(r, Channel):
+                                channels[r.id] = r
+                                self._note_channel(r, schemas)
+                        copied = copy_to.chunk(rec, inner, offsets, channels, schemas, self.remap)
                 else:
                     records = [rec]
                 for r in records:
@@ -564,6 +598,9 @@ class LogReader:
                         topic = self.remap.get(ch.topic, ch.topic)
                         st.last_log_time_ns = r.log_time
                         st.raw_messages += 1
+                        if copy_to is not None and not copied:
+                            sch = schemas.get(ch.schema_id)
+                            copy_to.message((topic, normalize_type(sch.name) if sch else "", r, sch))
                         if topics is not None and topic not in topics:
                             continue
                         sch = schemas.get(ch.schema_id)

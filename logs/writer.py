@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 from mcap.opcode import Opcode
-from mcap.records import MessageIndex
+from mcap.records import Channel, Chunk, ChunkIndex, Message, MessageIndex, Schema
 from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer as Ros2Writer
 
@@ -219,6 +219,8 @@ class LogWriter:
         self._msgdef_bytes: dict[str, bytes] = {}
         self._fast: _FastMessages | None = None
         self._encoded_channels: dict[tuple[str, str], int] = {}  # (topic, contract type) -> channel id
+        self._verbatim: dict[int, Channel] | None = None  # input channels adopted with their ids (copy_chunk)
+        self._verbatim_schemas: dict[int, Schema] = {}
         self.counts: dict[str, int] = {}
 
     # -- lifecycle -----------------------------------------------------------------------------------
@@ -322,6 +324,113 @@ class LogWriter:
             self._w._writer.add_message(ch, log_time=log_time_ns, data=data, publish_time=publish_time_ns,
                                         sequence=self.counts.get(topic, 0))
         self._written(topic, log_time_ns)
+
+    # -- verbatim chunk copy ---------------------------------------------------------------------------------
+    def copy_chunk(self, chunk: Chunk, records: list[Any], offsets: list[int], channels: dict[int, Channel],
+                   schemas: dict[int, Schema], remap: dict[str, str] | None = None) -> bool:
+        """Copy a chunk of another log as it is (still compressed; no message re-encoded or re-compressed), with
+        message indexes, chunk index and statistics, when its channel and schema ids mean the same here.
+
+        The first call adopts the input's schemas and channels with their ids (only into a writer that has none
+        yet, ids 1..N in the input, and no topic renamed by ``remap``); a chunk whose messages or definitions are
+        not all adopted ones is refused (False, nothing written) and the caller copies its messages one by one.
+        ``records``/``offsets``: the chunk's records and their byte offsets (``logs.reader._chunk_records``).
+        Messages keep their original sequence numbers.
+        """
+        if self._w is None:
+            raise LogWriteError("writer used outside its with-block", path=self.path)
+        if self._verbatim is None:
+            self._verbatim = self._adopt(channels, schemas, remap or {})
+        adopted, asch = self._verbatim, self._verbatim_schemas
+        if not adopted or len(records) != len(offsets):
+            return False
+        per_channel: dict[int, list[int]] = {}
+        for r, off in zip(records, offsets, strict=True):
+            if isinstance(r, Message):
+                if r.channel_id not in adopted:
+                    return False
+                lst = per_channel.get(r.channel_id)
+                if lst is None:
+                    lst = per_channel[r.channel_id] = []
+                lst += (r.log_time, off)
+            elif isinstance(r, Channel):
+                if adopted.get(r.id) != r:
+                    return False
+            elif isinstance(r, Schema):
+                if asch.get(r.id) != r:
+                    return False
+        if not per_channel:
+            return False
+        mw = self._w._writer
+        stats = mw._Writer__statistics
+        mw._Writer__finalize_chunk()  # the open chunk (if it has messages) goes first
+        rb = mw._Writer__record_builder
+        mw._Writer__flush()
+        stream = mw._Writer__stream
+        start = stream.tell()
+        chunk.write(rb)
+        length = rb.count
+        mw._Writer__flush()
+        index_start = stream.tell()
+        index_offsets: dict[int, int] = {}
+        parts = []
+        pos = 0
+        for cid, flat in per_channel.items():
+            n = len(flat) // 2
+            index_offsets[cid] = index_start + pos
+            body = struct.pack(f"<HI{2 * n}Q", cid, 16 * n, *flat)
+            parts.append(struct.pack("<BQ", Opcode.MESSAGE_INDEX, len(body)) + body)
+            pos += 9 + len(body)
+        rb.write(b"".join(parts))
+        mw._Writer__flush()
+        mw._Writer__chunk_indices.append(ChunkIndex(
+            message_start_time=chunk.message_start_time, message_end_time=chunk.message_end_time,
+            chunk_start_offset=start, chunk_length=length, message_index_offsets=index_offsets,
+            message_index_length=pos, compression=chunk.compression, compressed_size=len(chunk.data),
+            uncompressed_size=chunk.uncompressed_size))
+        stats.chunk_count += 1
+        for cid, flat in per_channel.items():
+            times = flat[0::2]
+            n = len(times)
+            lo, hi = min(times), max(times)
+            stats.message_start_time = lo if stats.message_count == 0 else min(stats.message_start_time, lo)
+            stats.message_end_time = max(stats.message_end_time, hi)
+            stats.channel_message_counts[cid] += n
+            stats.message_count += n
+            topic = adopted[cid].topic
+            self.counts[topic] = self.counts.get(topic, 0) + n
+        return True
+
+    def _adopt(self, channels: dict[int, Channel], schemas: dict[int, Schema],
+               remap: dict[str, str]) -> dict[int, Channel]:
+        """Register the input's schemas and channels here with the same ids (see :meth:`copy_chunk`); {} when
+        that is not possible."""
+        assert self._w is not None
+        mw = self._w._writer
+        needed = ("_Writer__statistics", "_Writer__record_builder", "_Writer__stream", "_Writer__chunk_indices",
+                  "_Writer__flush", "_Writer__finalize_chunk", "_Writer__channels", "_Writer__schemas")
+        if self._fast is None or not all(hasattr(mw, a) for a in needed):
+            return {}
+        if mw._Writer__channels or mw._Writer__schemas or self.counts:
+            return {}
+        if sorted(schemas) != list(range(1, len(schemas) + 1)) or sorted(channels) != list(range(1, len(channels) + 1)):
+            return {}
+        if any(remap.get(ch.topic, ch.topic) != ch.topic for ch in channels.values()):
+            return {}
+        if any(ch.schema_id != 0 and ch.schema_id not in schemas for ch in channels.values()):
+            return {}
+        for sid in sorted(schemas):
+            sc = schemas[sid]
+            if mw.register_schema(sc.name, sc.encoding, sc.data) != sid:
+                raise LogWriteError("schema ids shifted while adopting an input log's schemas", path=self.path)
+            self._raw_schemas.setdefault((sc.name, sc.encoding, bytes(sc.data)), sid)
+        for cid in sorted(channels):
+            ch = channels[cid]
+            if mw.register_channel(ch.topic, ch.message_encoding, ch.schema_id, dict(ch.metadata)) != cid:
+                raise LogWriteError("channel ids shifted while adopting an input log's channels", path=self.path)
+            self._raw_channels.setdefault((ch.topic, ch.schema_id, ch.message_encoding), cid)
+        self._verbatim_schemas = dict(schemas)
+        return dict(channels)
 
     def _written(self, topic: str, log_time_ns: int) -> None:
         self.counts[topic] = self.counts.get(topic, 0) + 1

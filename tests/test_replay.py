@@ -252,3 +252,65 @@ def test_clock_step_remap_follows_drift_and_undoes_steps() -> None:
 if __name__ == "__main__" and "--regenerate" in sys.argv:
     EXPECTED_CSV.write_text(estimates_csv(SHORT_LOG))
     print(f"wrote {EXPECTED_CSV}")
+
+
+def _messages_by_mcap(path: Path) -> list[tuple[str, int, int, bytes]]:
+    """(topic, log time, publish time, data) of every message, read by mcap's own indexed reader (summary,
+    chunk and message indexes), sorted."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        rd = make_reader(f)
+        out = [(ch.topic, m.log_time, m.publish_time, bytes(m.data)) for _s, ch, m in rd.iter_messages()]
+        stats = rd.get_summary().statistics
+    assert stats is not None and stats.message_count == len(out)
+    return sorted(out)
+
+
+@pytest.mark.parametrize("rename", [False, True])
+def test_output_holds_every_input_message_for_mcaps_indexed_reader(tmp_path: Path, rename: bool) -> None:
+    """The input copy (whole chunks when the channel ids allow, else message by message with --remap) is read
+    back by mcap's indexed reader: every input message, same bytes and times, and the statistics add up."""
+    remap = {"/odom": "/wheel/odom"} if rename else None
+    out = tmp_path / "out.mcap"
+    summary = replay(str(SHORT_LOG), str(out), remap=remap)
+    written = summary["messages_written"]
+    assert (written["input_chunks_copied_whole"] == 0) == rename
+    want = [((remap or {}).get(t, t), lt, pt, d) for t, lt, pt, d in _messages_by_mcap(SHORT_LOG)]
+    got = _messages_by_mcap(out)
+    assert written["input_messages"] == len(want)
+    copied = [m for m in got if not m[0].startswith("/fieldroll/")]
+    assert sorted(copied) == sorted(want)
+    assert sum(1 for m in got if m[0] == "/fieldroll/fused/rpy") == written["/fieldroll/fused/rpy"] > 0
+    _check_message_indexes(out)
+
+
+def _check_message_indexes(path: Path) -> None:
+    """Every chunk's message index entries point at a Message record of that channel and log time."""
+    import io as _io
+    import struct
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.reader import make_reader
+    from mcap.records import Chunk, MessageIndex
+    from mcap.stream_reader import get_chunk_data_stream
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+        assert summary is not None and summary.chunk_indexes
+        entries = 0
+        for ci in summary.chunk_indexes:
+            f.seek(ci.chunk_start_offset + 9)
+            chunk = Chunk.read(ReadDataStream(_io.BytesIO(f.read(ci.chunk_length - 9))))
+            stream, n = get_chunk_data_stream(chunk, validate_crc=True)
+            data = stream.read(n)
+            for cid, off in ci.message_index_offsets.items():
+                f.seek(off)
+                opcode, length = struct.unpack("<BQ", f.read(9))
+                mi = MessageIndex.read(ReadDataStream(_io.BytesIO(f.read(length))))
+                assert opcode == 0x07 and mi.channel_id == cid
+                for t, pos in mi.records:
+                    op, _ln, ch, _seq, lt = struct.unpack_from("<BQHIQ", data, pos)
+                    assert (op, ch, lt) == (0x05, cid, t)
+                    entries += 1
+        assert entries == summary.statistics.message_count

@@ -166,27 +166,72 @@ RawSink = Callable[[tuple[str, str, Any, Any]], None]
 """Receives every raw ``(topic, type_name, message, schema)`` of the input in file order (see ``iter_raw``)."""
 
 
-def _reader(path: str, remap: dict[str, str] | None, raw_sink: RawSink | None) -> Any:
-    """A :class:`logs.reader.LogReader`; with ``raw_sink``, its raw pass also hands every message of every topic
-    to the sink, so that the input is copied in the same pass that is decoded (one read of the file)."""
+class _PerMessage:
+    """A :class:`logs.reader.RawCopier` handing every message to a :data:`RawSink` (never whole chunks)."""
+
+    def __init__(self, sink: RawSink) -> None:
+        self._sink = sink
+
+    def chunk(self, *_args: Any) -> bool:
+        return False
+
+    def message(self, item: tuple[str, str, Any, Any]) -> None:
+        self._sink(item)
+
+
+class _InputCopy:
+    """Copies the input into writer ``w`` while it is read (a :class:`logs.reader.RawCopier`): whole chunks as
+    they are when :meth:`logs.writer.LogWriter.copy_chunk` can (same channel ids, no topic renamed), the others
+    message by message (no re-encoding either way). ``n`` counts the messages copied, ``chunks_verbatim`` the
+    chunks copied whole."""
+
+    def __init__(self, w: Any) -> None:
+        self.w = w
+        self.n = 0
+        self.chunks_verbatim = 0
+        self._channels: dict[tuple[str, int], int] = {}  # (topic, input channel id) -> output channel id
+
+    def chunk(self, chunk: Any, records: list[Any], offsets: list[int], channels: dict[int, Any],
+              schemas: dict[int, Any], remap: dict[str, str]) -> bool:
+        from mcap.records import Message
+
+        if not self.w.copy_chunk(chunk, records, offsets, channels, schemas, remap):
+            return False
+        self.n += sum(1 for r in records if isinstance(r, Message))
+        self.chunks_verbatim += 1
+        return True
+
+    def message(self, item: tuple[str, str, Any, Any]) -> None:
+        topic, _type_name, msg, schema = item
+        key = (topic, msg.channel_id)
+        ch = self._channels.get(key)
+        if ch is None:
+            ch = self._channels[key] = (self.w.channel_id(topic, "", "", b"", "cdr") if schema is None else
+                                        self.w.channel_id(topic, schema.name, schema.encoding, schema.data, "cdr"))
+        self.w.write_channel(topic, ch, msg.data, msg.log_time, msg.publish_time)
+        self.n += 1
+
+
+def _reader(path: str, remap: dict[str, str] | None, raw_sink: RawSink | _InputCopy | None) -> Any:
+    """A :class:`logs.reader.LogReader`; with ``raw_sink`` (a :data:`RawSink` or an :class:`_InputCopy`), its raw
+    pass also hands the whole input to it, so that the input is copied in the same pass that is decoded (one
+    read of the file)."""
     from logs.reader import LogReader
 
     if raw_sink is None:
         return LogReader(path, remap=remap)
+    copy_to = raw_sink if isinstance(raw_sink, _InputCopy) else _PerMessage(raw_sink)
 
     class _TeeReader(LogReader):
-        def iter_raw(self, topics: set[str] | None = None) -> Any:
-            for item in super().iter_raw(None):
-                raw_sink(item)
-                if topics is None or item[0] in topics:
-                    yield item
+        def iter_raw(self, topics: set[str] | None = None, *, copy_to: Any = copy_to) -> Any:
+            return super().iter_raw(topics, copy_to=copy_to)
 
     return _TeeReader(path, remap=remap)
 
 
 def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] | None = None,
                       show_progress: bool = False, run_vision: bool = True,
-                      raw_sink: RawSink | None = None) -> ReplayResult:
+                      raw_sink: RawSink | _InputCopy | None = None) -> ReplayResult:
     """Read a log and run the tracker and the four estimators (no output written; ``raw_sink`` gets every
     input message as it is read)."""
     from fusion.offline import smoothed_series
@@ -361,33 +406,14 @@ def _decimate(states: list[EstimatorState], hz: float) -> list[EstimatorState]:
     return out
 
 
-def _copier(w: Any) -> tuple[RawSink, list[int]]:
-    """A raw sink copying each input message into writer ``w`` (no re-encoding; the reader yields cdr
-    channels), and a one-element list counting the messages copied."""
-    n = [0]
-    channels: dict[tuple[str, int], int] = {}  # (topic, input channel id) -> output channel id
-
-    def sink(item: tuple[str, str, Any, Any]) -> None:
-        topic, _type_name, msg, schema = item
-        key = (topic, msg.channel_id)
-        ch = channels.get(key)
-        if ch is None:
-            ch = channels[key] = (w.channel_id(topic, "", "", b"", "cdr") if schema is None else
-                                  w.channel_id(topic, schema.name, schema.encoding, schema.data, "cdr"))
-        w.write_channel(topic, ch, msg.data, msg.log_time, msg.publish_time)
-        n[0] += 1
-
-    return sink, n
-
-
 def _copy_input(w: Any, in_path: str, remap: dict[str, str] | None) -> int:
     """Raw copy of every input message into the output (a separate read of the input)."""
     from logs.reader import LogReader
 
-    sink, n = _copier(w)
-    for item in LogReader(in_path, remap=remap).iter_raw():
-        sink(item)
-    return n[0]
+    copier = _InputCopy(w)
+    for _ in LogReader(in_path, remap=remap).iter_raw(set(), copy_to=copier):
+        pass
+    return copier.n
 
 
 def _diag_values(st: EstimatorState) -> dict[str, Any]:
@@ -552,11 +578,12 @@ def replay(in_path: str, out_path: str, cfg: ReplayConfig | None = None, *, rema
 
     t0, c0 = time.perf_counter(), time.thread_time()
     with LogWriter(out_path, force=force) as w:
-        sink, n_in = _copier(w)  # the input is copied while it is read (one pass over the file)
-        res = compute_estimates(in_path, cfg, remap=remap, show_progress=show_progress, raw_sink=sink)
+        copier = _InputCopy(w)  # the input is copied while it is read (one pass over the file)
+        res = compute_estimates(in_path, cfg, remap=remap, show_progress=show_progress, raw_sink=copier)
         t1, c1 = time.perf_counter(), time.thread_time()
         counts = _write_estimates(w, res, cfg)
-        counts["input_messages"] = n_in[0]
+        counts["input_messages"] = copier.n
+        counts["input_chunks_copied_whole"] = copier.chunks_verbatim
     t2, c2 = time.perf_counter(), time.thread_time()
     n_ok = sum(1 for m in res.vision if m.ok)
     return {"input": in_path, "output": out_path, "duration_s": res.duration_s, "imu_samples": res.n_imu,
