@@ -22,8 +22,9 @@ import warnings
 import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
+import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
@@ -392,6 +393,29 @@ def _fast_imu(data: bytes) -> tuple[int, ImuSample] | None:
     return t_ns, ImuSample(t_ns, v[13:16], v[25:28])
 
 
+class ImuTuple(NamedTuple):
+    """An IMU sample as plain floats (``LogReader.records(imu_tuples=True)``): the values of
+    :class:`fusion.types.ImuSample` without building its two read-only arrays, for a streaming consumer such as
+    ``fusion.estimator.Estimator.feed_imu``."""
+
+    t_ns: int
+    gyro_rad_s: tuple[float, float, float]
+    accel_m_s2: tuple[float, float, float]
+
+
+def _fast_imu_tuple(data: bytes) -> tuple[int, ImuTuple] | None:
+    """:func:`_fast_imu` as an :class:`ImuTuple`."""
+    if len(data) < 16 or data[1] != 1:
+        return None
+    sec, nanosec, n = _HEADER_HEAD.unpack_from(data, 4)
+    o = 4 + ((12 + n + 7) & ~7)
+    if o + _IMU_DOUBLES.size > len(data):
+        return None
+    v = _IMU_DOUBLES.unpack_from(data, o)
+    t_ns = sec * 1_000_000_000 + nanosec
+    return t_ns, ImuTuple(t_ns, v[13:16], v[25:28])
+
+
 def _fast_odometry(data: bytes) -> tuple[int, OdometrySample] | None:
     """``(t_ns, OdometrySample)`` from little-endian CDR bytes of a ``nav_msgs/Odometry``, or None."""
     h = _header(data)
@@ -434,6 +458,9 @@ _FAST_DECODERS: dict[str, Any] = {TYPE_IMU: _fast_imu, TYPE_ODOMETRY: _fast_odom
 
 def _same(a: Any, b: Any) -> bool:
     """The fast decoder's typed value equals the generic one (arrays compared bytewise)."""
+    if isinstance(a, ImuTuple):
+        return (isinstance(b, ImuSample) and np.array(a.gyro_rad_s).tobytes() == b.gyro_rad_s.tobytes()
+                and np.array(a.accel_m_s2).tobytes() == b.accel_m_s2.tobytes())
     if isinstance(a, ImuSample):
         return (isinstance(b, ImuSample) and a.gyro_rad_s.tobytes() == b.gyro_rad_s.tobytes()
                 and a.accel_m_s2.tobytes() == b.accel_m_s2.tobytes())
@@ -627,7 +654,10 @@ class LogReader:
             self.stats.topic_types[topic] = normalize_type(sch.name) if sch else ""
 
     # -- decoded level -------------------------------------------------------------------------------
-    def _decoded(self, topics: set[str] | None) -> Iterator[LogRecord]:
+    def _decoded(self, topics: set[str] | None, imu_tuples: bool = False) -> Iterator[LogRecord]:
+        fast_decoders = dict(_FAST_DECODERS)
+        if imu_tuples and TYPE_IMU in fast_decoders:
+            fast_decoders[TYPE_IMU] = _fast_imu_tuple
         factory = DecoderFactory()
         decoders: dict[int, Any] = {}
         fast: dict[int, bool] = {}  # channel -> its struct-based decoder agrees with mcap_ros2's
@@ -657,7 +687,7 @@ class LogReader:
                 decoders[cid] = dec
             try:
                 fast_ok = fast.get(cid)
-                got = _FAST_DECODERS[type_name](msg.data) if fast_ok else None
+                got = fast_decoders[type_name](msg.data) if fast_ok else None
                 if got is not None:
                     t_ns, value = got
                 else:
@@ -665,7 +695,7 @@ class LogReader:
                     t_ns, value = to_typed(type_name, decoded, msg.log_time)
                     if fast_ok is None:
                         # use a fast path on this channel only if it gives exactly the generic result
-                        fd = _FAST_DECODERS.get(type_name)
+                        fd = fast_decoders.get(type_name)
                         alt = fd(msg.data) if fd is not None else None
                         fast[cid] = alt is not None and alt[0] == t_ns and _same(alt[1], value)
             except Exception as e:  # a single corrupt message: count it, keep going
@@ -675,6 +705,8 @@ class LogReader:
                     self._warn(f"topic {topic}: undecodable message at log time {msg.log_time / 1e9:.3f} s "
                                f"({type(e).__name__}: {e}); further ones counted silently in stats")
                 continue
+            if imu_tuples and isinstance(value, ImuSample):  # a message the fast path did not read
+                value = ImuTuple(t_ns, tuple(value.gyro_rad_s.tolist()), tuple(value.accel_m_s2.tolist()))
             st.messages += 1
             yield LogRecord(t_ns, msg.log_time, topic, type_name, value)
 
@@ -685,21 +717,23 @@ class LogReader:
         start_ns: int | None = None,
         end_ns: int | None = None,
         sensor_order: bool = True,
+        imu_tuples: bool = False,
     ) -> Iterator[LogRecord]:
         """Typed records, filtered by (remapped) topic and sensor-time window ``[start_ns, end_ns)``,
-        merged in sensor-time order unless ``sensor_order`` is False (then file order)."""
+        merged in sensor-time order unless ``sensor_order`` is False (then file order). ``imu_tuples``: IMU
+        values as :class:`ImuTuple` (plain floats) instead of :class:`fusion.types.ImuSample`."""
         tset = set(topics) if topics is not None else None
 
         def in_window(r: LogRecord) -> bool:
             return (start_ns is None or r.t_ns >= start_ns) and (end_ns is None or r.t_ns < end_ns)
 
         if not sensor_order:
-            yield from (r for r in self._decoded(tset) if in_window(r))
+            yield from (r for r in self._decoded(tset, imu_tuples) if in_window(r))
             return
         heap: list[tuple[int, int, LogRecord]] = []
         counter = itertools.count()
         watermark: int | None = None
-        for r in self._decoded(tset):
+        for r in self._decoded(tset, imu_tuples):
             watermark = r.t_ns if watermark is None else max(watermark, r.t_ns)
             heapq.heappush(heap, (r.t_ns, next(counter), r))
             while heap and heap[0][0] <= watermark - self.reorder_window_ns:

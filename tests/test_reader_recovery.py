@@ -277,6 +277,26 @@ def test_fast_decoding_equals_mcap_ros2_on_real_files(data_dir, monkeypatch):
     assert seen[c.TYPE_IMU] > 900 and seen[c.TYPE_ODOMETRY] > 1000 and seen[c.TYPE_COMPRESSED_IMAGE] >= 40
 
 
+def test_imu_tuples_carry_the_imu_samples_values(data_dir, monkeypatch):
+    """records(imu_tuples=True): the same IMU values as plain float tuples, on the fast path and off it."""
+    import numpy as np
+
+    import logs.reader as R
+
+    f = next((data_dir / "mcap_samples").rglob("robot_localization_test1.mcap"))
+    ref = [r for r in LogReader(f).records() if r.type_name == c.TYPE_IMU]
+    for fast in (True, False):
+        with monkeypatch.context() as m:
+            if not fast:
+                m.setattr(R, "_FAST_DECODERS", {})
+            got = [r for r in LogReader(f).records(imu_tuples=True) if r.type_name == c.TYPE_IMU]
+        assert len(got) == len(ref) > 1000
+        for a, b in zip(got, ref, strict=True):
+            assert isinstance(a.value, R.ImuTuple) and a.t_ns == b.t_ns == a.value.t_ns
+            assert np.array(a.value.gyro_rad_s).tobytes() == b.value.gyro_rad_s.tobytes()
+            assert np.array(a.value.accel_m_s2).tobytes() == b.value.accel_m_s2.tobytes()
+
+
 def test_fast_decoders_reject_what_they_cannot_read():
     """Big-endian or cut bytes give None (the generic decoder then reads or rejects the message)."""
     import logs.reader as R

@@ -311,7 +311,7 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
         heap: list[tuple[int, int, Any]] = []
         window = reader.reorder_window_ns
         watermark: int | None = None
-        for k, r in enumerate(reader.records(wanted, sensor_order=False)):
+        for k, r in enumerate(reader.records(wanted, sensor_order=False, imu_tuples=True)):
             t_eff = clock(r.t_ns, r.log_time_ns) if r.topic == tp.imu else r.t_ns
             watermark = t_eff if watermark is None else max(watermark, t_eff)
             heapq.heappush(heap, (t_eff, k, r))
@@ -340,8 +340,7 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             t = t_eff
             while queue and queue[0][0] <= t:
                 fused_est.feed_roll(queue.popleft()[1])
-            gyro = s.gyro_rad_s.tolist()
-            acc = s.accel_m_s2.tolist()
+            gyro, acc = s.gyro_rad_s, s.accel_m_s2  # float tuples (logs.reader.ImuTuple)
             st = imu_est.feed_imu(t, gyro, acc)
             if st is not None:
                 imu_states.append(st)
