@@ -40,80 +40,102 @@ class ImuNoise:
 
 @dataclass(frozen=True, slots=True)
 class AccelUpdate:
-    """The accelerometer's gravity direction as an adaptively weighted tilt update.
+    """The accelerometer's gravity direction as a tilt update, every ``period_s``, from one of two measurements.
 
-    Every ``period_s`` the mean specific force of the window (in the body frame of the window's end, lever
-    arm and, with odometry, centripetal/longitudinal acceleration compensated) enters a first-order low-pass
-    with time constant ``lowpass_tau_s`` kept in a gyro-propagated, almost inertial frame: the low-passed vector
-    is rotated with the bias-corrected gyro into the current body frame at every window. Gravity is constant
-    in that frame while the linear acceleration of a body that stays in a region has a bounded velocity
-    integral, so it averages out over the time constant (tractor vibration, a handheld IMU shaken about). The
-    measurement is the tilt of the low-passed vector. Its 1-sigma is adaptive (soft down-weighting instead of
-    hard gates): the base sigma, the power of the linear acceleration (``spread_weight``), the low-passed
-    vector's norm deviation from g and, without odometry, the low-passed rate about the vertical (a sustained
-    turn: centripetal acceleration that does not average out). Successive low-passed vectors are correlated:
-    the variance used in the update is multiplied by ``(2 - a) / a`` (``a`` the low-pass weight of one
-    window; the effective number of independent samples of a first-order low-pass), so that the filter gets
-    the information of about one measurement per ``lowpass_tau_s / 2``, not one per window.
+    *Window path* (a vehicle: the default while it works): the window's mean specific force (in the body frame of
+    the window's end, lever arm and, with odometry, centripetal/longitudinal acceleration compensated), with a
+    base sigma adaptively inflated by the norm deviation from g and, without odometry, by the yaw rate; hard gates
+    reject a window that is accelerating (norm) or turning fast without odometry.
+
+    *Low-pass path* (a handheld or drone IMU, whose linear accelerations are large but zero-mean over seconds):
+    the window means enter low-passes kept in a gyro-propagated, almost inertial frame (rotated with the
+    bias-corrected gyro into the current body frame at every window). Gravity is constant in that frame, the
+    linear acceleration of a body that stays in a region has a bounded velocity integral and averages out. The
+    measurement is the tilt of the low-passed vector; its bias sensitivity (the memory was rotated with the
+    estimated gyro bias) is part of the measurement Jacobian and the memory follows bias corrections, so the
+    bias stays observable without the low-pass's lag. Successive low-passed vectors are correlated: the variance
+    is multiplied by the number of windows per effectively independent output. Down-weighting is soft (norm
+    deviation, a vehicle-like sustained turn without odometry); an update down-weighted beyond
+    ``lowpass_max_sigma_rad`` is flagged rejected.
+
+    ``lowpass_mode`` chooses: ``auto`` (default) uses the low-pass while the window path's gates reject more
+    than ``lowpass_enter_fraction`` of the windows (low-passed over ``lowpass_mode_tau_s``; back below
+    ``lowpass_exit_fraction``): on the simulated tractor logs the window path keeps its figures, on the BROAD
+    handheld trials the low-pass takes over within seconds of motion. ``always`` / ``never`` force one path.
     """
 
     enabled: bool = True
     """Use the accelerometer at all (the vision-only chain does not)."""
     period_s: float = 0.2
-    """Window of the specific-force mean (the low-pass input) and update period, s."""
-    lowpass_tau_s: float = 0.0
-    """Time constant of the low-pass in the gyro-propagated frame, s. 0 (default): the window mean itself is
-    the measurement (no low-pass, no correlation inflation, the yaw rate of the window for the turn rules);
-    :meth:`lowpass` is the profile with the low-pass."""
+    """Averaging window and update period, s (the mean over the window suppresses vibration)."""
     sigma_rad: float = math.radians(3.0)
-    """Base 1-sigma of roll/pitch of the measurement, rad. Without the low-pass: vibration left in the window
-    mean, lever arm, unmodelled acceleration, accelerometer bias; 3 deg suits the simulated tractor (chassis
-    translation vibration of ~0.4 m/s^2 at 2 Hz). With it: what the low-pass leaves (accelerometer bias,
-    slow accelerations, gyro errors over the time constant), multiplied by the correlation inflation."""
+    """Window path: base 1-sigma of roll/pitch from the window's mean specific force, rad (vibration left in
+    the mean, lever arm, unmodelled acceleration, accelerometer bias). 3 deg suits the simulated tractor (chassis
+    translation vibration of ~0.4 m/s^2 at 2 Hz); a quiet IMU on a smooth vehicle can use ~1 deg."""
     spread_weight: float = 0.0
-    """Adaptive part: ``spread_weight * rms(linear acceleration) / g`` rad added in quadrature, where the rms is
-    the low-passed deviation of the window means from the low-passed vector (how hard the body is being
-    accelerated: what the low-pass has to average out)."""
+    """Optional adaptive part: ``spread_weight * spread / g`` rad added in quadrature, the spread being the std
+    of the step means of f within the window (window path) or the rms linear acceleration (low-pass path). Off
+    by default: on the simulated logs the spread under-predicts the error of the mean (correlated vibration),
+    the filter became over-confident and gated the accelerometer out; on the handheld trials it down-weights the
+    low-pass exactly when it is needed."""
     norm_gate_m_s2: float = 1.5
-    """Reject when the measured vector's | |f| - g | exceeds this, m/s^2 (accelerating, bumping; with the
-    low-pass: it has not averaged out, a sustained acceleration)."""
+    """Window path: reject when | |f| - g | exceeds this, m/s^2 (accelerating, bumping)."""
     norm_weight_per_m_s2: float = 4.0
-    """Sigma is multiplied by 1 + this * | |f| - g | of the measured vector, per m/s^2 (soft down-weighting)."""
+    """Sigma is multiplied by 1 + this * | |f| - g | of the measured vector, per m/s^2 (adaptive down-weighting)."""
     turn_weight_per_rad_s: float = 10.0
-    """Without odometry, sigma is multiplied by 1 + this * turn rate, per rad/s (centripetal acceleration
-    along the body y axis). Turn rate: without the low-pass the window's body z rate; with it the low-passed
-    rate about the vertical less the rms rate about horizontal axes (a vehicle's sustained turn; a tumbling
-    handheld IMU's rotations give no centripetal acceleration and average out)."""
+    """Without odometry, sigma is multiplied by 1 + this * turn rate, per rad/s (centripetal acceleration along
+    the body y axis). Window path: the window's body z rate. Low-pass path: the low-passed rate about the
+    vertical less the rms rate about horizontal axes (a vehicle's sustained turn; a tumbling handheld IMU's
+    rotations give no centripetal acceleration and average out)."""
     turn_gate_rad_s: float = math.radians(30.0)
-    """Reject when the turn rate exceeds this and no speed is known, rad/s."""
-    max_sigma_rad: float = math.inf
-    """Down-weighted out: an update whose (pre-inflation) sigma exceeds this is not applied and flagged
-    ``accel_rejected`` (counted as ``accel_rejected_turn`` when the turn factor is the larger, else
-    ``accel_rejected_norm``), rad."""
-    bias_coupling: bool = True
-    """Model the low-passed vector's dependence on the gyro bias that propagated it (the measurement's ``H``
-    gets bias columns, and the low-pass memory follows bias corrections). Without it the bias is seen with a
-    lag of the time constant and a bias error tilts the measurement by about bias * tau."""
+    """Window path: reject when |yaw rate| exceeds this and no speed is known, rad/s."""
     gate_chi2: float = 13.8
     """Chi-square gate on the 2-dof innovation (13.8 = 99.9 %)."""
     odom_max_age_s: float = 0.5
     """Odometry older than this is not used for centripetal compensation, s."""
     relevel_after_rejections: int = 5
     """After this many consecutive accelerometer updates rejected by the chi-square gate (not by the norm or
-    turn weights) the attitude has drifted away from gravity (dead reckoning through a long manoeuvre): the
+    turn gates) the attitude has drifted away from gravity (dead reckoning through a long manoeuvre): the
     roll/pitch variance is inflated by the last rejected innovation squared, so that gravity is accepted again.
     0 disables."""
+    lowpass_mode: str = "auto"
+    """``auto``, ``always`` or ``never`` (see the class docstring)."""
+    lowpass_tau_s: float = 3.0
+    """Time constant of the low-passes, s (0 disables the low-pass path). The first-order one has weight
+    ``1 - exp(-period / tau)`` per window (a running mean while it has fewer windows than that), the
+    second-order Butterworth the cut-off ``sqrt(2) / (2 pi tau)`` Hz (the convention of VQF's accelerometer
+    filter, Laidig & Seel 2023, whose default 3 s this is)."""
+    lowpass_switch_m_s2: float = 3.0
+    """The Butterworth output is the low-pass path's measurement while the rms linear acceleration (low-passed
+    deviation of the window means from the first-order output) exceeds this, m/s^2 (back below 2/3 of it), else
+    the first-order one: the Butterworth attenuates an oscillating acceleration as 1/f^2 instead of 1/f, which
+    a shaken handheld IMU needs; its longer memory keeps start-up errors (gyro bias still being learnt) longer.
+    ``inf``: first order only; 0: Butterworth only."""
+    lowpass_sigma_rad: float = math.radians(0.05)
+    """Base 1-sigma of the low-passed vector's tilt, rad, before the correlation inflation (x5.5 first order,
+    x5.4 Butterworth at the defaults: 0.27 deg per update)."""
+    lowpass_norm_gate_m_s2: float = 3.0
+    """Low-pass path: reject when the low-passed vector's | |f| - g | exceeds this, m/s^2 (a sustained
+    acceleration that did not average out, or the propagated frame was lost)."""
+    lowpass_max_sigma_rad: float = math.radians(15.0)
+    """Low-pass path: an update whose (pre-inflation) sigma exceeds this after the soft weights is not applied
+    and flagged ``accel_rejected`` (counted as ``accel_rejected_turn`` when the turn factor is the larger, else
+    ``accel_rejected_norm``), rad."""
+    lowpass_enter_fraction: float = 0.2
+    """``auto``: the low-pass path is used once this fraction of the windows is rejected by the window path."""
+    lowpass_exit_fraction: float = 0.05
+    """``auto``: ... and until the fraction falls below this."""
+    lowpass_mode_tau_s: float = 10.0
+    """``auto``: time constant of the rejected-fraction low-pass, s."""
+    bias_coupling: bool = True
+    """Low-pass path: model the low-passed vector's dependence on the gyro bias that propagated it (bias columns
+    in ``H``). Without it the bias is seen with the lag of the time constant."""
 
     @classmethod
     def lowpass(cls) -> AccelUpdate:
-        """The low-pass profile (``[estimator.accel]`` ``lowpass_tau_s = 3.0``, ``sigma_rad = 0.0035``,
-        ``norm_gate_m_s2 = 3.0``, ``turn_gate_rad_s = inf``, ``max_sigma_rad = 0.26``): for an IMU whose
-        linear accelerations are large but zero-mean over seconds (handheld, drone). On the BROAD handheld
-        trials and EuRoC it cuts the instantaneous tilt RMSE 2-10x (`fieldroll bench anchors`); on the
-        simulated tractor logs it improves the ``imu`` estimator on 3 of 4 logs but the ``fused`` one gets
-        worse on 2 (start-up transient while the gyro bias is learnt), hence not the default."""
-        return cls(lowpass_tau_s=3.0, sigma_rad=math.radians(0.2), norm_gate_m_s2=3.0, turn_gate_rad_s=math.inf,
-                   max_sigma_rad=math.radians(15.0))
+        """The low-pass path always (``[estimator.accel]`` ``lowpass_mode = "always"``): for a handheld or drone
+        IMU from the first window on."""
+        return cls(lowpass_mode="always")
 
 
 @dataclass(frozen=True, slots=True)

@@ -78,6 +78,11 @@ _ACC_ROT_MIN2 = math.radians(0.25) ** 2
 """Squared rotation per filter step (rad^2) below which the accelerometer window is summed without rotating."""
 _EYE9 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 _ZERO9 = (0.0,) * 9
+_BW_ENBW = math.pi / (2.0 * math.sqrt(2.0))
+"""Noise-equivalent bandwidth of a second-order Butterworth low-pass per unit cut-off frequency (pi / (2 sqrt 2))."""
+_LP_SWITCH_BACK = 2.0 / 3.0
+"""The second-order output stays the measurement until the rms linear acceleration falls below this fraction
+of ``accel.lowpass_switch_m_s2`` (hysteresis)."""
 
 
 def _compose_exp(Q: tuple[float, ...], tx: float, ty: float, tz: float) -> tuple[float, ...]:
@@ -97,6 +102,79 @@ def _compose_exp(Q: tuple[float, ...], tx: float, ty: float, tz: float) -> tuple
     return (q0 * r0 + q1 * r3 + q2 * r6, q0 * r1 + q1 * r4 + q2 * r7, q0 * r2 + q1 * r5 + q2 * r8,
             q3 * r0 + q4 * r3 + q5 * r6, q3 * r1 + q4 * r4 + q5 * r7, q3 * r2 + q4 * r5 + q5 * r8,
             q6 * r0 + q7 * r3 + q8 * r6, q6 * r1 + q7 * r4 + q8 * r7, q6 * r2 + q7 * r5 + q8 * r8)
+
+
+def _lp_stage(L: tuple[float, float, float], D: tuple[float, ...], f: tuple[float, float, float],
+              Df: tuple[float, ...], R: tuple[float, ...], a: float, T: float, e: tuple[float, float, float],
+              ) -> tuple[tuple[float, float, float], tuple[float, ...], tuple[float, float, float]]:
+    """One first-order low-pass stage in the gyro-propagated frame, plain floats.
+
+    ``L`` (body frame of the previous window's end) with its bias sensitivity ``D`` (row-major 3x3) is first
+    moved to the current bias estimate (``L + D e``, ``e`` the change of the estimate since), then rotated into
+    this window's end (``v = R^T L``, ``R`` = previous <- current, propagated with the bias-corrected gyro over
+    ``T`` s) and mixed with the input ``f`` (sensitivity ``Df``) with weight ``a``. ``R^T L = L - theta x L``
+    with ``d theta / d b = -T I``, so ``D <- (1 - a) (R^T D - T [v]x) + a Df``. Returns (new L, new D, v).
+    """
+    ex, ey, ez = e
+    lx = L[0] + D[0] * ex + D[1] * ey + D[2] * ez
+    ly = L[1] + D[3] * ex + D[4] * ey + D[5] * ez
+    lz = L[2] + D[6] * ex + D[7] * ey + D[8] * ez
+    vx = R[0] * lx + R[3] * ly + R[6] * lz
+    vy = R[1] * lx + R[4] * ly + R[7] * lz
+    vz = R[2] * lx + R[5] * ly + R[8] * lz
+    k = 1.0 - a
+    Ln = (vx + a * (f[0] - vx), vy + a * (f[1] - vy), vz + a * (f[2] - vz))
+    RD = [R[i] * D[j] + R[3 + i] * D[3 + j] + R[6 + i] * D[6 + j] for i in range(3) for j in range(3)]
+    kT = k * T
+    Dn = (k * RD[0] + a * Df[0], k * RD[1] + kT * vz + a * Df[1], k * RD[2] - kT * vy + a * Df[2],
+          k * RD[3] - kT * vz + a * Df[3], k * RD[4] + a * Df[4], k * RD[5] + kT * vx + a * Df[5],
+          k * RD[6] + kT * vy + a * Df[6], k * RD[7] - kT * vx + a * Df[7], k * RD[8] + a * Df[8])
+    return Ln, Dn, (vx, vy, vz)
+
+
+def _lp_carry(L: tuple[float, float, float], D: tuple[float, ...], R: tuple[float, ...], T: float,
+              e: tuple[float, float, float]) -> tuple[tuple[float, float, float], tuple[float, ...]]:
+    """A low-pass memory vector carried into this window: moved to the current bias estimate (``L + D e``),
+    rotated into the current body frame (``v = R^T L``); returns ``v`` and its bias sensitivity
+    ``R^T D - T [v]x`` (see :func:`_lp_stage`)."""
+    ex, ey, ez = e
+    lx = L[0] + D[0] * ex + D[1] * ey + D[2] * ez
+    ly = L[1] + D[3] * ex + D[4] * ey + D[5] * ez
+    lz = L[2] + D[6] * ex + D[7] * ey + D[8] * ez
+    vx = R[0] * lx + R[3] * ly + R[6] * lz
+    vy = R[1] * lx + R[4] * ly + R[7] * lz
+    vz = R[2] * lx + R[5] * ly + R[8] * lz
+    RD = [R[i] * D[j] + R[3 + i] * D[3 + j] + R[6 + i] * D[6 + j] for i in range(3) for j in range(3)]
+    return (vx, vy, vz), (RD[0], RD[1] + T * vz, RD[2] - T * vy, RD[3] - T * vz, RD[4], RD[5] + T * vx,
+                          RD[6] + T * vy, RD[7] - T * vx, RD[8])
+
+
+def _butterworth_coefficients(tau_s: float, period_s: float) -> tuple[float, float, float, float, float]:
+    """``(b0, b1, b2, a1, a2)`` of a second-order Butterworth low-pass with cut-off ``sqrt(2) / (2 pi tau)`` Hz
+    at the window rate ``1 / period_s`` (bilinear transform with pre-warping)."""
+    fc = math.sqrt(2.0) / (2.0 * math.pi * tau_s)
+    k = math.tan(math.pi * fc * period_s)
+    norm = 1.0 / (1.0 + math.sqrt(2.0) * k + k * k)
+    b0 = k * k * norm
+    return b0, 2.0 * b0, b0, 2.0 * (k * k - 1.0) * norm, (1.0 - math.sqrt(2.0) * k + k * k) * norm
+
+
+def _butterworth_step(stages: list[tuple[tuple[float, float, float], tuple[float, ...]]],
+                      x: tuple[float, float, float], R: tuple[float, ...], T: float, e: tuple[float, float, float],
+                      bw: tuple[float, float, float, float, float],
+                      ) -> list[tuple[tuple[float, float, float], tuple[float, ...]]]:
+    """One window of the second-order Butterworth low-pass (transposed direct form II) in the gyro-propagated
+    frame: its two state vectors are carried into the current body frame (:func:`_lp_carry`) and the input
+    ``x`` (no bias sensitivity) enters. ``stages`` = [(s1, D1), (s2, D2), (output, D_output)]; returns the new
+    ones (the output's D is that of the carried ``s1``: ``x`` has none)."""
+    b0, b1, b2, a1, a2 = bw
+    (v1, E1), (v2, E2) = _lp_carry(*stages[0], R, T, e), _lp_carry(*stages[1], R, T, e)
+    y = (b0 * x[0] + v1[0], b0 * x[1] + v1[1], b0 * x[2] + v1[2])
+    s1 = (b1 * x[0] - a1 * y[0] + v2[0], b1 * x[1] - a1 * y[1] + v2[1], b1 * x[2] - a1 * y[2] + v2[2])
+    s2 = (b2 * x[0] - a2 * y[0], b2 * x[1] - a2 * y[1], b2 * x[2] - a2 * y[2])
+    D1 = tuple(-a1 * dy + d2 for dy, d2 in zip(E1, E2, strict=True))
+    D2 = tuple(-a2 * dy for dy in E1)
+    return [(s1, D1), (s2, D2), (y, E1)]
 
 
 def flag_names(flags: int) -> list[str]:
@@ -381,7 +459,15 @@ class Estimator:
         self._band_M = self._band.M_step if self._band is not None else None
         self._yaw_q = cfg.imu.gyro_noise_rad_s_rthz**2
         self._acc_period_s = cfg.accel.period_s
-        self._lp_on = cfg.accel.lowpass_tau_s > 0.0
+        mode = cfg.accel.lowpass_mode
+        if mode not in ("auto", "always", "never"):
+            raise ValueError(f"estimator.accel.lowpass_mode: {mode!r} is not one of auto, always, never")
+        self._lp_on = cfg.accel.lowpass_tau_s > 0.0 and mode != "never"
+        self._lp_always = mode == "always"
+        self._lp_mode_a = 1.0 - math.exp(-cfg.accel.period_s / max(cfg.accel.lowpass_mode_tau_s, 1e-9))
+        tau = cfg.accel.lowpass_tau_s if self._lp_on else 1.0
+        self._bw = _butterworth_coefficients(tau, cfg.accel.period_s)
+        self._bw_fc_hz = math.sqrt(2.0) / (2.0 * math.pi * tau)
         self._count = dict.fromkeys(_COUNTER_NAMES, 0)
         self.nis: dict[str, list[float]] = {"vision": []}
         """Normalised innovation squared of every vision measurement at its (final) fusion, for consistency
@@ -416,8 +502,11 @@ class Estimator:
         self._sgx = self._sgy = self._sgz = 0.0
         self._cgx = self._cgy = self._cgz = 0.0
         self._sax = self._say = self._saz = 0.0
+        self._scx = self._scy = self._scz = 0.0
         self._sdt = 0.0
-        self._acc_window = [0.0] * 12  # f*dt (3), g*dt (3), dt, max|g|, |f_step|^2*dt, rotation while Q is None (3)
+        self._acc_window = [0.0] * 18
+        # f*dt (3), g*dt (3), dt, max|g|, |f_step|^2*dt, rotation while Q is None (3); for the low-pass path the
+        # sums with the rotation within steps and within the small-rotation start (see _complete_step) (3 + 3)
         self._acc_Q: tuple[float, ...] | None = None  # window start <- current body rotation (row-major)
         self._bias = (0.0, 0.0, 0.0)  # gyro bias of the latest step, plain floats
         self._g_last = (0.0, 0.0, 0.0)
@@ -483,9 +572,14 @@ class Estimator:
         self._sgx = sx + dx
         self._sgy = sy + dy
         self._sgz = sz + dz
+        # specific force in the body frame of the step's start, to first order in the angle turned so far
         self._sax += ax * dt
         self._say += ay * dt
         self._saz += az * dt
+        # (angle turned so far in the step) x f: the samples' specific force in the step start's frame, first order
+        self._scx += (sy * az - sz * ay) * dt
+        self._scy += (sz * ax - sx * az) * dt
+        self._scz += (sx * ay - sy * ax) * dt
         self._sdt += dt
         self._count["imu_accepted"] += 1
         if t_ns >= self._t_step_end_ns:
@@ -600,7 +694,7 @@ class Estimator:
         # the levelling mean starts the low-pass (as that many windows of it) along the levelled gravity
         f0 = math.sqrt(s[0] * s[0] + s[1] * s[1] + s[2] * s[2]) / n
         sr, cr, sp, cp = math.sin(roll0), math.cos(roll0), math.sin(pitch0), math.cos(pitch0)
-        self._lp = (-sp * f0, sr * cp * f0, cr * cp * f0)
+        self._lp = self._lp_start((-sp * f0, sr * cp * f0, cr * cp * f0))
         self._lp_n = max(int(self.cfg.timing.init_s / max(self._acc_period_s, 1e-9)), 1)
         return self._emit_initial(t_ns)
 
@@ -635,7 +729,7 @@ class Estimator:
         step.extra_var = (self.cfg.timing.gap_rate_sigma_rad_s * gap_s) ** 2
         step.flags |= FLAG_GAP
         self._t_last_ns = t_ns
-        self._acc_window = [0.0] * 12
+        self._acc_window = [0.0] * 18
         self._acc_Q = None
         self._acc_t_ns = t_ns
         self._lp_reset()  # the rotation across the gap is unknown: the low-passed gravity is lost
@@ -677,20 +771,32 @@ class Estimator:
             ty = (gyro[1] - b[1]) * dt
             tz = (gyro[2] - b[2]) * dt
             Q = self._acc_Q
+            lp = self._lp_on
             if Q is None and tx * tx + ty * ty + tz * tz < _ACC_ROT_MIN2:
                 w[0] += self._sax
                 w[1] += self._say
                 w[2] += self._saz
-                w[9] += tx
-                w[10] += ty
-                w[11] += tz
+                px, py, pz = w[9], w[10], w[11]
+                if lp:  # exact to first order: within the step (cross sums), then the window's angle so far
+                    fx, fy, fz = self._sax + self._scx, self._say + self._scy, self._saz + self._scz
+                    w[12] += fx + py * fz - pz * fy
+                    w[13] += fy + pz * fx - px * fz
+                    w[14] += fz + px * fy - py * fx
+                w[9] = px + tx
+                w[10] = py + ty
+                w[11] = pz + tz
             else:
-                if Q is None:  # with the low-pass: the small rotations so far (first order) start the product
-                    Q = _compose_exp(_EYE9, w[9], w[10], w[11]) if self._lp_on and (w[9] or w[10] or w[11]) else _EYE9
+                if Q is None:
+                    Q = _EYE9
                 fx, fy, fz = self._sax, self._say, self._saz
                 w[0] += Q[0] * fx + Q[1] * fy + Q[2] * fz
                 w[1] += Q[3] * fx + Q[4] * fy + Q[5] * fz
                 w[2] += Q[6] * fx + Q[7] * fy + Q[8] * fz
+                if lp:  # in the frame of the first rotating step's start (the small rotations before: w[9:12])
+                    fx, fy, fz = fx + self._scx, fy + self._scy, fz + self._scz
+                    w[15] += Q[0] * fx + Q[1] * fy + Q[2] * fz
+                    w[16] += Q[3] * fx + Q[4] * fy + Q[5] * fz
+                    w[17] += Q[6] * fx + Q[7] * fy + Q[8] * fz
                 self._acc_Q = _compose_exp(Q, tx, ty, tz)
             w[3] += self._sgx
             w[4] += self._sgy
@@ -705,6 +811,7 @@ class Estimator:
         self._sgx = self._sgy = self._sgz = 0.0
         self._cgx = self._cgy = self._cgz = 0.0
         self._sax = self._say = self._saz = 0.0
+        self._scx = self._scy = self._scz = 0.0
         self._sdt = 0.0
         self._t_step_start_ns = t_ns
         self._t_step_end_ns += self._period_ns
@@ -714,14 +821,27 @@ class Estimator:
         assert out is not None
         return out
 
+    def _lp_start(self, f: tuple[float, float, float]) -> list[tuple[tuple[float, float, float], tuple[float, ...]]]:
+        """Both low-passes in the steady state of a constant input ``f`` (zero bias sensitivity):
+        [first-order output, Butterworth s1, s2, Butterworth output], each (vector, D)."""
+        b0, _, b2, _, a2 = self._bw
+        fx, fy, fz = f
+        return [(f, _ZERO9), ((fx * (1.0 - b0), fy * (1.0 - b0), fz * (1.0 - b0)), _ZERO9),
+                ((fx * (b2 - a2), fy * (b2 - a2), fz * (b2 - a2)), _ZERO9), (f, _ZERO9)]
+
     def _lp_reset(self) -> None:
         """Forget the low-passed specific force (start, reset, gap)."""
-        self._lp: tuple[float, float, float] | None = None  # low-passed specific force, current body frame
+        # low-pass stages: (low-passed specific force in the current body frame, its bias sensitivity D =
+        # d vector / d gyro bias that propagated it, row-major 3x3, s m/s^2); the last one is the measurement
+        self._lp: list[tuple[tuple[float, float, float], tuple[float, ...]]] | None = None
         self._lp_n = 0  # windows in the low-pass so far (running mean until 1 / n < its weight)
         self._lp_var = 0.0  # low-passed |window mean - low-passed vector|^2, m^2/s^4
         self._lp_rate_up = 0.0  # low-passed body rate about the up direction, rad/s
         self._lp_rate_h2 = 0.0  # low-passed squared body rate about horizontal axes, rad^2/s^2
-        self._lp_D = _ZERO9  # d(low-passed vector) / d(gyro bias that propagated it), row-major 3x3, s m/s^2
+        self._lp_use2 = False  # the second-order output is the measurement (large linear accelerations)
+        self._lp_a = 1.0  # the first-order low-pass weight of the last window
+        self._lp_rej_frac = 0.0  # low-passed fraction of windows the window path rejects (automatic mode)
+        self._lp_mode = False  # automatic mode: the low-pass is the measurement
         self._lp_b = (0.0, 0.0, 0.0)  # the gyro bias estimate when the low-passed vector was last formed
 
     def _make_accel_payload(self, step: _Step, t_ns: int) -> None:
@@ -740,6 +860,8 @@ class Estimator:
             fx = (Q[0] * w[0] + Q[3] * w[1] + Q[6] * w[2]) / T
             fy = (Q[1] * w[0] + Q[4] * w[1] + Q[7] * w[2]) / T
             fz = (Q[2] * w[0] + Q[5] * w[1] + Q[8] * w[2]) / T
+        f_lp = self._lp_window_mean(w, Q, T) if self._lp_on else None
+        f0 = (fx, fy, fz)
         ox, oy, oz = w[3] / T - b[0], w[4] / T - b[1], w[5] / T - b[2]
         # lever arm: the mean angular acceleration over the window is exactly the difference of the rates at
         # its ends over its length (bias cancels); plus the centripetal omega x (omega x r)
@@ -759,50 +881,9 @@ class Estimator:
             # a_body = du/dt x_hat + omega x (u x_hat) = (du, r u, -q u)
             fx, fy, fz = fx - du, fy - oz * u, fz - -oy * u
         win_norm_dev = abs(math.sqrt(fx * fx + fy * fy + fz * fz) - GRAVITY_M_S2)
-        # the low-pass in the gyro-propagated frame: the previous low-passed vector (body frame of the previous
-        # window's end) rotated into this window's end (R^T v, R = start <- current), then the window mean mixed in
-        L = self._lp
-        tau = cfg.lowpass_tau_s
-        n = self._lp_n + 1
-        if L is None or tau <= 0.0:
-            L = (fx, fy, fz)
-            n = 1
-            a_lp = 1.0
-            var_lin = 0.0
-        else:
-            R = Q if Q is not None else (_compose_exp(_EYE9, w[9], w[10], w[11]) if w[9] or w[10] or w[11] else _EYE9)
-            lx, ly, lz = L
-            D = self._lp_D
-            # the memory was propagated with older bias estimates: move it to the current one (first order)
-            pb = self._lp_b
-            ex, ey, ez = b[0] - pb[0], b[1] - pb[1], b[2] - pb[2]
-            lx += D[0] * ex + D[1] * ey + D[2] * ez
-            ly += D[3] * ex + D[4] * ey + D[5] * ez
-            lz += D[6] * ex + D[7] * ey + D[8] * ez
-            lx, ly, lz = (R[0] * lx + R[3] * ly + R[6] * lz, R[1] * lx + R[4] * ly + R[7] * lz,
-                          R[2] * lx + R[5] * ly + R[8] * lz)
-            a_lp = max(1.0 - math.exp(-T / tau), 1.0 / n)
-            dx, dy, dz = fx - lx, fy - ly, fz - lz
-            var_lin = self._lp_var + a_lp * (dx * dx + dy * dy + dz * dz - self._lp_var)
-            L = (lx + a_lp * dx, ly + a_lp * dy, lz + a_lp * dz)
-            # sensitivity to the bias: R^T v = v - theta x v with d theta / d b = -T I, so
-            # D <- (1 - a) (R^T D - T [R^T L]x); the new window's own (half-window) sensitivity is neglected
-            k = 1.0 - a_lp
-            RD = [R[0 + i] * D[j] + R[3 + i] * D[3 + j] + R[6 + i] * D[6 + j] for i in range(3) for j in range(3)]
-            kT = k * T
-            self._lp_D = (k * RD[0], k * RD[1] + kT * lz, k * RD[2] - kT * ly,
-                          k * RD[3] - kT * lz, k * RD[4], k * RD[5] + kT * lx,
-                          k * RD[6] + kT * ly, k * RD[7] - kT * lx, k * RD[8])
-        lx, ly, lz = L
-        ln = math.sqrt(lx * lx + ly * ly + lz * lz)
-        rate_up = (ox * lx + oy * ly + oz * lz) / ln if ln > 0.0 else oz
-        rate_h2 = max(ox * ox + oy * oy + oz * oz - rate_up * rate_up, 0.0)
-        rate_up = self._lp_rate_up + a_lp * (rate_up - self._lp_rate_up)
-        rate_h2 = self._lp_rate_h2 + a_lp * (rate_h2 - self._lp_rate_h2)
-        self._lp_rate_h2 = rate_h2
-        self._lp, self._lp_n, self._lp_var, self._lp_rate_up, self._lp_b = L, n, var_lin, rate_up, b
-        norm_dev = abs(ln - GRAVITY_M_S2)
-        self._acc_window = [0.0] * 12
+        if f_lp is not None:  # the same compensations
+            f = (f_lp[0] + fx - f0[0], f_lp[1] + fy - f0[1], f_lp[2] + fz - f0[2])
+        self._acc_window = [0.0] * 18
         self._acc_Q = None
         self._acc_t_ns = t_ns
         self._acc_g_start = self._g_last
@@ -810,31 +891,132 @@ class Estimator:
         if (zr.enabled and w[7] <= zr.gyro_max_rad_s and win_norm_dev <= zr.accel_dev_max_m_s2
                 and (not speed_known or abs(od[1]) <= zr.speed_max_m_s)):  # type: ignore[index]
             step.zupt = (w[3] / T, w[4] / T, w[5] / T)
-        if norm_dev > cfg.norm_gate_m_s2:
+        # the window path's hard gates (also the evidence for the automatic low-pass mode)
+        win_reject = None
+        if win_norm_dev > cfg.norm_gate_m_s2:
+            win_reject = "accel_rejected_norm"
+        elif not speed_known and abs(oz) > cfg.turn_gate_rad_s:
+            win_reject = "accel_rejected_turn"
+        use_lp = False
+        if f_lp is not None:
+            self._lp_update(f, self._lp_window_rotation(w, Q), T, b, ox, oy, oz)
+            if self._lp_always:
+                use_lp = True
+            else:  # auto: the low-pass while the window path rejects a large fraction of the windows
+                rf = self._lp_rej_frac
+                rf += self._lp_mode_a * ((1.0 if win_reject else 0.0) - rf)
+                self._lp_rej_frac = rf
+                self._lp_mode = rf > (cfg.lowpass_exit_fraction if self._lp_mode else cfg.lowpass_enter_fraction)
+                use_lp = self._lp_mode
+        if use_lp:
+            self._lp_measurement(step, speed_known)
+            return
+        if win_reject is not None:
+            cnt[win_reject] += 1
+            step.flags |= FLAG_ACCEL_REJECTED
+            return
+        # adaptive: the spread of the step means of f within the window measures the vibration and
+        # manoeuvre accelerations that the window mean does not average out
+        f_raw_mean2 = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]) / (T * T)
+        spread_m_s2 = math.sqrt(max(w[8] / T - f_raw_mean2, 0.0))
+        s_adapt = cfg.spread_weight * spread_m_s2 / GRAVITY_M_S2
+        sigma = math.sqrt(cfg.sigma_rad**2 + s_adapt * s_adapt) * (1.0 + cfg.norm_weight_per_m_s2 * win_norm_dev)
+        if not speed_known:
+            sigma *= 1.0 + cfg.turn_weight_per_rad_s * abs(oz)
+        step.accel = (np.array([fx, fy, fz]), sigma, None)
+
+    @staticmethod
+    def _lp_window_mean(w: list[float], Q: tuple[float, ...] | None, T: float) -> tuple[float, float, float]:
+        """The window mean for the low-pass path, in the body frame of the window's end, with the rotation within
+        steps and within the window's small-rotation start (first order) taken into account."""
+        px, py, pz = w[9], w[10], w[11]
+        sx, sy, sz = w[12], w[13], w[14]
+        if Q is None:  # R^T v = v - theta x v
+            return ((sx - py * sz + pz * sy) / T, (sy - pz * sx + px * sz) / T, (sz - px * sy + py * sx) / T)
+        # the small-rotation part into the first rotating step's start frame (exp(-theta0) v), then Q^T
+        vx = sx - py * sz + pz * sy + w[15]
+        vy = sy - pz * sx + px * sz + w[16]
+        vz = sz - px * sy + py * sx + w[17]
+        return ((Q[0] * vx + Q[3] * vy + Q[6] * vz) / T, (Q[1] * vx + Q[4] * vy + Q[7] * vz) / T,
+                (Q[2] * vx + Q[5] * vy + Q[8] * vz) / T)
+
+    @staticmethod
+    def _lp_window_rotation(w: list[float], Q: tuple[float, ...] | None) -> tuple[float, ...]:
+        """The window's rotation (start <- end): the small-rotation start exp(theta0) times Q."""
+        E = _compose_exp(_EYE9, w[9], w[10], w[11]) if w[9] or w[10] or w[11] else _EYE9
+        if Q is None:
+            return E
+        return tuple(E[3 * i] * Q[j] + E[3 * i + 1] * Q[3 + j] + E[3 * i + 2] * Q[6 + j]
+                     for i in range(3) for j in range(3))
+
+    def _lp_update(self, f: tuple[float, float, float], R: tuple[float, ...], T: float,
+                   b: tuple[float, float, float], ox: float, oy: float, oz: float) -> None:
+        """One window of both low-passes in the gyro-propagated frame (their memories, in the body frame of the
+        previous window's end, are rotated into this window's end and the window mean ``f`` mixes in), the rms
+        linear acceleration and the low-passed rates that weight the measurement."""
+        cfg = self.cfg.accel
+        lp = self._lp
+        n = self._lp_n + 1
+        if lp is None:
+            lp = self._lp_start(f)
+            n = 1
+            a_lp = 1.0
+            var_lin = 0.0
+        else:
+            pb = self._lp_b
+            e = (b[0] - pb[0], b[1] - pb[1], b[2] - pb[2])
+            a_lp = max(1.0 - math.exp(-T / cfg.lowpass_tau_s), 1.0 / n)
+            L1, D1, v0 = _lp_stage(lp[0][0], lp[0][1], f, _ZERO9, R, a_lp, T, e)
+            lp = [(L1, D1), *_butterworth_step(lp[1:], f, R, T, e, self._bw)]
+            dx, dy, dz = f[0] - v0[0], f[1] - v0[1], f[2] - v0[2]
+            var_lin = self._lp_var + a_lp * (dx * dx + dy * dy + dz * dz - self._lp_var)
+            # the second-order output is the measurement while the linear acceleration is large (hysteresis)
+            self._lp_use2 = math.sqrt(var_lin) > cfg.lowpass_switch_m_s2 * (_LP_SWITCH_BACK if self._lp_use2 else 1.0)
+        lx, ly, lz = lp[0][0]
+        ln = math.sqrt(lx * lx + ly * ly + lz * lz)
+        rate_up = (ox * lx + oy * ly + oz * lz) / ln if ln > 0.0 else oz
+        rate_h2 = max(ox * ox + oy * oy + oz * oz - rate_up * rate_up, 0.0)
+        self._lp_rate_up += a_lp * (rate_up - self._lp_rate_up)
+        self._lp_rate_h2 += a_lp * (rate_h2 - self._lp_rate_h2)
+        self._lp, self._lp_n, self._lp_var, self._lp_b, self._lp_a = lp, n, var_lin, b, a_lp
+
+    def _lp_measurement(self, step: _Step, speed_known: bool) -> None:
+        """The tilt measurement from the low-passed specific force (first-order output, or the Butterworth's
+        while the linear acceleration is large), adaptively weighted, with its bias sensitivity."""
+        cfg = self.cfg.accel
+        cnt = self._count
+        lp = self._lp
+        assert lp is not None
+        a_lp = self._lp_a
+        use2 = self._lp_use2 and a_lp < 1.0
+        L, D = lp[3] if use2 else lp[0]
+        lx, ly, lz = L
+        norm_dev = abs(math.sqrt(lx * lx + ly * ly + lz * lz) - GRAVITY_M_S2)
+        if norm_dev > cfg.lowpass_norm_gate_m_s2:
             cnt["accel_rejected_norm"] += 1
             step.flags |= FLAG_ACCEL_REJECTED
             return
-        s_adapt = cfg.spread_weight * math.sqrt(var_lin) / GRAVITY_M_S2
+        s_adapt = cfg.spread_weight * math.sqrt(self._lp_var) / GRAVITY_M_S2
         k_norm = 1.0 + cfg.norm_weight_per_m_s2 * norm_dev
         # a vehicle's turn: a sustained rate about the vertical while it hardly rotates about the horizontal
         # axes (a tumbling handheld IMU: no forward speed to make centripetal acceleration from)
-        turn_rate = max(abs(rate_up) - math.sqrt(rate_h2), 0.0) if tau > 0.0 else abs(oz)
-        if not speed_known and turn_rate > cfg.turn_gate_rad_s:
-            cnt["accel_rejected_turn"] += 1
-            step.flags |= FLAG_ACCEL_REJECTED
-            return
+        turn_rate = max(abs(self._lp_rate_up) - math.sqrt(self._lp_rate_h2), 0.0)
         k_turn = 1.0 if speed_known else 1.0 + cfg.turn_weight_per_rad_s * turn_rate
-        sigma = math.sqrt(cfg.sigma_rad**2 + s_adapt * s_adapt) * k_norm * k_turn
-        if sigma > cfg.max_sigma_rad:  # down-weighted out
+        sigma = math.sqrt(cfg.lowpass_sigma_rad**2 + s_adapt * s_adapt) * k_norm * k_turn
+        if sigma > cfg.lowpass_max_sigma_rad:  # down-weighted out
             cnt["accel_rejected_turn" if k_turn > k_norm else "accel_rejected_norm"] += 1
             step.flags |= FLAG_ACCEL_REJECTED
             return
-        # successive low-passed vectors share most of their input: the effective number of independent ones is
-        # a / (2 - a) per window (first-order low-pass of weight a)
-        sigma *= math.sqrt((2.0 - a_lp) / a_lp)
+        # successive low-passed vectors share most of their input: the variance is multiplied by the number of
+        # windows per effectively independent output, 1 / sum of the squared impulse-response weights:
+        # (2 - a) / a for the first-order low-pass of weight a, 1 / (2 ENBW T) for the Butterworth (noise-equivalent
+        # bandwidth ENBW = 1.1107 f_c)
+        if use2:
+            sigma *= math.sqrt(1.0 / (2.0 * _BW_ENBW * self._bw_fc_hz * self._acc_period_s))
+        else:
+            sigma *= math.sqrt((2.0 - a_lp) / a_lp)
         J_bias = None
         if cfg.bias_coupling and a_lp < 1.0:
-            D = self._lp_D
             jr, jp = tilt_jacobian(L)
             # the true bias b would have given L + D (b - b_hat): z(b_hat) = tilt_true - J_L D (b - b_hat)
             J_bias = -np.array([[jr[0] * D[j] + jr[1] * D[3 + j] + jr[2] * D[6 + j] for j in range(3)],
