@@ -30,6 +30,7 @@ COMMANDS: list[tuple[str, str]] = [
     ("register", "tools.register"),
     ("scene-match", "tools.scene_match"),
     ("import", "tools.importers.cli"),
+    ("calibrate", "tools.calibrate"),
     ("doctor", "tools.doctor"),
     ("batch", "tools.batch"),
     ("demo", "tools.demo"),
