@@ -1,8 +1,9 @@
 """``fieldroll replay``: run vision and the four estimators over a field log, write the estimates beside it.
 
-Output log = every input message (raw copy, topics after ``--remap``) plus, for E in vision, imu, fused,
-smoothed: ``/fieldroll/E/rpy`` and ``/fieldroll/E/sigma`` (``geometry_msgs/Vector3Stamped``: x roll, y pitch,
-z yaw, rad) at ``output_hz`` (vision at its frame rate); ``/fieldroll/fused/imu``
+Output log = every input message (raw copy, topics after ``--remap``; whole input chunks are copied still
+compressed when their channel ids can be kept, see :meth:`logs.writer.LogWriter.copy_chunk`) plus, for E in
+vision, imu, fused, smoothed: ``/fieldroll/E/rpy`` and ``/fieldroll/E/sigma`` (``geometry_msgs/Vector3Stamped``:
+x roll, y pitch, z yaw, rad) at ``output_hz`` (vision at its frame rate); ``/fieldroll/fused/imu``
 (``sensor_msgs/Imu``, vibration-free orientation with covariance, bias-corrected rates, frame base_link);
 ``/fieldroll/fused/rpy_instantaneous`` (with vibration); ``/fieldroll/diagnostics`` (flags and counters, 1 Hz
 and on change); ``/fieldroll/vision/quality`` (one status per frame). MCAP metadata ``fieldroll.config`` (the

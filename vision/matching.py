@@ -253,6 +253,10 @@ def estimate_transform(xy_a_px: np.ndarray, xy_b_px: np.ndarray, *, model: str =
     raise ValueError(f"model: {model!r} is not one of homography, similarity")
 
 
+ROI_BORDER_PX = 4
+"""Pyramid-level pixels kept beyond a tracking window around the points (pyramid and derivative borders)."""
+
+
 def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.ndarray, xy_a_px: np.ndarray, *,
                          window_px: int = 15, threshold_px: float = 1.0, max_shift_px: float = 3.0,
                          seed: int = 0, min_inliers: int = 8, model: str = "homography",
@@ -272,17 +276,26 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
     b = np.asarray(gray_b)
     H = np.asarray(H_b_from_a, float)
     h, w = a.shape[:2]
-    warped = cv2.warpPerspective(b, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+    pts = np.asarray(xy_a_px, np.float64).reshape(-1, 2)
+    if len(pts) == 0:
+        return _fail(0, "refinement: no points")
+    x0, y0 = (int(v) for v in np.clip(np.floor(pts.min(0)).astype(int), 0, [w - 1, h - 1]))
+    x1, y1 = (int(v) for v in np.clip(np.ceil(pts.max(0)).astype(int) + 1, 1, [w, h]))
+    # only the part of A around the points is tracked in (the ground; the sky above it is never looked at):
+    # warp and pyramids cover that box plus what the pyramid tracking can reach, with its origin on the
+    # coarsest level's pixel grid, so that every level sees the same pixels as with the whole image
+    step = 1 << max(0, int(max_level))
+    margin = (window_px // 2 + ROI_BORDER_PX) * step + int(math.ceil(max_shift_px))
+    rx0, ry0 = max(0, x0 - margin) // step * step, max(0, y0 - margin) // step * step
+    rx1, ry1 = min(w, x1 + margin), min(h, y1 + margin)
+    T = np.array([[1.0, 0.0, rx0], [0.0, 1.0, ry0], [0.0, 0.0, 1.0]])
+    warped = cv2.warpPerspective(b, H @ T, (rx1 - rx0, ry1 - ry0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     # gain/offset over the common area: the pixels of the warp that come from inside B (non-zero: the
     # border is 0), within the bounding box of the points (the ground: a ground-plane homography maps the
     # sky of A anywhere, or through the line at infinity)
-    pts = np.asarray(xy_a_px, np.float64).reshape(-1, 2)
-    if len(pts) == 0:
-        return _fail(0, "refinement: no points")
-    x0, y0 = np.clip(np.floor(pts.min(0)).astype(int), 0, [w - 1, h - 1])
-    x1, y1 = np.clip(np.ceil(pts.max(0)).astype(int) + 1, 1, [w, h])
-    sa_, sb_ = a[y0:y1:8, x0:x1:8], warped[y0:y1:8, x0:x1:8]  # every 8th pixel: plenty for a mean and a std
+    sa_ = a[y0:y1:8, x0:x1:8]  # every 8th pixel: plenty for a mean and a std
+    sb_ = warped[y0 - ry0:y1 - ry0:8, x0 - rx0:x1 - rx0:8]
     sel = sb_ > 0
     va, vb = sa_[sel], sb_[sel]
     if va.size < 100:
@@ -294,12 +307,14 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
     gain = sa / sb
     comp = cv2.addWeighted(warped, gain, warped, 0.0, ma - gain * mb)  # saturating gain/offset match
     p0 = np.ascontiguousarray(xy_a_px, np.float32).reshape(-1, 1, 2)
-    p1, st, _ = cv2.calcOpticalFlowPyrLK(
-        a, comp, p0, p0.copy(), winSize=(window_px, window_px), maxLevel=int(max_level),
+    origin = np.array([rx0, ry0], np.float32)
+    q0 = p0 - origin  # exact: integer shifts of float32 pixel coordinates
+    q1, st, _ = cv2.calcOpticalFlowPyrLK(
+        a[ry0:ry1, rx0:rx1], comp, q0, q0.copy(), winSize=(window_px, window_px), maxLevel=int(max_level),
         criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01), flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-    if p1 is None:
+    if q1 is None:
         return _fail(len(xy_a_px), "refinement: tracking failed")
-    p0, p1, st = p0.reshape(-1, 2), p1.reshape(-1, 2), st.reshape(-1).astype(bool)
+    p0, p1, st = p0.reshape(-1, 2), (q1 + origin).reshape(-1, 2), st.reshape(-1).astype(bool)
     d = np.linalg.norm(p1 - p0, axis=1)
     keep = st & (d < max_shift_px) & np.all(np.isfinite(p1), axis=1)
     if keep.sum() < min_inliers:
