@@ -452,6 +452,10 @@ def _write_estimates(w: Any, res: ReplayResult, cfg: ReplayConfig) -> dict[str, 
                                                                                            tuple[float, ...]] | None:
         """Angles and sigmas with every non-finite pitch/yaw/sigma replaced (0.0 / UNKNOWN_SIGMA_RAD); None
         (message not written) for a non-finite roll. Both counted in ``replaced``."""
+        fin = math.isfinite
+        if (fin(angles[0]) and fin(angles[1]) and fin(angles[2]) and fin(sigmas[0]) and fin(sigmas[1])
+                and fin(sigmas[2])):
+            return angles, sigmas  # the common case, as given (the writer converts to float)
         a = tuple(float(v) for v in angles)
         sg = tuple(float(v) for v in sigmas)
         if all(map(math.isfinite, a)) and all(map(math.isfinite, sg)):
