@@ -576,7 +576,11 @@ class Estimator:
         self._sax += ax * dt
         self._say += ay * dt
         self._saz += az * dt
-        # (angle turned so far in the step) x f: the samples' specific force in the step start's frame, first order
+        # (angle turned in the step before this sample's gyro increment) x f: the sample's specific force in the
+        # step start's frame, to first order (for the low-pass path; the window path sums the samples as measured).
+        # The sample is taken in the frame at the start of its gyro interval: on the BROAD trials this alignment
+        # is clearly better than the frame at the interval's end (tilt RMSE 1.44 vs 1.91 deg on trial 21; 1.53 vs
+        # 2.06 deg in an offline reference low-pass): that IMU's gyro sample describes the interval after its stamp
         self._scx += (sy * az - sz * ay) * dt
         self._scy += (sz * ax - sx * az) * dt
         self._scz += (sx * ay - sy * ax) * dt

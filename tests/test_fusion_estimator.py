@@ -22,14 +22,20 @@ SHELL_TOL = 1e-12
 FLOOR_FACTOR = 1.3  # fused mean <= 1.3 x floor + 0.03 deg (issue's goal)
 FLOOR_ADD_DEG = 0.03
 SMOOTHED_MAX_MEAN_DEG = 0.10
-# BROAD trial 16 (fast translation, |a| up to 46 m/s^2): the data README untuned imufusion smoke figure is
-# 19.2 deg; ours must be clearly better (measured 10.0 deg with the tractor defaults, vibration model off)
-BROAD_TRANSLATION_INCLINATION_RMSE_DEG = 12.0
+# BROAD trial 16 (fast translation, |a| up to 96 m/s^2): the data README untuned imufusion smoke figure is
+# 19.2 deg, VQF 0.54 deg; ours measured 0.55 deg (defaults, vibration model off: the accelerometer's automatic
+# low-pass path takes over; 10.0 deg with the window path alone)
+BROAD_TRANSLATION_INCLINATION_RMSE_DEG = 0.8
 # a 0.5 s IMU gap (not integrated, variance inflated) may cost the clean-log allowance once more
 GAP_EXTRA_DEG = 0.03
-# BROAD trial 07 (fast rotation): VQF 1.02 deg, imufusion untuned 3.3 deg (data README); ours measured 1.7 deg
-# (instantaneous attitude, tractor defaults, `fieldroll bench anchors --only 'BROAD 07'`); it used to crash
-BROAD_ROTATION_INCLINATION_RMSE_DEG = 2.5
+# BROAD trial 07 (fast rotation): VQF 1.02 deg, imufusion untuned 3.3 deg (data README); ours measured 1.05 deg
+# (instantaneous attitude, defaults; 1.7 deg with the window path alone); it used to crash
+BROAD_ROTATION_INCLINATION_RMSE_DEG = 1.4
+# BROAD trial 21 (fast rotation and translation): VQF 1.72 deg; ours measured 1.43 deg (15 deg with the window
+# path alone: its gates rejected most windows and the gyro drifted)
+BROAD_COMBINED_INCLINATION_RMSE_DEG = 2.0
+LP_JACOBIAN_RTOL = 1e-3  # analytic bias sensitivity of the low-passes vs central differences (first-order model)
+LP_STATIC_TILT_TOL_DEG = 0.05  # low-pass measurement of a noise-free IMU turning at 200 deg/s (measured 0.023), deg
 NIS_CONFIDENCE = 0.95  # two-sided
 # the synthetic IMU has white accelerometer noise and no translational vibration: the accelerometer weight that
 # matches it (see AccelUpdate.sigma_rad; the default 3 deg is for the tractor simulator's vibration)
@@ -278,6 +284,125 @@ def test_imu_estimator_on_real_broad_fast_rotation_through_pitch_90() -> None:
         assert all(math.isfinite(v) for v in (s.roll_rad, s.pitch_rad, s.roll_inst_rad, s.pitch_inst_rad,
                                               s.sigma_roll_rad, s.sigma_pitch_rad, s.yaw_rad, s.sigma_yaw_rad))
     assert rmse < BROAD_ROTATION_INCLINATION_RMSE_DEG, rmse
+
+
+def test_imu_estimator_on_real_broad_fast_combined() -> None:
+    """BROAD trial 21 (fast rotations and translations at once): the instantaneous inclination error of the
+    defaults stays below VQF's (the low-pass path)."""
+    rmse, out = _broad_inclination_rmse_deg("21_undisturbed_fast_combined.mat", "roll_inst_rad")
+    assert rmse < BROAD_COMBINED_INCLINATION_RMSE_DEG, rmse
+    assert out[-1].counters.accel_fused > 0
+
+
+def _rotation_windows(seed: int, n: int = 12) -> list[tuple[tuple[float, ...], float]]:
+    """Random window rotations (row-major, previous <- current) built from rates with a bias, and T."""
+    from fusion.estimator import _EYE9, _compose_exp
+
+    rng = np.random.default_rng(seed)
+    return [(_compose_exp(_EYE9, *(rng.normal(0.0, 1.0, 3) * 0.2)), 0.2) for _ in range(n)]
+
+
+def _lp_run(bias_offset: np.ndarray, seed: int) -> list[tuple[tuple[float, float, float], tuple[float, ...]]]:
+    """Both low-passes through windows whose rotation is propagated with ``bias + bias_offset``: the rotation of
+    each window is exp((omega - b) T), so a bias offset db multiplies it by exp(-db T) (first order)."""
+    from fusion.estimator import _ZERO9, _butterworth_coefficients, _butterworth_step, _compose_exp, _lp_stage
+
+    bw = _butterworth_coefficients(3.0, 0.2)
+    rng = np.random.default_rng(seed + 100)
+    f0 = (0.3, -0.2, 9.8)
+    lp = [(f0, _ZERO9), (tuple(v * (1 - bw[0]) for v in f0), _ZERO9), (tuple(v * (bw[2] - bw[4]) for v in f0), _ZERO9),
+          (f0, _ZERO9)]
+    for R, T in _rotation_windows(seed):
+        Rb = _compose_exp(R, *(-bias_offset * T))
+        f = tuple(rng.normal(0.0, 1.0, 3) + np.array([0.0, 0.0, 9.8]))
+        L1, D1, _ = _lp_stage(lp[0][0], lp[0][1], f, _ZERO9, Rb, 0.1, T, (0.0, 0.0, 0.0))
+        lp = [(L1, D1), *_butterworth_step(lp[1:], f, Rb, T, (0.0, 0.0, 0.0), bw)]
+    return lp
+
+
+def test_lowpass_bias_sensitivity_matches_finite_differences() -> None:
+    """The analytic d(low-passed vector)/d(gyro bias) of both low-passes (first order, Butterworth) equals the
+    central difference of re-running them with a perturbed bias: the measurement Jacobian's bias columns
+    have the right sign and size."""
+    eps = 1e-6
+    for seed in (0, 1):
+        ref = _lp_run(np.zeros(3), seed)
+        for j in range(3):
+            db = np.zeros(3)
+            db[j] = eps
+            up, dn = _lp_run(db, seed), _lp_run(-db, seed)
+            for k in (0, 3):  # first-order output, Butterworth output
+                num = (np.array(up[k][0]) - np.array(dn[k][0])) / (2 * eps)
+                ana = np.array(ref[k][1]).reshape(3, 3)[:, j]
+                np.testing.assert_allclose(ana, num, rtol=LP_JACOBIAN_RTOL, atol=LP_JACOBIAN_RTOL * np.abs(num).max())
+
+
+def test_butterworth_unity_gain_and_inflation() -> None:
+    """The Butterworth low-pass passes a constant unchanged, and the correlation inflation used for it,
+    1 / (2 ENBW T), equals 1 / sum of its squared impulse-response weights."""
+    from fusion.estimator import _BW_ENBW, _butterworth_coefficients
+
+    for tau in (1.0, 3.0):
+        b0, b1, b2, a1, a2 = _butterworth_coefficients(tau, 0.2)
+        assert (b0 + b1 + b2) / (1 + a1 + a2) == pytest.approx(1.0, abs=1e-12)
+        s1 = s2 = acc = 0.0
+        for i in range(20000):
+            x = 1.0 if i == 0 else 0.0
+            y = b0 * x + s1
+            s1, s2 = b1 * x - a1 * y + s2, b2 * x - a2 * y
+            acc += y * y
+        fc = math.sqrt(2.0) / (2 * math.pi * tau)
+        assert 1.0 / (2 * _BW_ENBW * fc * 0.2) == pytest.approx(1.0 / acc, rel=0.02)
+
+
+def test_lowpass_measurement_exact_for_a_turning_still_imu() -> None:
+    """A noise-free IMU at a fixed place, still for 1.5 s, then turning at 200 deg/s about a tilted axis (no
+    linear acceleration): the rotation within steps and windows is handled, so the low-pass path's measurement
+    is the true tilt (second-order residual only), while the window path's turn gate rejects every window.
+    Convention: accelerometer sample j is in the frame at the start of gyro sample j's interval."""
+    from scipy.spatial.transform import Rotation
+
+    from fusion.conventions import GRAVITY_M_S2, roll_pitch_from_accel, tilt_error_rad
+
+    hz = 400.0
+    t = np.arange(int(hz * 6.0)) / hz
+    t_ns = (t * 1e9).astype(np.int64)
+    w = np.radians(200.0) * np.array([0.6, 0.0, 0.8])  # body rate, rad/s
+    gyro = np.where((t >= 1.5)[:, None], w, 0.0)  # sample j: the rate over (t_j-1, t_j]
+    u0 = np.array([0.1, -0.2, 1.0]) / np.linalg.norm([0.1, -0.2, 1.0])
+    up = Rotation.from_rotvec(-np.outer(np.clip(t - 1.5 + 1 / hz, 0, None), w)).apply(u0)  # world up, body frame
+    acc = GRAVITY_M_S2 * np.vstack([up[:1], up[:-1]])  # in the frame at t_j-1
+    results = {}
+    for mode in ("always", "never"):
+        cfg = EstimatorConfig(imu=ImuNoise(gyro_bias_sigma0_rad_s=1e-9, gyro_bias_rw_rad_s2_rthz=0.0),
+                              accel=AccelUpdate(lowpass_mode=mode), vibration=Vibration(enabled=False))
+        est = Estimator(cfg)
+        err = []
+        for i in range(len(t)):
+            st = est.feed_imu(int(t_ns[i]), gyro[i].tolist(), acc[i].tolist())
+            step = est._steps[-1] if st is not None and est._steps else None
+            if step is not None and step.accel is not None and t[i] > 2.0:
+                z = roll_pitch_from_accel(step.accel[0])
+                err.append(math.degrees(tilt_error_rad(*roll_pitch_from_accel(up[i]), *z)))
+        results[mode] = (err, est.counters)
+    err, c = results["always"]
+    assert len(err) > 15 and max(err) < LP_STATIC_TILT_TOL_DEG, max(err)
+    assert c.accel_rejected_turn == 0
+    err, c = results["never"]
+    assert not err and c.accel_fused < 10 and c.accel_rejected_turn > 15  # fused only while still
+
+
+def test_lowpass_auto_mode_keeps_the_window_path_on_a_vehicle_log() -> None:
+    """On a synthetic tractor log the window path's gates reject hardly any window: ``auto`` gives exactly
+    the outputs of ``never`` (the low-pass runs alongside but is not used); an unknown mode is an error."""
+    sc = synthetic_scenario(seed=5, duration_s=10.0, headland_turn=True)
+    outs = {}
+    for mode in ("auto", "never"):
+        cfg = dataclasses.replace(SYNTH_CFG, accel=dataclasses.replace(SYNTH_CFG.accel, lowpass_mode=mode))
+        outs[mode], _ = run_filter(sc.imu, (), cfg=cfg, odom=sc.odom, use_vision=False)
+    assert [s.roll_inst_rad for s in outs["auto"]] == [s.roll_inst_rad for s in outs["never"]]
+    with pytest.raises(ValueError, match="lowpass_mode"):
+        Estimator(EstimatorConfig(accel=AccelUpdate(lowpass_mode="sometimes")))
 
 
 def _broad_inclination_rmse_deg(name: str, roll_attr: str):  # type: ignore[no-untyped-def]
