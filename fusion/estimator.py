@@ -80,6 +80,11 @@ _EYE9 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 _ZERO9 = (0.0,) * 9
 _BW_ENBW = math.pi / (2.0 * math.sqrt(2.0))
 """Noise-equivalent bandwidth of a second-order Butterworth low-pass per unit cut-off frequency (pi / (2 sqrt 2))."""
+_LP_WARM_FRACTION = 0.03
+"""``auto``: the low-pass runs (started from the estimated gravity) once this fraction of windows is rejected by
+the window path (low-passed), ..."""
+_LP_COLD_FRACTION = 0.01
+"""... and stops below this one while not in use (it costs ~10 % of the estimator's time)."""
 _LP_SWITCH_BACK = 2.0 / 3.0
 """The second-order output stays the measurement until the rms linear acceleration falls below this fraction
 of ``accel.lowpass_switch_m_s2`` (hysteresis)."""
@@ -463,7 +468,8 @@ class Estimator:
         if mode not in ("auto", "always", "never"):
             raise ValueError(f"estimator.accel.lowpass_mode: {mode!r} is not one of auto, always, never")
         self._lp_on = cfg.accel.lowpass_tau_s > 0.0 and mode != "never"
-        self._lp_always = mode == "always"
+        self._lp_always = mode == "always" and self._lp_on
+        self._lp_n_seed = max(int(cfg.timing.init_s / max(cfg.accel.period_s, 1e-9)), 1)
         self._lp_mode_a = 1.0 - math.exp(-cfg.accel.period_s / max(cfg.accel.lowpass_mode_tau_s, 1e-9))
         tau = cfg.accel.lowpass_tau_s if self._lp_on else 1.0
         self._bw = _butterworth_coefficients(tau, cfg.accel.period_s)
@@ -514,6 +520,10 @@ class Estimator:
         self._init_theta = [0.0, 0.0, 0.0, 0.0]  # integral of p, q; sums of those integrals
         self._acc_t_ns = 0
         self._lp_reset()
+        # automatic low-pass mode (kept across IMU gaps, which only restart the low-pass itself)
+        self._lp_rej_frac = 0.0  # low-passed fraction of windows the window path rejects
+        self._lp_mode = False  # the low-pass is the measurement
+        self._lp_warm = self._lp_always  # the low-pass runs (always; auto: once the window path rejects some)
         self._backwards_run = 0
         self._accel_gated_run = 0
         self._next_extra_var = 0.0
@@ -581,9 +591,10 @@ class Estimator:
         # The sample is taken in the frame at the start of its gyro interval: on the BROAD trials this alignment
         # is clearly better than the frame at the interval's end (tilt RMSE 1.44 vs 1.91 deg on trial 21; 1.53 vs
         # 2.06 deg in an offline reference low-pass): that IMU's gyro sample describes the interval after its stamp
-        self._scx += (sy * az - sz * ay) * dt
-        self._scy += (sz * ax - sx * az) * dt
-        self._scz += (sx * ay - sy * ax) * dt
+        if self._lp_warm:
+            self._scx += (sy * az - sz * ay) * dt
+            self._scy += (sz * ax - sx * az) * dt
+            self._scz += (sx * ay - sy * ax) * dt
         self._sdt += dt
         self._count["imu_accepted"] += 1
         if t_ns >= self._t_step_end_ns:
@@ -695,11 +706,11 @@ class Estimator:
         self._t_step_end_ns = t_ns + self._period_ns
         self._acc_t_ns = t_ns
         self._acc_g_start = self._g_last
-        # the levelling mean starts the low-pass (as that many windows of it) along the levelled gravity
-        f0 = math.sqrt(s[0] * s[0] + s[1] * s[1] + s[2] * s[2]) / n
-        sr, cr, sp, cp = math.sin(roll0), math.cos(roll0), math.sin(pitch0), math.cos(pitch0)
-        self._lp = self._lp_start((-sp * f0, sr * cp * f0, cr * cp * f0))
-        self._lp_n = max(int(self.cfg.timing.init_s / max(self._acc_period_s, 1e-9)), 1)
+        if self._lp_warm:  # the levelling starts the low-pass (as that many windows of it) along its gravity
+            f0 = math.sqrt(s[0] * s[0] + s[1] * s[1] + s[2] * s[2]) / n
+            sr, cr, sp, cp = math.sin(roll0), math.cos(roll0), math.sin(pitch0), math.cos(pitch0)
+            self._lp = self._lp_start((-sp * f0, sr * cp * f0, cr * cp * f0))
+            self._lp_n = self._lp_n_seed
         return self._emit_initial(t_ns)
 
     def _emit_initial(self, t_ns: int) -> EstimatorState:
@@ -775,7 +786,7 @@ class Estimator:
             ty = (gyro[1] - b[1]) * dt
             tz = (gyro[2] - b[2]) * dt
             Q = self._acc_Q
-            lp = self._lp_on
+            lp = self._lp_warm
             if Q is None and tx * tx + ty * ty + tz * tz < _ACC_ROT_MIN2:
                 w[0] += self._sax
                 w[1] += self._say
@@ -844,8 +855,6 @@ class Estimator:
         self._lp_rate_h2 = 0.0  # low-passed squared body rate about horizontal axes, rad^2/s^2
         self._lp_use2 = False  # the second-order output is the measurement (large linear accelerations)
         self._lp_a = 1.0  # the first-order low-pass weight of the last window
-        self._lp_rej_frac = 0.0  # low-passed fraction of windows the window path rejects (automatic mode)
-        self._lp_mode = False  # automatic mode: the low-pass is the measurement
         self._lp_b = (0.0, 0.0, 0.0)  # the gyro bias estimate when the low-passed vector was last formed
 
     def _make_accel_payload(self, step: _Step, t_ns: int) -> None:
@@ -864,7 +873,7 @@ class Estimator:
             fx = (Q[0] * w[0] + Q[3] * w[1] + Q[6] * w[2]) / T
             fy = (Q[1] * w[0] + Q[4] * w[1] + Q[7] * w[2]) / T
             fz = (Q[2] * w[0] + Q[5] * w[1] + Q[8] * w[2]) / T
-        f_lp = self._lp_window_mean(w, Q, T) if self._lp_on else None
+        f_lp = self._lp_window_mean(w, Q, T) if self._lp_warm else None
         f0 = (fx, fy, fz)
         ox, oy, oz = w[3] / T - b[0], w[4] / T - b[1], w[5] / T - b[2]
         # lever arm: the mean angular acceleration over the window is exactly the difference of the rates at
@@ -901,17 +910,23 @@ class Estimator:
             win_reject = "accel_rejected_norm"
         elif not speed_known and abs(oz) > cfg.turn_gate_rad_s:
             win_reject = "accel_rejected_turn"
-        use_lp = False
         if f_lp is not None:
             self._lp_update(f, self._lp_window_rotation(w, Q), T, b, ox, oy, oz)
-            if self._lp_always:
-                use_lp = True
-            else:  # auto: the low-pass while the window path rejects a large fraction of the windows
-                rf = self._lp_rej_frac
-                rf += self._lp_mode_a * ((1.0 if win_reject else 0.0) - rf)
-                self._lp_rej_frac = rf
-                self._lp_mode = rf > (cfg.lowpass_exit_fraction if self._lp_mode else cfg.lowpass_enter_fraction)
-                use_lp = self._lp_mode
+        use_lp = self._lp_always
+        if self._lp_on and not use_lp:
+            # auto: the low-pass while the window path rejects a large fraction of the windows; it runs (warm)
+            # from a small fraction on, started from the estimated gravity, and stops when hardly any is rejected
+            rf = self._lp_rej_frac
+            rf += self._lp_mode_a * ((1.0 if win_reject else 0.0) - rf)
+            self._lp_rej_frac = rf
+            self._lp_mode = self._lp is not None and rf > (
+                cfg.lowpass_exit_fraction if self._lp_mode else cfg.lowpass_enter_fraction)
+            if not self._lp_warm and rf > _LP_WARM_FRACTION:
+                self._lp_warm = True
+            elif self._lp_warm and not self._lp_mode and rf < _LP_COLD_FRACTION:
+                self._lp_warm = False
+                self._lp = None
+            use_lp = self._lp_mode
         if use_lp:
             self._lp_measurement(step, speed_known)
             return
@@ -961,10 +976,14 @@ class Estimator:
         cfg = self.cfg.accel
         lp = self._lp
         n = self._lp_n + 1
-        if lp is None:
-            lp = self._lp_start(f)
-            n = 1
-            a_lp = 1.0
+        if lp is None:  # (re)start from the estimated gravity direction, as that many windows of it
+            x = self._x
+            assert x is not None
+            r, p = float(x[ROLL]), float(x[PITCH])
+            g = GRAVITY_M_S2
+            lp = self._lp_start((-math.sin(p) * g, math.sin(r) * math.cos(p) * g, math.cos(r) * math.cos(p) * g))
+            n = self._lp_n_seed
+            a_lp = 1.0 / n
             var_lin = 0.0
         else:
             pb = self._lp_b
