@@ -16,6 +16,10 @@ Data flow of :class:`Estimator`
   roll rate.
 * ``feed_odom(t_ns, speed_m_s)``: optional forward speed for centripetal compensation of the accelerometer.
 
+The accelerometer update (see :class:`fusion.config.AccelUpdate`) has two measurements: the window mean of the
+specific force with hard gates (a vehicle), and its low-pass in a gyro-propagated frame with soft weights and a
+bias-coupled Jacobian (a handheld or drone IMU), used automatically while the window path rejects many windows.
+
 Rules for bad input (each counted in :class:`Counters` and flagged in the step's ``flags``)
 -----------------------------------------------------------------------------------------------
 * NaN/Inf or out-of-range IMU samples are dropped before they touch the state (``input rejected``).

@@ -18,6 +18,7 @@ from tools.bench.anchors import (
     Estimate,
     Recording,
     error_stats,
+    goals,
     nan_behaviour,
     sample_at,
     still_tilted_imu,
@@ -132,3 +133,17 @@ def test_anchor_conventions_on_a_still_tilted_imu(name):
     ref = gravity_dir_body(math.radians(NAN_ROLL_DEG), math.radians(NAN_PITCH_DEG))
     err_deg = math.degrees(math.acos(min(1.0, float(up[-1] @ ref))))
     assert err_deg < ANCHOR_STILL_TILT_TOL_DEG
+
+
+def test_goals_judge_the_imu_and_lowpass_rows_against_vqf():
+    """The imu goal compares the instantaneous rows with VQF's tilt RMSE; the low-pass profile row is judged
+    beside it (its own key), and a missing row is not met."""
+    rec = {"name": "BROAD 07", "kind": "broad", "errors": {},
+           "estimators": {"vqf": {"tilt_rmse_deg": 1.0}, "imu": {"tilt_rmse_deg": 9.0},
+                          "imu_inst": {"tilt_rmse_deg": 1.2}, "imu_lowpass_inst": {"tilt_rmse_deg": 0.9}}}
+    g = goals([rec])["imu_tilt_rmse_le_vqf"]["BROAD 07"]
+    assert g["ok"] is False and g["imu_inst"] == 1.2
+    assert g["ok_lowpass"] is True and g["imu_lowpass_inst"] == 0.9
+    del rec["estimators"]["imu_lowpass_inst"]
+    g = goals([rec])["imu_tilt_rmse_le_vqf"]["BROAD 07"]
+    assert g["ok_lowpass"] is False and g["imu_lowpass_inst"] is None

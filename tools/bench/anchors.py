@@ -7,7 +7,10 @@ In one run, on the same samples, the tilt error (angle between the true and the 
   ``Ahrs`` with default settings at the log's rate), ``ahrs``' Madgwick, Mahony and EKF;
 * **ours** (:mod:`fusion.offline`, default :class:`fusion.config.EstimatorConfig`): ``imu`` (gyro +
   accelerometer, no camera) and, on simulated field logs, ``fused`` (camera + IMU, causal) and ``vision``
-  (the seed paper's registration chain alone), taken from :func:`tools.replay` when it is available.
+  (the seed paper's registration chain alone), taken from :func:`tools.replay` when it is available;
+  ``imu_lowpass`` is the ``imu`` estimator with the accelerometer's low-pass path from the first window on
+  (:meth:`fusion.config.AccelUpdate.lowpass`; the default ``auto`` mode switches to it by itself once the window
+  path rejects many windows, which it does on BROAD but not on EuRoC or the simulated tractor),
 
 on the real BROAD trials 07, 16, 21 (evaluated over BROAD's movement mask), EuRoC V1_01_easy and simulated
 field logs (``tools.simulator``, several seeds). Inputs come from the imported/simulated MCAP logs (IMU as
