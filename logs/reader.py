@@ -380,16 +380,24 @@ def _string(data: bytes, o: int) -> tuple[str, int] | None:
     return data[o + 4:end - 1].decode(), end
 
 
-def _fast_imu(data: bytes) -> tuple[int, ImuSample] | None:
-    """``(t_ns, ImuSample)`` from little-endian CDR bytes of a standard ``sensor_msgs/Imu``, or None."""
+def _imu_fields(data: bytes) -> tuple[int, tuple[float, ...]] | None:
+    """``(t_ns, doubles)`` of little-endian CDR bytes of a standard ``sensor_msgs/Imu`` (orientation, its
+    covariance, angular velocity, ...), or None."""
     if len(data) < 16 or data[1] != 1:
         return None
     sec, nanosec, n = _HEADER_HEAD.unpack_from(data, 4)
     o = 4 + ((12 + n + 7) & ~7)
     if o + _IMU_DOUBLES.size > len(data):
         return None
-    v = _IMU_DOUBLES.unpack_from(data, o)
-    t_ns = sec * 1_000_000_000 + nanosec
+    return sec * 1_000_000_000 + nanosec, _IMU_DOUBLES.unpack_from(data, o)
+
+
+def _fast_imu(data: bytes) -> tuple[int, ImuSample] | None:
+    """``(t_ns, ImuSample)`` from little-endian CDR bytes of a standard ``sensor_msgs/Imu``, or None."""
+    f = _imu_fields(data)
+    if f is None:
+        return None
+    t_ns, v = f
     return t_ns, ImuSample(t_ns, v[13:16], v[25:28])
 
 
@@ -405,14 +413,10 @@ class ImuTuple(NamedTuple):
 
 def _fast_imu_tuple(data: bytes) -> tuple[int, ImuTuple] | None:
     """:func:`_fast_imu` as an :class:`ImuTuple`."""
-    if len(data) < 16 or data[1] != 1:
+    f = _imu_fields(data)
+    if f is None:
         return None
-    sec, nanosec, n = _HEADER_HEAD.unpack_from(data, 4)
-    o = 4 + ((12 + n + 7) & ~7)
-    if o + _IMU_DOUBLES.size > len(data):
-        return None
-    v = _IMU_DOUBLES.unpack_from(data, o)
-    t_ns = sec * 1_000_000_000 + nanosec
+    t_ns, v = f
     return t_ns, ImuTuple(t_ns, v[13:16], v[25:28])
 
 
