@@ -372,6 +372,15 @@ def imu_mount(cfg: SimConfig) -> tuple[np.ndarray, np.ndarray]:
     return R, np.array([cfg.imu_forward_m, 0.0, cfg.imu_height_m])
 
 
+def _write_mounts(w: Any, log_ns: int, p_ib: np.ndarray, R_bi: np.ndarray, p_cb: np.ndarray, R_bo: np.ndarray,
+                  ) -> None:
+    """``/tf_static``: base_link -> imu_link and base_link -> camera optical frame."""
+    w.write_tf_static(c.TOPIC_TF_STATIC, log_ns, [
+        (c.FRAME_BASE, c.FRAME_IMU, p_ib.tolist(), cv.quat_xyzw_from_R(R_bi).tolist()),
+        (c.FRAME_BASE, c.FRAME_CAMERA_OPTICAL, p_cb.tolist(), cv.quat_xyzw_from_R(R_bo).tolist()),
+    ])
+
+
 def ground_to_image_homography(K: np.ndarray, R_world_from_cam: np.ndarray, p_cam_world_m: np.ndarray) -> np.ndarray:
     """Homography mapping ground-plane points ``(X_m, Y_m, 1)`` (world ``z = 0``) to pixels ``(u, v, 1)``.
 
@@ -1338,10 +1347,7 @@ def simulate(cfg: SimConfig, out_path: str | Path, *, force: bool = False, progr
             elif kind == "odom":
                 w.write_odometry(c.TOPIC_ODOM, log_ns, float(od_speed[i]), float(od_yaw_rate[i]))
             elif kind == "tf":
-                w.write_tf_static(c.TOPIC_TF_STATIC, log_ns, [
-                    (c.FRAME_BASE, c.FRAME_IMU, p_ib.tolist(), cv.quat_xyzw_from_R(R_bi).tolist()),
-                    (c.FRAME_BASE, c.FRAME_CAMERA_OPTICAL, p_cb.tolist(), cv.quat_xyzw_from_R(R_bo).tolist()),
-                ])
+                _write_mounts(w, log_ns, p_ib, R_bi, p_cb, R_bo)
         counts = dict(w.counts)
     _write_truth_csv(csv_path, t0 + imu_rel_ns, kin)
     return SimSummary(path=out, truth_csv=csv_path, duration_s=float(cfg.duration_s), bytes=os.path.getsize(out),
@@ -1533,10 +1539,7 @@ def simulate_calibration(cfg: SimConfig, out_path: str | Path, *, scenario: Cali
             elif kind == "odom":
                 w.write_odometry(c.TOPIC_ODOM, log_ns, float(od_speed[i]), float(od_yaw_rate[i]))
             elif kind == "tf":
-                w.write_tf_static(c.TOPIC_TF_STATIC, log_ns, [
-                    (c.FRAME_BASE, c.FRAME_IMU, p_ib.tolist(), cv.quat_xyzw_from_R(R_bi).tolist()),
-                    (c.FRAME_BASE, c.FRAME_CAMERA_OPTICAL, p_cb.tolist(), cv.quat_xyzw_from_R(R_bo).tolist()),
-                ])
+                _write_mounts(w, log_ns, p_ib, R_bi, p_cb, R_bo)
         counts = dict(w.counts)
     _write_truth_csv(csv_path, t0 + imu_rel_ns, kin)
     return SimSummary(path=out, truth_csv=csv_path, duration_s=float(cfg.duration_s), bytes=os.path.getsize(out),
