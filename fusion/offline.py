@@ -15,6 +15,11 @@ the opposite roll through a headland turn (the fused filter's chain-offset model
 cannot follow that, and the smoother inherits the chain's turn-shaped error). Fitting that tilt to the
 accelerometer's gravity direction over the whole recording removes it for the two offline estimators.
 
+IMU-rate output (:func:`imu_rate_attitude`, streaming :class:`ImuRateOutput`): the filter steps every
+``timing.filter_period_s`` (50 Hz); between two steps the latest step's posterior is propagated with the gyro
+samples that arrived since (PX4 EKF2's output predictor, without its complementary correction: the next step's
+posterior simply takes over), giving a causal attitude at every IMU sample.
+
 Also a small synthetic scenario generator (:func:`synthetic_scenario`) for tests and benchmarks that need
 known truth without images: base attitude + vibration modes, MEMS gyro/accel errors and a keyframe-chain
 vision measurement model with per-keyframe offset jumps.
@@ -30,8 +35,15 @@ import numpy as np
 
 from fusion import ekf
 from fusion.config import EstimatorConfig
-from fusion.conventions import G_WORLD_M_S2, GRAVITY_M_S2, NS_PER_S, R_world_from_body, euler_from_R
-from fusion.estimator import FLAG_GAP, Estimator, EstimatorState
+from fusion.conventions import (
+    G_WORLD_M_S2,
+    GRAVITY_M_S2,
+    NS_PER_S,
+    R_world_from_body,
+    euler_from_R,
+    wrap_angle_rad,
+)
+from fusion.estimator import FLAG_GAP, FLAG_INITIALISING, FLAG_STANDSTILL, Estimator, EstimatorState
 from fusion.models import PITCH, ROLL
 from fusion.smoother import rts_smooth
 from fusion.types import RollMeasurement
@@ -403,6 +415,214 @@ def states_series(name: str, states: Sequence[EstimatorState]) -> Series:
 
 
 # -------------------------------------------------------------------------------------------------------------
+# IMU-rate output (output predictor)
+# -------------------------------------------------------------------------------------------------------------
+
+IMU_RATE_FLAGS_KEPT = FLAG_INITIALISING | FLAG_STANDSTILL
+"""Flags of a step that also describe the IMU-rate rows propagated from it (the others are events of the step)."""
+
+
+def _accepted_imu(imu: ImuArrays, R: np.ndarray, cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Mask of the samples :class:`~fusion.estimator.Estimator` integrates (finite, within the configured ranges,
+    stamp above every earlier accepted one) and their gyro in base_link."""
+    g = imu.gyro_rad_s @ R.T
+    g2 = np.einsum("ij,ij->i", imu.gyro_rad_s, imu.gyro_rad_s)
+    a2 = np.einsum("ij,ij->i", imu.accel_m_s2, imu.accel_m_s2)
+    with np.errstate(invalid="ignore"):
+        valid = (g2 <= cfg.imu.gyro_range_rad_s**2) & (a2 <= cfg.imu.accel_range_m_s2**2)
+    t = imu.t_ns
+    tv = np.where(valid, t, np.iinfo(np.int64).min)
+    prev_max = np.concatenate([[np.iinfo(np.int64).min], np.maximum.accumulate(tv)[:-1]]) if len(t) else tv
+    return valid & (t > prev_max), g
+
+
+def _rotate_up(u: np.ndarray, th: np.ndarray) -> np.ndarray:
+    """``exp(-[th]x) u`` row-wise: the body-frame up direction after the body turned by the rotation vector ``th``
+    (rad), as in :func:`fusion.ekf.transition`."""
+    a2 = np.einsum("ij,ij->i", th, th)
+    small = a2 < 1e-12
+    a = np.sqrt(np.where(small, 1.0, a2))
+    c1 = np.where(small, 1.0 - a2 / 6.0, np.sin(a) / a)
+    c2 = np.where(small, 0.5 - a2 / 24.0, (1.0 - np.cos(a)) / np.where(small, 1.0, a2))
+    txu = np.cross(th, u)
+    return u - c1[:, None] * txu + c2[:, None] * np.cross(th, txu)
+
+
+def imu_rate_attitude(states: Sequence[EstimatorState], imu: ImuArrays, *, R_body_from_imu: np.ndarray | None = None,
+                      cfg: EstimatorConfig | None = None, name: str = "imu_rate") -> Series:
+    """The filter's attitude at every IMU sample, causally (vectorised over a whole run).
+
+    At a sample whose stamp is a step's stamp the row is that step's output unchanged. At a sample after step
+    ``s`` (stamp ``t_s``) and before the next one, the instantaneous attitude is step ``s``'s posterior
+    ``(roll_inst_rad, pitch_inst_rad)`` propagated with the gyro samples since ``t_s``: each sample's
+    bias-corrected rate (the posterior ``gyro_bias_rad_s`` of step ``s``, base_link) times the part after ``t_s``
+    of the interval since the previous accepted sample (the estimator's convention: a sample's rate covers the
+    interval that ends at its stamp) is a rotation vector, and the body-frame up direction is rotated by it
+    exactly as :func:`fusion.ekf.transition` does. The vibration-free ``roll_rad``/``pitch_rad`` subtract step
+    ``s``'s vibration estimate (``roll_inst_rad - roll_rad``, held); ``yaw_rad`` goes on with the Z-Y-X Euler
+    rate of each sample; the sigmas are step ``s``'s (no covariance is propagated: within one filter period the
+    growth is negligible). Only samples up to each row are used.
+
+    Rows: one per IMU sample the estimator accepts (finite, within ``cfg.imu`` ranges, increasing stamp) at or
+    after the first state's stamp; rejected samples and samples before the first state are absent. A sample
+    more than ``cfg.timing.max_gap_s`` after the previous one is not integrated (its rate is unknown; flag
+    ``FLAG_GAP``); after a gap above ``cfg.timing.reset_gap_s`` (the filter re-initialises) the rows are NaN until
+    the next state. ``flags``: a step's own flags at its stamp, else its ``IMU_RATE_FLAGS_KEPT`` bits.
+
+    Parameters
+    ----------
+    states : the step outputs in order (e.g. :func:`run_filter`'s), each at or after the previous one.
+    imu : the IMU samples in the IMU frame, in arrival order (those the states were computed from).
+    R_body_from_imu : the IMU mount (identity if None), as given to the estimator.
+    cfg : the estimator's configuration (ranges and gap thresholds; default :class:`EstimatorConfig`).
+    """
+    cfg = cfg or EstimatorConfig()
+    R = np.eye(3) if R_body_from_imu is None else np.asarray(R_body_from_imu, dtype=float)
+    acc, g_all = _accepted_imu(imu, R, cfg)
+    t_all = imu.t_ns[acc]
+    g_all = g_all[acc]
+    n_all = len(t_all)
+    ts = np.array([s.t_ns for s in states], dtype=np.int64)
+    if len(ts) and np.any(np.diff(ts) < 0):
+        raise ValueError("imu_rate_attitude: state stamps decrease")
+    # the last state of equal stamps wins (searchsorted 'right')
+    seg_all = np.searchsorted(ts, t_all, side="right") - 1 if len(ts) else np.full(n_all, -1)
+    keep = seg_all >= 0
+    dt_prev_ns = np.diff(t_all, prepend=t_all[0] if n_all else 0)
+    t_prev_all = t_all - dt_prev_ns
+    t, g, seg = t_all[keep], g_all[keep], seg_all[keep]
+    dtp_ns = dt_prev_ns[keep]
+    n = len(t)
+    nan = np.full(n, np.nan)
+    if n == 0:
+        e = np.array([])
+        return Series(name, t.copy(), e, e, e, e, e, e, e, e, np.array([], dtype=np.int64))
+    col = {f: np.array([getattr(s, f) for s in states], dtype=float)
+           for f in ("roll_rad", "pitch_rad", "yaw_rad", "sigma_roll_rad", "sigma_pitch_rad", "sigma_yaw_rad",
+                     "roll_inst_rad", "pitch_inst_rad")}
+    bias = np.array([s.gyro_bias_rad_s for s in states], dtype=float).reshape(-1, 3)
+    sflags = np.array([s.flags for s in states], dtype=np.int64)
+    t_seg = ts[seg]
+    at_state = t == t_seg
+    gap = dtp_ns > int(round(cfg.timing.max_gap_s * NS_PER_S))
+    dead_start = (dtp_ns > int(round(cfg.timing.reset_gap_s * NS_PER_S))) & ~at_state
+    dte_s = np.where(gap | at_state, 0.0, (t - np.maximum(t_prev_all[keep], t_seg)) * 1e-9)
+    theta = (g - bias[seg]) * dte_s[:, None]
+    # up direction of each segment's state, then propagated sample by sample within every segment at once
+    ri, pi = col["roll_inst_rad"], col["pitch_inst_rad"]
+    u_state = np.column_stack([-np.sin(pi), np.sin(ri) * np.cos(pi), np.cos(ri) * np.cos(pi)])
+    starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
+    lengths = np.diff(np.r_[starts, n])
+    up = np.empty((n, 3))
+    yaw = np.empty(n)
+    dead = np.zeros(n, dtype=bool)
+    u = u_state[seg[starts]]
+    y = col["yaw_rad"][seg[starts]]
+    dd = np.zeros(len(starts), dtype=bool)
+    for j in range(int(lengths.max())):
+        act = np.flatnonzero(lengths > j)
+        k = starts[act] + j
+        u_new = _rotate_up(u[act], theta[k])
+        u_new /= np.linalg.norm(u_new, axis=1, keepdims=True)
+        r_k = np.arctan2(u_new[:, 1], u_new[:, 2])
+        p_k = np.arctan2(-u_new[:, 0], np.hypot(u_new[:, 1], u_new[:, 2]))
+        w = theta[k]
+        y[act] = y[act] + (w[:, 1] * np.sin(r_k) + w[:, 2] * np.cos(r_k)) / np.maximum(np.cos(p_k), 1e-3)
+        u[act] = u_new
+        dd[act] |= dead_start[k]
+        up[k] = u_new
+        yaw[k] = y[act]
+        dead[k] = dd[act]
+    roll_i = np.arctan2(up[:, 1], up[:, 2])
+    pitch_i = np.arctan2(-up[:, 0], np.hypot(up[:, 1], up[:, 2]))
+    # at a state's own stamp: its output unchanged (no rounding through the up vector)
+    roll_i[at_state] = ri[seg[at_state]]
+    pitch_i[at_state] = pi[seg[at_state]]
+    vib_r = ri - col["roll_rad"]
+    vib_p = pi - col["pitch_rad"]
+    roll = np.arctan2(np.sin(roll_i - vib_r[seg]), np.cos(roll_i - vib_r[seg]))
+    pitch = pitch_i - vib_p[seg]
+    roll[at_state] = col["roll_rad"][seg[at_state]]
+    pitch[at_state] = col["pitch_rad"][seg[at_state]]
+    yaw = np.arctan2(np.sin(yaw), np.cos(yaw))
+    yaw[at_state] = col["yaw_rad"][seg[at_state]]
+    flags = np.where(at_state, sflags[seg], (sflags[seg] & IMU_RATE_FLAGS_KEPT) | np.where(gap, FLAG_GAP, 0))
+    out = [roll, pitch, yaw, col["sigma_roll_rad"][seg], col["sigma_pitch_rad"][seg], col["sigma_yaw_rad"][seg],
+           roll_i, pitch_i]
+    dead &= ~at_state
+    if dead.any():
+        out = [np.where(dead, nan, a) for a in out]
+    return Series(name, t.copy(), *out, flags.astype(np.int64))
+
+
+@dataclass(frozen=True, slots=True)
+class ImuRateAttitude:
+    """One IMU-rate output row (rad): vibration-free and instantaneous roll/pitch, as in :func:`imu_rate_attitude`."""
+
+    t_ns: int
+    roll_rad: float
+    pitch_rad: float
+    roll_inst_rad: float
+    pitch_inst_rad: float
+
+
+class ImuRateOutput:
+    """Streaming form of :func:`imu_rate_attitude` for embedding beside an :class:`Estimator` (same numbers).
+
+    Feed every IMU sample *after* the estimator, with what ``Estimator.feed_imu`` returned for it::
+
+        st = est.feed_imu(t_ns, gyro, accel)
+        att = out.feed(t_ns, gyro, accel, st)   # None before the first state and for rejected samples
+
+    Costs one small rotation per sample; the estimator is not touched.
+    """
+
+    def __init__(self, cfg: EstimatorConfig | None = None, *, R_body_from_imu: np.ndarray | None = None) -> None:
+        self.cfg = cfg = cfg or EstimatorConfig()
+        self._R = np.eye(3) if R_body_from_imu is None else np.asarray(R_body_from_imu, dtype=float)
+        self._g2max = cfg.imu.gyro_range_rad_s**2
+        self._a2max = cfg.imu.accel_range_m_s2**2
+        self._gap_ns = int(round(cfg.timing.max_gap_s * NS_PER_S))
+        self._reset_ns = int(round(cfg.timing.reset_gap_s * NS_PER_S))
+        self._t_last: int | None = None
+        self._state: EstimatorState | None = None
+        self._u = np.zeros((1, 3))
+        self._dead = False
+
+    def feed(self, t_ns: int, gyro_rad_s: Sequence[float], accel_m_s2: Sequence[float],
+             state: EstimatorState | None) -> ImuRateAttitude | None:
+        if state is not None and (self._state is None or state.t_ns >= self._state.t_ns):
+            self._state = state
+            r, p = state.roll_inst_rad, state.pitch_inst_rad
+            self._u = np.array([[-math.sin(p), math.sin(r) * math.cos(p), math.cos(r) * math.cos(p)]])
+            self._dead = False
+        g = np.asarray(gyro_rad_s, dtype=float)
+        a = np.asarray(accel_m_s2, dtype=float)
+        g2, a2 = float(g @ g), float(a @ a)
+        if not (g2 <= self._g2max and a2 <= self._a2max) or (self._t_last is not None and t_ns <= self._t_last):
+            return None
+        t_prev = t_ns if self._t_last is None else self._t_last
+        self._t_last = int(t_ns)
+        st = self._state
+        if st is None or st.t_ns > t_ns:
+            return None
+        if t_ns == st.t_ns:
+            return ImuRateAttitude(int(t_ns), st.roll_rad, st.pitch_rad, st.roll_inst_rad, st.pitch_inst_rad)
+        if t_ns - t_prev > self._reset_ns:
+            self._dead = True
+        if t_ns - t_prev <= self._gap_ns:
+            th = (self._R @ g - np.asarray(st.gyro_bias_rad_s)) * ((t_ns - max(t_prev, st.t_ns)) * 1e-9)
+            u = _rotate_up(self._u, th[None, :])
+            self._u = u / np.linalg.norm(u)
+        if self._dead:
+            return ImuRateAttitude(int(t_ns), math.nan, math.nan, math.nan, math.nan)
+        ux, uy, uz = self._u[0].tolist()
+        ri, pi = math.atan2(uy, uz), math.atan2(-ux, math.hypot(uy, uz))
+        r = wrap_angle_rad(ri - (st.roll_inst_rad - st.roll_rad))
+        return ImuRateAttitude(int(t_ns), r, pi - (st.pitch_inst_rad - st.pitch_rad), ri, pi)
+
+
+# -------------------------------------------------------------------------------------------------------------
 # Synthetic scenario (known truth, no images)
 # -------------------------------------------------------------------------------------------------------------
 
@@ -529,6 +749,7 @@ def interp_at(series_t_ns: np.ndarray, values: np.ndarray, t_ns: np.ndarray) -> 
     return out
 
 
-__all__ = ["ESTIMATORS", "FLAG_GAP", "ChainLevel", "ImuArrays", "OfflineResult", "Series", "SyntheticScenario",
-           "accel_gravity_windows", "chain_level", "interp_at", "level_chain", "levelled_offline", "relevel_chain",
-           "run_all", "run_filter", "smoothed_series", "states_series", "synthetic_scenario", "vision_series"]
+__all__ = ["ESTIMATORS", "FLAG_GAP", "IMU_RATE_FLAGS_KEPT", "ChainLevel", "ImuArrays", "ImuRateAttitude",
+           "ImuRateOutput", "OfflineResult", "Series", "SyntheticScenario", "accel_gravity_windows", "chain_level",
+           "imu_rate_attitude", "interp_at", "level_chain", "levelled_offline", "relevel_chain", "run_all",
+           "run_filter", "smoothed_series", "states_series", "synthetic_scenario", "vision_series"]
