@@ -26,6 +26,11 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+try:  # optional compiler of the per-step kernels (the same source runs uncompiled without it)
+    import numba as _numba
+except ImportError:  # pragma: no cover - exercised only where numba is not installed
+    _numba = None
+
 from fusion.config import EstimatorConfig, Vibration
 from fusion.models import BX, BY, BZ, N_STATE, PITCH, ROLL
 
@@ -34,29 +39,31 @@ MAX_PITCH_RAD = math.radians(85.0)
 level (both are singular at 90 deg, where roll is undefined); the mean propagation itself is exact."""
 _EYE = np.eye(N_STATE)
 _ZEROS = np.zeros((N_STATE, N_STATE))
-_EYE_ROWS = tuple(tuple(r) for r in _EYE.tolist())
 _H_MIN = math.cos(MAX_PITCH_RAD)
 _Q_CACHE: tuple[object, float, float, float] = (None, 0.0, 0.0, 0.0)
 """(config, gyro + attitude noise density^2, bias random-walk density^2, scale noise density^2) of the last
-:func:`predict` call."""
+:func:`_predict_step` call."""
+JIT = _numba is not None
+"""Whether the per-step kernels (:func:`_transition_kernel`, :func:`_predict_kernel`) are compiled by numba."""
 
 
-def _transition_rows(x: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float,
-                     ) -> tuple[list[float], list[float], list[float], float]:
-    """Propagated state (list) and the two non-trivial rows of ``F`` (roll and pitch; the other rows are those
-    of the identity), in plain floats (a few hundred float operations: cheaper than small numpy arrays), and
-    the squared rotation angle of the step."""
-    return _transition_rows_list(x.tolist(), gyro_rad_s, dt_s)
+def _jit(fn):  # type: ignore[no-untyped-def]
+    """``numba.njit(cache=True)`` of ``fn`` when numba is installed, else ``fn`` itself (the same source: the
+    reference the compiled kernel is tested against; about 3x slower than the pre-numba code)."""
+    return _numba.njit(cache=True)(fn) if _numba is not None else fn
 
 
-def _transition_rows_list(xl: list[float], gyro_rad_s: tuple[float, float, float], dt_s: float,
-                          ) -> tuple[list[float], list[float], list[float], float]:
-    """:func:`_transition_rows` of a state given as a list of floats (``xl`` is not modified)."""
-    xl = list(xl)
-    roll, pitch = xl[ROLL], xl[PITCH]
-    tx = (gyro_rad_s[0] - xl[BX]) * dt_s
-    ty = (gyro_rad_s[1] - xl[BY]) * dt_s
-    tz = (gyro_rad_s[2] - xl[BZ]) * dt_s
+@_jit
+def _transition_kernel(x: np.ndarray, gx: float, gy: float, gz: float, dt_s: float,
+                       ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Propagated state ``x_next`` (new array), ``F = d x_next / d x`` (the identity but for the roll and pitch
+    rows) and the squared rotation angle of the step (see :func:`transition`). Scalar arithmetic (compiled
+    by numba when available)."""
+    xn = x.copy()
+    roll, pitch = x[ROLL], x[PITCH]
+    tx = (gx - x[BX]) * dt_s
+    ty = (gy - x[BY]) * dt_s
+    tz = (gz - x[BZ]) * dt_s
     a2 = tx * tx + ty * ty + tz * tz
     if a2 < 1e-12:
         c1, c2, d2 = 1.0 - a2 / 6.0, 0.5 - a2 / 24.0, 1.0 / 6.0 - a2 / 120.0
@@ -77,8 +84,8 @@ def _transition_rows_list(xl: list[float], gyro_rad_s: tuple[float, float, float
     uz = m20 * u0 + m21 * u1 + m22 * u2
     h2 = uy * uy + uz * uz
     h = math.sqrt(h2)
-    xl[ROLL] = math.atan2(uy, uz)
-    xl[PITCH] = math.atan2(-ux, h)
+    xn[ROLL] = math.atan2(uy, uz)
+    xn[PITCH] = math.atan2(-ux, h)
     he = max(h, _H_MIN)
     he2 = he * he
     n2 = ux * ux + h2
@@ -92,10 +99,11 @@ def _transition_rows_list(xl: list[float], gyro_rad_s: tuple[float, float, float
     # d up / d(roll, pitch) of the old up direction
     dr0, dr1, dr2 = 0.0, cr * cp, -sr * cp
     dp0, dp1, dp2 = -cp, -sr * sp, -cr * sp
-    f00 = ar0 * dr0 + ar1 * dr1 + ar2 * dr2
-    f01 = ar0 * dp0 + ar1 * dp1 + ar2 * dp2
-    f10 = ap0 * dr0 + ap1 * dr1 + ap2 * dr2
-    f11 = ap0 * dp0 + ap1 * dp1 + ap2 * dp2
+    F = np.eye(N_STATE)
+    F[ROLL, ROLL] = ar0 * dr0 + ar1 * dr1 + ar2 * dr2
+    F[ROLL, PITCH] = ar0 * dp0 + ar1 * dp1 + ar2 * dp2
+    F[PITCH, ROLL] = ap0 * dr0 + ap1 * dr1 + ap2 * dr2
+    F[PITCH, PITCH] = ap0 * dp0 + ap1 * dp1 + ap2 * dp2
     # biases: d up_new / d b = -dt M [u]x Jl(theta), Jl = I + c2 [t]x + d2 (t t^T - a2 I); a^T [u]x = (a x u)^T
     br0, br1, br2 = ar1 * u2 - ar2 * u1, ar2 * u0 - ar0 * u2, ar0 * u1 - ar1 * u0
     bp0, bp1, bp2 = ap1 * u2 - ap2 * u1, ap2 * u0 - ap0 * u2, ap0 * u1 - ap1 * u0
@@ -104,11 +112,50 @@ def _transition_rows_list(xl: list[float], gyro_rad_s: tuple[float, float, float
     l10, l11, l12 = d2 * ty * tx + c2 * tz, g + d2 * ty * ty, d2 * ty * tz - c2 * tx
     l20, l21, l22 = d2 * tz * tx - c2 * ty, d2 * tz * ty + c2 * tx, g + d2 * tz * tz
     k = -dt_s
-    row_r = [f00, f01, k * (br0 * l00 + br1 * l10 + br2 * l20), k * (br0 * l01 + br1 * l11 + br2 * l21),
-             k * (br0 * l02 + br1 * l12 + br2 * l22), 0.0, 0.0]
-    row_p = [f10, f11, k * (bp0 * l00 + bp1 * l10 + bp2 * l20), k * (bp0 * l01 + bp1 * l11 + bp2 * l21),
-             k * (bp0 * l02 + bp1 * l12 + bp2 * l22), 0.0, 0.0]
-    return xl, row_r, row_p, a2
+    F[ROLL, BX] = k * (br0 * l00 + br1 * l10 + br2 * l20)
+    F[ROLL, BY] = k * (br0 * l01 + br1 * l11 + br2 * l21)
+    F[ROLL, BZ] = k * (br0 * l02 + br1 * l12 + br2 * l22)
+    F[PITCH, BX] = k * (bp0 * l00 + bp1 * l10 + bp2 * l20)
+    F[PITCH, BY] = k * (bp0 * l01 + bp1 * l11 + bp2 * l21)
+    F[PITCH, BZ] = k * (bp0 * l02 + bp1 * l12 + bp2 * l22)
+    return xn, F, a2
+
+
+@_jit
+def _predict_kernel(x: np.ndarray, P: np.ndarray, gx: float, gy: float, gz: float, dt_s: float, q_att: float,
+                    q_bias: float, q_scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """One prediction in one call: ``(x_pred, P_pred, F, rate_roll, rate_pitch)``, ``P_pred = F P F^T + Q``
+    (:func:`process_noise`, with the densities squared: ``q_att`` gyro + attitude, ``q_bias`` bias random
+    walk, ``q_scale`` scale noise) and the step's mean roll/pitch rates ``(x_pred - x) / dt`` (rad/s).
+    ``F`` differs from the identity only in its roll and pitch rows and only in the first ``BZ + 1``
+    columns, so ``F P F^T`` is written out for those (the same sums as the matrix product)."""
+    xn, F, rot2 = _transition_kernel(x, gx, gy, gz, dt_s)
+    nb = BZ + 1
+    FP = P.copy()  # F P: rows other than roll and pitch are those of P
+    for i in (ROLL, PITCH):
+        for j in range(N_STATE):
+            s = 0.0
+            for m in range(nb):
+                s += F[i, m] * P[m, j]
+            FP[i, j] = s
+    Pn = FP.copy()  # (F P) F^T: columns other than roll and pitch are those of F P
+    for i in range(N_STATE):
+        for j in (ROLL, PITCH):
+            s = 0.0
+            for m in range(nb):
+                s += FP[i, m] * F[j, m]
+            Pn[i, j] = s
+    # Q is diagonal (see process_noise): added in place
+    pc = max(-MAX_PITCH_RAD, min(MAX_PITCH_RAD, x[PITCH]))
+    tp = math.tan(pc)
+    n2 = q_att * dt_s + q_scale * rot2 / dt_s  # rot2 = |omega dt|^2
+    b2 = q_bias * dt_s
+    Pn[ROLL, ROLL] += n2 * (1.0 + tp * tp)
+    Pn[PITCH, PITCH] += n2
+    Pn[BX, BX] += b2
+    Pn[BY, BY] += b2
+    Pn[BZ, BZ] += b2
+    return xn, Pn, F, (xn[ROLL] - x[ROLL]) / dt_s, (xn[PITCH] - x[PITCH]) / dt_s
 
 
 def transition(x: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -123,11 +170,9 @@ def transition(x: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: floa
 
     Returns ``(x_next, F)`` with ``F = d x_next / d x`` (exact analytic Jacobian of this map).
     """
-    xl, row_r, row_p, _ = _transition_rows(x, gyro_rad_s, dt_s)
-    F = _EYE.copy()
-    F[ROLL] = row_r
-    F[PITCH] = row_p
-    return np.array(xl), F
+    xn, F, _ = _transition_kernel(np.ascontiguousarray(x, dtype=float), float(gyro_rad_s[0]), float(gyro_rad_s[1]),
+                                  float(gyro_rad_s[2]), float(dt_s))
+    return xn, F
 
 
 def process_noise(x: np.ndarray, dt_s: float, cfg: EstimatorConfig,
@@ -149,36 +194,31 @@ def process_noise(x: np.ndarray, dt_s: float, cfg: EstimatorConfig,
 
 def predict(x: np.ndarray, P: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float,
             cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One EKF prediction: ``(x_pred, P_pred, F)``."""
-    xl, Pn, F = _predict_list(x.tolist(), P, gyro_rad_s, dt_s, cfg)
-    return np.array(xl), Pn, F
+    """One EKF prediction: ``(x_pred, P_pred, F)``, ``P_pred = F P F^T + process_noise(...)``."""
+    xn, Pn, F, _, _ = _predict_step(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(P, dtype=float),
+                                    (float(gyro_rad_s[0]), float(gyro_rad_s[1]), float(gyro_rad_s[2])),
+                                    float(dt_s), cfg)
+    return xn, Pn, F
 
 
 def _predict_list(x0: list[float], P: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float,
                   cfg: EstimatorConfig) -> tuple[list[float], np.ndarray, np.ndarray]:
-    """:func:`predict` with the state as a list of floats in and out (the estimator's fast path; the same
-    arithmetic, so the same numbers)."""
-    x0_pitch = x0[PITCH]
-    xl, row_r, row_p, rot2 = _transition_rows_list(x0, gyro_rad_s, dt_s)
-    F = _EYE.copy()  # copy + two row writes: about half the cost of building F from nested lists
-    F[ROLL] = row_r
-    F[PITCH] = row_p
-    Pn = F @ P @ F.T
-    # Q is diagonal (see process_noise): add it in place
+    """:func:`predict` with the state as a list of floats in and out (the same kernel, so the same numbers)."""
+    xn, Pn, F = predict(np.array(x0, dtype=float), P, gyro_rad_s, dt_s, cfg)
+    return xn.tolist(), Pn, F
+
+
+def _predict_step(x: np.ndarray, P: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float,
+                  cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """The estimator's prediction: :func:`_predict_kernel` with the configuration's noise densities (cached);
+    ``x``/``P`` float64 arrays, gyro and ``dt_s`` floats. Returns ``(x_pred, P_pred, F, rate_roll_rad_s,
+    rate_pitch_rad_s)``."""
     global _Q_CACHE
-    if _Q_CACHE[0] is not cfg:
-        _Q_CACHE = (cfg, cfg.imu.gyro_noise_rad_s_rthz**2 + cfg.attitude_process_rad_s_rthz**2,
-                    cfg.imu.gyro_bias_rw_rad_s2_rthz**2, cfg.imu.gyro_scale_noise_rthz**2)
-    pc = max(-MAX_PITCH_RAD, min(MAX_PITCH_RAD, x0_pitch))
-    tp = math.tan(pc)
-    n2 = _Q_CACHE[1] * dt_s + _Q_CACHE[3] * rot2 / dt_s  # rot2 = |omega dt|^2
-    b2 = _Q_CACHE[2] * dt_s
-    Pn[ROLL, ROLL] += n2 * (1.0 + tp * tp)
-    Pn[PITCH, PITCH] += n2
-    Pn[BX, BX] += b2
-    Pn[BY, BY] += b2
-    Pn[BZ, BZ] += b2
-    return xl, Pn, F
+    q = _Q_CACHE
+    if q[0] is not cfg:
+        q = _Q_CACHE = (cfg, cfg.imu.gyro_noise_rad_s_rthz**2 + cfg.attitude_process_rad_s_rthz**2,
+                        cfg.imu.gyro_bias_rw_rad_s2_rthz**2, cfg.imu.gyro_scale_noise_rthz**2)
+    return _predict_kernel(x, P, gyro_rad_s[0], gyro_rad_s[1], gyro_rad_s[2], dt_s, q[1], q[2], q[3])
 
 
 def update(x: np.ndarray, P: np.ndarray, innov: np.ndarray, H: np.ndarray, R: np.ndarray,

@@ -214,12 +214,8 @@ def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
              count: dict[str, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Run one filter step (pure apart from writing results into ``step``): predict, then zero-rate,
     accelerometer and vision updates. ``count`` (first run only) receives counter increments."""
-    x0 = x.tolist()
-    dt_s = step.dt_s
-    xl, P_pred, F = ekf._predict_list(x0, P, step.gyro, dt_s, cfg)  # = ekf.predict with lists (same numbers)
-    x_pred = np.array(xl)
-    step.rate_roll = (xl[ROLL] - x0[ROLL]) / dt_s
-    step.rate_pitch = (xl[PITCH] - x0[PITCH]) / dt_s
+    # = ekf.predict (the same kernel), plus the step's roll/pitch rates
+    x_pred, P_pred, F, step.rate_roll, step.rate_pitch = ekf._predict_step(x, P, step.gyro, step.dt_s, cfg)
     if step.extra_var == 0.0 and step.zupt is None and step.accel is None and not step.visions:
         # prediction only (most steps): nothing below applies; the prediction of an SPD P is SPD
         step.x_pred, step.P_pred, step.F = x_pred, P_pred, F

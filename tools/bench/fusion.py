@@ -153,13 +153,27 @@ def throughput(n_samples: int = 60_000, imu_hz: float = 200.0) -> dict[str, Any]
         fn()
         return n / max(time.process_time() - c0, 1e-9), n / max(time.perf_counter() - w0, 1e-9)
 
+    from fusion import ekf
+
     def ours() -> None:
         est = Estimator()
         f = est.feed_imu
         for i in range(n):
             f(t[i], g[i], a[i])
 
-    out["fieldroll_cpu_samples_s"], out["fieldroll_wall_samples_s"] = timed(ours)
+    # one-time costs first, reported apart from the steady-state rate: the first 5 s of samples through a
+    # fresh Estimator (in the first call of a process this loads the compiled kernels from numba's cache, or
+    # compiles them in a fresh clone)
+    c0 = time.process_time()
+    est0 = Estimator()
+    for i in range(min(n, int(5 * imu_hz))):
+        est0.feed_imu(t[i], g[i], a[i])
+    out["fieldroll_warmup_cpu_s"] = time.process_time() - c0
+    out["fieldroll_jit"] = ekf.JIT
+    runs = [timed(ours) for _ in range(3)]
+    out["fieldroll_cpu_samples_s_runs"] = [r[0] for r in runs]
+    out["fieldroll_cpu_samples_s"] = sorted(r[0] for r in runs)[1]  # median of 3
+    out["fieldroll_wall_samples_s"] = sorted(r[1] for r in runs)[1]
     try:
         import imufusion
 
