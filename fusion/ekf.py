@@ -47,13 +47,13 @@ JIT = _numba is not None
 """Whether the per-step kernels (:func:`_transition_kernel`, :func:`_predict_kernel`) are compiled by numba."""
 
 
-def _jit(fn):  # type: ignore[no-untyped-def]
+def compiled(fn):  # type: ignore[no-untyped-def]
     """``numba.njit(cache=True)`` of ``fn`` when numba is installed, else ``fn`` itself (the same source: the
     reference the compiled kernel is tested against; about 3x slower than the pre-numba code)."""
     return _numba.njit(cache=True)(fn) if _numba is not None else fn
 
 
-@_jit
+@compiled
 def _transition_kernel(x: np.ndarray, gx: float, gy: float, gz: float, dt_s: float,
                        ) -> tuple[np.ndarray, np.ndarray, float]:
     """Propagated state ``x_next`` (new array), ``F = d x_next / d x`` (the identity but for the roll and pitch
@@ -121,7 +121,7 @@ def _transition_kernel(x: np.ndarray, gx: float, gy: float, gz: float, dt_s: flo
     return xn, F, a2
 
 
-@_jit
+@compiled
 def _predict_kernel(x: np.ndarray, P: np.ndarray, gx: float, gy: float, gz: float, dt_s: float, q_att: float,
                     q_bias: float, q_scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
     """One prediction in one call: ``(x_pred, P_pred, F, rate_roll, rate_pitch)``, ``P_pred = F P F^T + Q``

@@ -83,6 +83,49 @@ def _compose_exp(Q: tuple[float, ...], tx: float, ty: float, tz: float) -> tuple
             q6 * r0 + q7 * r3 + q8 * r6, q6 * r1 + q7 * r4 + q8 * r7, q6 * r2 + q7 * r5 + q8 * r8)
 
 
+_wrap_angle = ekf.compiled(wrap_angle_rad)
+
+
+@ekf.compiled
+def _output_kernel(t_ns: int, x: np.ndarray, P: np.ndarray, gx: float, gy: float, gz: float, dt_s: float,
+                   yaw_rad: float, yaw_var_rad2: float, yaw_q: float, band_s: np.ndarray, band_M: np.ndarray,
+                   band_var_rad2: float, rate_roll: float, rate_pitch: float, advance: bool, band_step: bool,
+                   flags: int) -> tuple:  # type: ignore[type-arg]
+    """The numbers of one output (compiled with :mod:`fusion.ekf`'s kernels when numba is available).
+
+    With ``advance`` the relative yaw is integrated over the step (``dt_s``, mean body rate ``g - b`` with the
+    posterior bias) and its variance grows by the z-bias uncertainty and the gyro noise (``yaw_q``); with
+    ``band_step`` the band model runs one step in place on ``band_s`` (``[s; z] <- M_step [s; z]``, the last
+    row: the step's Euler roll/pitch rates in, the vibration angles out). The vibration is the last row of
+    ``band_s`` (zero after a gap or when the band model is off). Returns the first 15 fields of
+    :class:`EstimatorState` (``t_ns`` .. ``flags``) and the yaw variance."""
+    roll, pitch = x[ROLL], x[PITCH]
+    bx, by, bz = x[BX], x[BY], x[BZ]
+    p, q, r = gx - bx, gy - by, gz - bz
+    if advance:
+        cr, sr = math.cos(roll), math.sin(roll)
+        cp = math.cos(pitch)
+        yaw_rad = _wrap_angle(yaw_rad + dt_s * (q * sr + r * cr) / max(cp, 1e-3))
+        yaw_var_rad2 += P[BZ, BZ] * dt_s * dt_s + yaw_q * dt_s
+    last = band_s.shape[0] - 1
+    if band_step:
+        band_s[last, 0] = rate_roll
+        band_s[last, 1] = rate_pitch
+        s_new = np.empty_like(band_s)
+        for i in range(last + 1):
+            for j in range(2):
+                acc = 0.0
+                for k in range(last + 1):
+                    acc += band_M[i, k] * band_s[k, j]
+                s_new[i, j] = acc
+        band_s[:, :] = s_new
+    vr, vp = band_s[last, 0], band_s[last, 1]
+    var_r, var_p = P[ROLL, ROLL], P[PITCH, PITCH]
+    return (t_ns, roll - vr, pitch - vp, yaw_rad, math.sqrt(var_r + band_var_rad2), math.sqrt(var_p + band_var_rad2),
+            math.sqrt(yaw_var_rad2), roll, pitch, math.sqrt(var_r), math.sqrt(var_p), (bx, by, bz), x[C],
+            (p, q, r), flags, yaw_var_rad2)
+
+
 def flag_names(flags: int) -> list[str]:
     """Names of the bits set in ``flags``."""
     return [name for bit, name in FLAG_NAMES.items() if flags & bit]
@@ -348,7 +391,10 @@ class Estimator:
         self._a2max = cfg.imu.accel_range_m_s2**2
         self._band = ekf.band_model(cfg.vibration, t.filter_period_s) if cfg.vibration.enabled else None
         self._band_var = self._band.vibration_var_rad2() if self._band is not None else 0.0
-        self._band_M = self._band.M_step if self._band is not None else None
+        # the kernel takes arrays either way: without the band model a zero state whose vibration stays 0
+        self._band_on = self._band is not None
+        self._band_M = self._band.M_step if self._band is not None else np.zeros((1, 1))
+        self._band_M.setflags(write=False)  # (M_step is read-only: one compiled signature)
         self._yaw_q = cfg.imu.gyro_noise_rad_s_rthz**2
         self._acc_period_s = cfg.accel.period_s
         self._count = dict.fromkeys(_COUNTER_NAMES, 0)
@@ -404,8 +450,8 @@ class Estimator:
         self._vision_rejections = 0
         self._yaw = 0.0
         self._yaw_var = 0.0
-        self._band_s = np.zeros((self._band.n + 1, 2)) if self._band is not None else None
-        self._vib = (0.0, 0.0)
+        # band model state with the vibration angles in its last row (see _output_kernel)
+        self._band_s = np.zeros((self._band.n + 1 if self._band is not None else 1, 2))
 
     # -- inputs ----------------------------------------------------------------------------------------------
     def feed_imu(self, t_ns: int, gyro_rad_s: object, accel_m_s2: object) -> EstimatorState | None:
@@ -569,8 +615,7 @@ class Estimator:
 
     def _emit_initial(self, t_ns: int) -> EstimatorState:
         assert self._x is not None and self._P is not None
-        st = self._make_state(t_ns, self._x.tolist(), self._P, FLAG_INITIALISING | self._pending_flags,
-                              (0.0, 0.0, 0.0))
+        st = self._make_state(t_ns, FLAG_INITIALISING | self._pending_flags, (0.0, 0.0, 0.0))
         self._pending_flags = 0
         return st
 
@@ -775,36 +820,25 @@ class Estimator:
             steps.popleft()
         if self.store_history:
             self._store(step)
-        self._count["steps"] += 1
-        xl = x.tolist()
-        self._bias = (xl[BX], xl[BY], xl[BZ])
-        # yaw (relative, unobserved) and its sigma from the z bias uncertainty
-        roll, pitch = xl[ROLL], xl[PITCH]
-        cr, sr = math.cos(roll), math.sin(roll)
-        cp = math.cos(pitch)
-        gyro = step.gyro
-        dt = step.dt_s
-        q = gyro[1] - xl[BY]
-        r = gyro[2] - xl[BZ]
-        self._yaw = wrap_angle_rad(self._yaw + dt * (q * sr + r * cr) / max(cp, 1e-3))
-        self._yaw_var += float(P[BZ, BZ]) * dt * dt + self._yaw_q * dt
-        if self.store_history:
-            if step.idx < len(self._hist_yaw):
-                self._hist_yaw[step.idx] = (self._yaw, self._yaw_var)
-            else:
-                self._hist_yaw.append((self._yaw, self._yaw_var))
-        S = self._band_s
-        if S is not None:
-            if band:
-                S[-1] = (step.rate_roll, step.rate_pitch)  # the last row: the measurement in, the vibration out
-                S = self._band_M @ S
-                self._band_s = S
-                self._vib = tuple(S[-1].tolist())  # type: ignore[assignment]
-            else:
-                self._vib = (0.0, 0.0)
+        cnt = self._count
+        cnt["steps"] += 1
         flags = step.flags | self._pending_flags
         self._pending_flags = 0
-        st = self._make_state(step.t_ns, xl, P, flags, (gyro[0] - xl[BX], q, r))
+        gyro = step.gyro
+        o = _output_kernel(step.t_ns, x, P, gyro[0], gyro[1], gyro[2], step.dt_s, self._yaw, self._yaw_var,
+                           self._yaw_q, self._band_s, self._band_M, self._band_var, step.rate_roll, step.rate_pitch,
+                           True, band and self._band_on, flags)
+        self._yaw = o[3]
+        self._yaw_var = o[15]
+        self._bias = o[11]
+        if self.store_history:
+            if step.idx < len(self._hist_yaw):
+                self._hist_yaw[step.idx] = (o[3], o[15])
+            else:
+                self._hist_yaw.append((o[3], o[15]))
+        # tuple.__new__ directly: the same NamedTuples without the generated __new__'s argument binding; the
+        # counter dict's insertion order is Counters._fields (dict.fromkeys)
+        st = _tuple_new(EstimatorState, o[:15] + (_tuple_new(Counters, cnt.values()),))
         self._last_state = st
         return st
 
@@ -873,19 +907,12 @@ class Estimator:
             for row, v in zip(rows, vals, strict=True):
                 row.append(v)  # type: ignore[attr-defined]
 
-    def _make_state(self, t_ns: int, xl: list[float], P: np.ndarray, flags: int,
-                    rate: tuple[float, float, float]) -> EstimatorState:
-        vr, vp = self._vib
-        var_r, var_p = float(P[ROLL, ROLL]), float(P[PITCH, PITCH])
-        bv = self._band_var
-        roll, pitch = xl[ROLL], xl[PITCH]
-        # tuple.__new__ directly: the same NamedTuples without the generated __new__'s argument binding (this
-        # runs at every filter step); the counter dict's insertion order is Counters._fields (dict.fromkeys)
-        return _tuple_new(EstimatorState, (
-            int(t_ns), roll - vr, pitch - vp, self._yaw, math.sqrt(var_r + bv), math.sqrt(var_p + bv),
-            math.sqrt(self._yaw_var), roll, pitch, math.sqrt(var_r), math.sqrt(var_p), (xl[BX], xl[BY], xl[BZ]),
-            xl[C], rate, int(flags), _tuple_new(Counters, self._count.values()),
-        ))
+    def _make_state(self, t_ns: int, flags: int, rate: tuple[float, float, float]) -> EstimatorState:
+        """Output of the current posterior without advancing anything (snapshot, levelling), rate given."""
+        x, P = self._x, self._P
+        o = _output_kernel(int(t_ns), x, P, 0.0, 0.0, 0.0, 0.0, self._yaw, self._yaw_var, self._yaw_q,
+                           self._band_s, self._band_M, self._band_var, 0.0, 0.0, False, False, int(flags))
+        return _tuple_new(EstimatorState, o[:13] + (rate, o[14], _tuple_new(Counters, self._count.values())))
 
     # -- outputs ---------------------------------------------------------------------------------------------
     @property
@@ -899,7 +926,7 @@ class Estimator:
                                   (nan, nan, nan), nan, (nan, nan, nan), FLAG_INITIALISING | self._pending_flags,
                                   Counters(**self._count))
         rate = self._last_state.rate_rad_s if self._last_state is not None else (0.0, 0.0, 0.0)
-        return self._make_state(int(self._t_last_ns or 0), self._x.tolist(), self._P, 0, rate)
+        return self._make_state(int(self._t_last_ns or 0), 0, rate)
 
     @property
     def counters(self) -> Counters:
