@@ -251,25 +251,46 @@ def update(x: np.ndarray, P: np.ndarray, innov: np.ndarray, H: np.ndarray, R: np
     return xn, Pn, float(y @ Sinv @ y)
 
 
+@compiled
 def _update_roll_pitch(x: np.ndarray, P: np.ndarray, y0: float, y1: float, var_rad2: float,
                        ) -> tuple[np.ndarray, np.ndarray, float]:
     """:func:`update` for ``H`` selecting (roll, pitch) (:func:`fusion.models.accel_tilt`) and ``R = var I``:
-    the same Joseph-form update with the 2x2 innovation covariance inverted in plain floats (fewer numpy
-    calls; equal to :func:`update` up to rounding order). Same contract: ``(x, P, nan)`` when ``S`` is not
-    positive definite or anything is not finite."""
-    (p00, p01), (p10, p11) = P[:2, :2].tolist()
+    the same Joseph-form update with the 2x2 innovation covariance inverted in plain floats and the products
+    written out for that ``H`` (a compiled kernel; equal to :func:`update` up to rounding order). Same
+    contract: ``(x, P, nan)`` (the same objects) when ``S`` is not positive definite or anything is not
+    finite."""
+    p00, p01, p10, p11 = P[0, 0], P[0, 1], P[1, 0], P[1, 1]
     s00, s01, s10, s11 = p00 + var_rad2, p01, p10, p11 + var_rad2
     det = s00 * s11 - s01 * s10
     if not (s00 > 0.0 and det > 0.0 and math.isfinite(det + y0 + y1)):
         return x, P, math.nan
     i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
-    K = P[:, :2] @ np.array(((i00, i01), (i10, i11)))
-    xn = x + K @ np.array((y0, y1))
-    IKH = _EYE.copy()
-    IKH[:, :2] -= K
-    Pn = IKH @ P @ IKH.T + (K * var_rad2) @ K.T
-    Pn = 0.5 * (Pn + Pn.T)
-    if not math.isfinite(float(xn.sum()) + float(Pn.sum())):
+    n = P.shape[0]
+    K = np.empty((n, 2))  # P H^T S^-1
+    xn = np.empty(n)
+    for i in range(n):
+        K[i, 0] = P[i, 0] * i00 + P[i, 1] * i10
+        K[i, 1] = P[i, 0] * i01 + P[i, 1] * i11
+        xn[i] = x[i] + (K[i, 0] * y0 + K[i, 1] * y1)
+    A = np.empty((n, n))  # (I - K H) P
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = P[i, j] - (K[i, 0] * P[0, j] + K[i, 1] * P[1, j])
+    Pn = np.empty((n, n))  # A (I - K H)^T + K R K^T
+    for i in range(n):
+        for j in range(n):
+            Pn[i, j] = (A[i, j] - (A[i, 0] * K[j, 0] + A[i, 1] * K[j, 1])
+                        + (K[i, 0] * var_rad2 * K[j, 0] + K[i, 1] * var_rad2 * K[j, 1]))
+    total = 0.0
+    for i in range(n):
+        total += xn[i]
+        for j in range(i):
+            v = 0.5 * (Pn[i, j] + Pn[j, i])
+            Pn[i, j] = v
+            Pn[j, i] = v
+            total += v
+        total += Pn[i, i]
+    if not math.isfinite(total):
         return x, P, math.nan
     return xn, Pn, y0 * (i00 * y0 + i10 * y1) + y1 * (i01 * y0 + i11 * y1)
 
