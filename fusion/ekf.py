@@ -3,9 +3,10 @@
 * :func:`transition` / :func:`predict`: gyro-driven propagation as a rotation: the body-frame up direction
   is rotated by the step's rotation vector (exact for any rate and attitude: headland turns, a handheld IMU
   tumbling through pitch +-90 deg) and roll/pitch are read back; to first order this is the Z-Y-X Euler
-  kinematics of :func:`fusion.conventions.euler_rates`. Plain-float arithmetic (the filter step runs at
-  50 Hz and small numpy arrays cost more than the arithmetic). The gyro is a *control input*; its white
-  noise and the bias random walk are the process noise.
+  kinematics of :func:`fusion.conventions.euler_rates`. The per-step work (transition, covariance
+  prediction, the accelerometer's roll/pitch update) is written as scalar kernels compiled by numba
+  (:func:`compiled`; at 50 Hz small numpy calls cost more than their arithmetic). The gyro is a *control
+  input*; its white noise and the bias random walk are the process noise.
 * :func:`update`: Kalman update in Joseph form, symmetrised, with the normalised innovation squared (NIS);
   never raises: an innovation covariance that is not positive definite returns the prior and NIS NaN.
   :func:`repair_covariance` floors eigenvalues.
@@ -21,15 +22,18 @@ used at run time because (1) its ``update`` with a 1-D ``z`` silently turns the 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 
-try:  # optional compiler of the per-step kernels (the same source runs uncompiled without it)
+try:  # compiler of the per-step kernels (a dependency; the same source runs uncompiled without it)
     import numba as _numba
 except ImportError:  # pragma: no cover - exercised only where numba is not installed
     _numba = None
+    warnings.warn("numba is not installed: fusion's per-step kernels run as plain Python (about 40,000 instead "
+                  "of more than 200,000 IMU samples/s)", RuntimeWarning, stacklevel=2)
 
 from fusion.config import EstimatorConfig, Vibration
 from fusion.models import BX, BY, BZ, N_STATE, PITCH, ROLL
@@ -43,13 +47,18 @@ _H_MIN = math.cos(MAX_PITCH_RAD)
 _Q_CACHE: tuple[object, float, float, float] = (None, 0.0, 0.0, 0.0)
 """(config, gyro + attitude noise density^2, bias random-walk density^2, scale noise density^2) of the last
 :func:`_predict_step` call."""
-JIT = _numba is not None
-"""Whether the per-step kernels (:func:`_transition_kernel`, :func:`_predict_kernel`) are compiled by numba."""
+JIT = _numba is not None and not _numba.config.DISABLE_JIT
+"""Whether the per-step kernels (:func:`compiled`) are compiled by numba (not when it is missing or when
+``NUMBA_DISABLE_JIT=1``)."""
 
 
 def compiled(fn):  # type: ignore[no-untyped-def]
-    """``numba.njit(cache=True)`` of ``fn`` when numba is installed, else ``fn`` itself (the same source: the
-    reference the compiled kernel is tested against; about 3x slower than the pre-numba code)."""
+    """``numba.njit(cache=True)(fn)`` when numba is installed, else ``fn`` itself: one source for both (the
+    uncompiled function, ``.py_func``, is the reference the tests compare the compiled one with). Kernels take
+    float64 arrays and floats and return new arrays (the estimator's output kernel also steps the band-model
+    state in place); the machine code is cached next to the source
+    (``__pycache__``), so a fresh checkout compiles once (a few seconds) and later processes load it
+    (about 0.1 s, at the first filter step)."""
     return _numba.njit(cache=True)(fn) if _numba is not None else fn
 
 
