@@ -58,7 +58,11 @@ def compiled(fn):  # type: ignore[no-untyped-def]
     float64 arrays and floats and return new arrays (the estimator's output kernel also steps the band-model
     state in place); the machine code is cached next to the source
     (``__pycache__``), so a fresh checkout compiles once (a few seconds) and later processes load it
-    (about 0.1 s, at the first filter step)."""
+    (about 0.1 s, at the first filter step). numba's cache is invalidated by changes to the kernel's own
+    source file only, not by changes to what it took from other modules at compile time (the state indices
+    of :mod:`fusion.models`, :func:`fusion.conventions.wrap_angle_rad`): ``tests/test_fusion_throughput.py``
+    compares every compiled kernel with its source and fails on such a stale cache (delete
+    ``fusion/__pycache__/*.nb*`` then)."""
     return _numba.njit(cache=True)(fn) if _numba is not None else fn
 
 

@@ -825,7 +825,7 @@ class Estimator:
         flags = step.flags | self._pending_flags
         self._pending_flags = 0
         gyro = step.gyro
-        o = _output_kernel(step.t_ns, x, P, gyro[0], gyro[1], gyro[2], step.dt_s, self._yaw, self._yaw_var,
+        o = _output_kernel(int(step.t_ns), x, P, gyro[0], gyro[1], gyro[2], step.dt_s, self._yaw, self._yaw_var,
                            self._yaw_q, self._band_s, self._band_M, self._band_var, step.rate_roll, step.rate_pitch,
                            True, band and self._band_on, flags)
         self._yaw = o[3]
