@@ -23,17 +23,12 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg
-
-try:  # compiler of the per-step kernels (a dependency; the same source runs uncompiled without it)
-    import numba as _numba
-except ImportError:  # pragma: no cover - exercised only where numba is not installed
-    _numba = None
-    warnings.warn("numba is not installed: fusion's per-step kernels run as plain Python (about 40,000 instead "
-                  "of more than 200,000 IMU samples/s)", RuntimeWarning, stacklevel=2)
 
 from fusion.config import EstimatorConfig, Vibration
 from fusion.models import BX, BY, BZ, N_STATE, PITCH, ROLL
@@ -47,23 +42,72 @@ _H_MIN = math.cos(MAX_PITCH_RAD)
 _Q_CACHE: tuple[object, float, float, float] = (None, 0.0, 0.0, 0.0)
 """(config, gyro + attitude noise density^2, bias random-walk density^2, scale noise density^2) of the last
 :func:`_predict_step` call."""
-JIT = _numba is not None and not _numba.config.DISABLE_JIT
-"""Whether the per-step kernels (:func:`compiled`) are compiled by numba (not when it is missing or when
-``NUMBA_DISABLE_JIT=1``)."""
+JIT: bool | None = None
+"""Whether the per-step kernels (:func:`compiled`) are compiled by numba: ``None`` until
+:func:`compile_kernels` ran (at the first kernel call), then False when numba is missing or
+``NUMBA_DISABLE_JIT=1``."""
+_KERNELS: list[tuple[dict[str, Any], str, Callable[..., Any]]] = []
+_numba: Any = None  # the numba module once compile_kernels() imported it
 
 
-def compiled(fn):  # type: ignore[no-untyped-def]
-    """``numba.njit(cache=True)(fn)`` when numba is installed, else ``fn`` itself: one source for both (the
-    uncompiled function, ``.py_func``, is the reference the tests compare the compiled one with). Kernels take
-    float64 arrays and floats and return new arrays (the estimator's output kernel also steps the band-model
-    state in place); the machine code is cached next to the source
-    (``__pycache__``), so a fresh checkout compiles once (a few seconds) and later processes load it
-    (about 0.1 s, at the first filter step). numba's cache is invalidated by changes to the kernel's own
-    source file only, not by changes to what it took from other modules at compile time (the state indices
-    of :mod:`fusion.models`, :func:`fusion.conventions.wrap_angle_rad`): ``tests/test_fusion_throughput.py``
-    compares every compiled kernel with its source and fails on such a stale cache (delete
-    ``fusion/__pycache__/*.nb*`` then)."""
-    return _numba.njit(cache=True)(fn) if _numba is not None else fn
+class _Deferred:
+    """A kernel's stand-in until the first call of any kernel compiles them all (:func:`compile_kernels`):
+    numba is imported only then, so importing fusion (every ``fieldroll`` command) does not pay for it."""
+
+    __slots__ = ("namespace", "name", "py_func")
+
+    def __init__(self, namespace: dict[str, Any], name: str, fn: Callable[..., Any]) -> None:
+        self.namespace, self.name, self.py_func = namespace, name, fn
+
+    def __call__(self, *args: Any) -> Any:
+        compile_kernels()
+        return self.namespace[self.name](*args)
+
+
+def compiled(fn: Callable[..., Any], *, namespace: dict[str, Any] | None = None, name: str | None = None) -> Any:
+    """Register ``fn`` as a kernel: the module-level name ``name`` (default ``fn.__name__``) in ``namespace``
+    (default ``fn``'s module) becomes ``numba.njit(cache=True)(fn)`` at :func:`compile_kernels`, or stays
+    ``fn`` itself without numba: one source for both (the uncompiled function, ``.py_func``, is the reference
+    the tests compare the compiled one with). Kernels take float64 arrays and floats and return new arrays
+    (the estimator's output kernel also steps the band-model state in place). The machine code is cached
+    next to the source (``__pycache__``), so a fresh checkout compiles once (a few seconds) and later
+    processes load it (a few tenths of a second with numba's import, at the first filter step). numba's cache
+    is invalidated by changes to the kernel's own source file only, not by changes to what it took from other
+    modules at compile time (the state indices of :mod:`fusion.models`,
+    :func:`fusion.conventions.wrap_angle_rad`): ``tests/test_fusion_throughput.py`` compares every compiled
+    kernel with its source and fails on such a stale cache (delete ``fusion/__pycache__/*.nb*`` then)."""
+    ns = fn.__globals__ if namespace is None else namespace
+    nm = fn.__name__ if name is None else name
+    _KERNELS.append((ns, nm, fn))
+    if JIT is not None:  # registered after the others were compiled (a module imported later)
+        _bind(ns, nm, fn)
+        return ns[nm]
+    return _Deferred(ns, nm, fn)
+
+
+def _bind(namespace: dict[str, Any], name: str, fn: Callable[..., Any]) -> None:
+    namespace[name] = _numba.njit(cache=True)(fn) if _numba is not None else fn
+
+
+def compile_kernels() -> bool:
+    """Import numba and bind every registered kernel to its compiled form (compiled lazily by numba at its
+    first call, or loaded from the cache); idempotent. Returns :data:`JIT`. Without numba the kernels stay
+    plain Python (same numbers, about 40,000 instead of more than 200,000 IMU samples/s) and a
+    ``RuntimeWarning`` says so."""
+    global JIT, _numba
+    if JIT is not None:
+        return JIT
+    try:
+        import numba
+    except ImportError:
+        warnings.warn("numba is not installed: fusion's per-step kernels run as plain Python (about 40,000 "
+                      "instead of more than 200,000 IMU samples/s)", RuntimeWarning, stacklevel=2)
+        numba = None
+    _numba = numba
+    JIT = numba is not None and not numba.config.DISABLE_JIT
+    for ns, nm, fn in _KERNELS:
+        _bind(ns, nm, fn)
+    return JIT
 
 
 @compiled

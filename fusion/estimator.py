@@ -83,7 +83,7 @@ def _compose_exp(Q: tuple[float, ...], tx: float, ty: float, tz: float) -> tuple
             q6 * r0 + q7 * r3 + q8 * r6, q6 * r1 + q7 * r4 + q8 * r7, q6 * r2 + q7 * r5 + q8 * r8)
 
 
-_wrap_angle = ekf.compiled(wrap_angle_rad)
+_wrap_angle = ekf.compiled(wrap_angle_rad, namespace=globals(), name="_wrap_angle")
 
 
 @ekf.compiled

@@ -28,7 +28,8 @@ FAST_TOL = 1e-12
 """Compiled vs uncompiled, sparse vs matrix products: equal up to floating-point rounding order."""
 RNG_SEED = 20261216
 
-needs_jit = pytest.mark.skipif(not ekf.JIT, reason="numba not installed or disabled: nothing compiled to compare")
+needs_jit = pytest.mark.skipif(not ekf.compile_kernels(),
+                               reason="numba not installed or disabled: nothing compiled to compare")
 
 
 def _rand_state(rng: np.random.Generator) -> np.ndarray:
@@ -106,7 +107,7 @@ import numpy as np
 from fusion import ekf
 from fusion.config import EstimatorConfig
 from fusion.offline import ImuArrays, run_filter, synthetic_scenario
-out = {"jit": ekf.JIT}
+out = {}
 sc = synthetic_scenario(seed=4, duration_s=12.0, camera_hz=5.0, headland_turn=True)
 t, g = sc.imu.t_ns.copy(), sc.imu.gyro_rad_s.copy()
 g[700] = np.nan          # non-finite sample
@@ -123,6 +124,7 @@ for name, cfg in (("band", base), ("noband", dataclasses.replace(base, vibration
     out[name + "_state"] = [v if math.isfinite(v) else None for v in est.state[1:11]]
     h = est.history()
     out[name + "_hist"] = [h["x"].tolist(), h["P"].tolist(), h["yaw_rad"].tolist()]
+out["jit"] = ekf.JIT  # (set by the first kernel call)
 print(json.dumps(out))
 """
 
