@@ -258,7 +258,9 @@ def run(args: argparse.Namespace) -> int:
         return 0
     for tp in res["throughput"]:
         print(f"throughput at {tp['imu_hz']:.0f} Hz (samples/s of CPU time): fieldroll "
-              f"{tp['fieldroll_cpu_samples_s']:,.0f}, imufusion {tp['imufusion_cpu_samples_s'] or 0:,.0f}, "
+              f"{tp['fieldroll_cpu_samples_s']:,.0f} (median of 3, numba {'on' if tp['fieldroll_jit'] else 'OFF'}; "
+              f"first 5 s incl. one-time costs {tp['fieldroll_warmup_cpu_s']:.2f} s), "
+              f"imufusion {tp['imufusion_cpu_samples_s'] or 0:,.0f}, "
               f"ahrs EKF {tp['ahrs_ekf_cpu_samples_s'] or 0:,.0f}, filterpy 2-state "
               f"{tp['filterpy_2state_cpu_samples_s']:,.0f}")
     for row in res.get("accuracy", []) + res.get("accuracy_accel_calibrated", []):
