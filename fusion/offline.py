@@ -10,7 +10,8 @@
 
 Also a small synthetic scenario generator (:func:`synthetic_scenario`) for tests and benchmarks that need
 known truth without images: base attitude + vibration modes, MEMS gyro/accel errors and a keyframe-chain
-vision measurement model with per-keyframe offset jumps.
+vision measurement model with per-keyframe offset jumps (the chain's error a tilt of its world frame: a constant
+roll offset on a straight run that rotates into pitch and into the opposite roll through a headland turn).
 """
 
 from __future__ import annotations
@@ -291,22 +292,28 @@ def synthetic_scenario(*, seed: int = 0, duration_s: float = 30.0, imu_hz: float
         a_world = np.cross(np.array([0.0, 0.0, yaw_rate[i]]), v_world)
         accel[i] = Rwb.T @ (a_world - G_WORLD_M_S2)
     accel += rng.standard_normal((n, 3)) * accel_noise_m_s2
-    # vision: chain offset constant within a keyframe, random-walk jump at each keyframe change
+    # vision: the chain's level error is a tilt (ex, ey) of its world frame, constant within a keyframe; at a
+    # keyframe change it jumps by a roll error at the current heading. In body axes: roll error
+    # ex cos(yaw) + ey sin(yaw), pitch error -ex sin(yaw) + ey cos(yaw) (without a turn: a constant roll offset)
     rolls: list[RollMeasurement] = []
     cam_dt = 1.0 / camera_hz
-    offset = initial_offset_rad
+    ex, ey = initial_offset_rad, 0.0
     kf = 0
     kf_t = 0.0
     tc = 0.5
     while tc < duration_s - 0.1:
+        i = int(round(tc * imu_hz))
+        cy, sy = math.cos(yaw[i]), math.sin(yaw[i])
         if tc - kf_t >= keyframe_s:
             kf += 1
             kf_t = tc
-            offset += rng.normal(0, keyframe_jump_sigma_rad)
-        i = int(round(tc * imu_hz))
+            jump = rng.normal(0, keyframe_jump_sigma_rad)
+            ex += jump * cy
+            ey += jump * sy
         tc_ns = int(t_ns[0] + round(tc * NS_PER_S))
-        z = roll_i[i] + offset + rng.normal(0, vision_sigma_rad)
-        rolls.append(RollMeasurement(tc_ns, True, roll_rad=float(z), pitch_rad=float(pitch_i[i]), yaw_rad=float(yaw[i]),
+        z = roll_i[i] + (ex * cy + ey * sy) + rng.normal(0, vision_sigma_rad)
+        zp = pitch_i[i] + (ey * cy - ex * sy)
+        rolls.append(RollMeasurement(tc_ns, True, roll_rad=float(z), pitch_rad=float(zp), yaw_rad=float(yaw[i]),
                                      var_rad2=vision_sigma_rad**2, keyframe_id=kf, inliers=200, matches=300))
         tc += cam_dt
     odom = [(int(t_ns[i]), speed_m_s) for i in range(0, n, max(1, int(imu_hz / 20)))]
