@@ -3,7 +3,8 @@
 * :func:`transition` / :func:`predict`: gyro-driven propagation as a rotation: the body-frame up direction
   is rotated by the step's rotation vector (exact for any rate and attitude: headland turns, a handheld IMU
   tumbling through pitch +-90 deg) and roll/pitch are read back; to first order this is the Z-Y-X Euler
-  kinematics of :func:`fusion.conventions.euler_rates`. The per-step work (transition, covariance
+  kinematics of :func:`fusion.conventions.euler_rates`; the vision chain offsets rotate with the heading
+  (a world-fixed level error seen in body axes). The per-step work (transition, covariance
   prediction, the accelerometer's roll/pitch update) is written as scalar kernels compiled by numba
   (:func:`compiled`; at 50 Hz small numpy calls cost more than their arithmetic). The gyro is a *control
   input*; its white noise and the bias random walk are the process noise.
@@ -31,7 +32,7 @@ import numpy as np
 import scipy.linalg
 
 from fusion.config import EstimatorConfig, Vibration
-from fusion.models import BX, BY, BZ, N_STATE, PITCH, ROLL
+from fusion.models import BX, BY, BZ, CP, N_STATE, PITCH, ROLL, C
 
 MAX_PITCH_RAD = math.radians(85.0)
 """The process noise's ``tan(pitch)`` and the roll row of the Jacobian are evaluated at most this far from
@@ -113,9 +114,9 @@ def compile_kernels() -> bool:
 @compiled
 def _transition_kernel(x: np.ndarray, gx: float, gy: float, gz: float, dt_s: float,
                        ) -> tuple[np.ndarray, np.ndarray, float]:
-    """Propagated state ``x_next`` (new array), ``F = d x_next / d x`` (the identity but for the roll and pitch
-    rows) and the squared rotation angle of the step (see :func:`transition`). Scalar arithmetic (compiled
-    by numba when available)."""
+    """Propagated state ``x_next`` (new array), ``F = d x_next / d x`` (the identity but for the roll, pitch,
+    c and c_p rows) and the squared rotation angle of the step (see :func:`transition`). Scalar arithmetic
+    (compiled by numba when available)."""
     xn = x.copy()
     roll, pitch = x[ROLL], x[PITCH]
     tx = (gx - x[BX]) * dt_s
@@ -175,6 +176,35 @@ def _transition_kernel(x: np.ndarray, gx: float, gy: float, gz: float, dt_s: flo
     F[PITCH, BX] = k * (bp0 * l00 + bp1 * l10 + bp2 * l20)
     F[PITCH, BY] = k * (bp0 * l01 + bp1 * l11 + bp2 * l21)
     F[PITCH, BZ] = k * (bp0 * l02 + bp1 * l12 + bp2 * l22)
+    # chain offsets: a world-fixed tilt of the vision chain's level seen in body axes, rotated by the step's
+    # heading increment dpsi (Z-Y-X Euler yaw rate at the step start times dt); F gets the rotation and the
+    # derivative of dpsi w.r.t. roll, pitch, b_y, b_z times the rotated offsets (exact for this map)
+    pc = max(-MAX_PITCH_RAD, min(MAX_PITCH_RAD, pitch))
+    inv_c = 1.0 / math.cos(pc)
+    qb, rb = gy - x[BY], gz - x[BZ]
+    dpsi = (qb * sr + rb * cr) * inv_c * dt_s
+    cs, sn = math.cos(dpsi), math.sin(dpsi)
+    c0, cp0 = x[C], x[CP]
+    c1n = cs * c0 + sn * cp0
+    cp1n = cs * cp0 - sn * c0
+    xn[C] = c1n
+    xn[CP] = cp1n
+    F[C, C] = cs
+    F[C, CP] = sn
+    F[CP, C] = -sn
+    F[CP, CP] = cs
+    d_roll = (qb * cr - rb * sr) * inv_c * dt_s
+    d_pitch = dpsi * math.tan(pc) if pc == pitch else 0.0  # constant while the pitch is clamped
+    d_by = -sr * inv_c * dt_s
+    d_bz = -cr * inv_c * dt_s
+    F[C, ROLL] = cp1n * d_roll  # d c_new / d dpsi = c_p_new, d c_p_new / d dpsi = -c_new
+    F[C, PITCH] = cp1n * d_pitch
+    F[C, BY] = cp1n * d_by
+    F[C, BZ] = cp1n * d_bz
+    F[CP, ROLL] = -c1n * d_roll
+    F[CP, PITCH] = -c1n * d_pitch
+    F[CP, BY] = -c1n * d_by
+    F[CP, BZ] = -c1n * d_bz
     return xn, F, a2
 
 
@@ -184,22 +214,34 @@ def _predict_kernel(x: np.ndarray, P: np.ndarray, gx: float, gy: float, gz: floa
     """One prediction in one call: ``(x_pred, P_pred, F, rate_roll, rate_pitch)``, ``P_pred = F P F^T + Q``
     (:func:`process_noise`, with the densities squared: ``q_att`` gyro + attitude, ``q_bias`` bias random
     walk, ``q_scale`` scale noise) and the step's mean roll/pitch rates ``(x_pred - x) / dt`` (rad/s).
-    ``F`` differs from the identity only in its roll and pitch rows and only in the first ``BZ + 1``
-    columns, so ``F P F^T`` is written out for those (the same sums as the matrix product)."""
+    ``F`` differs from the identity only in its roll and pitch rows (in their first ``BZ + 1`` columns) and in
+    its c and c_p rows (the chain-offset rotation), so ``F P F^T`` is written out for those rows (the same
+    sums as the matrix product)."""
     xn, F, rot2 = _transition_kernel(x, gx, gy, gz, dt_s)
     nb = BZ + 1
-    FP = P.copy()  # F P: rows other than roll and pitch are those of P
+    FP = P.copy()  # F P: rows other than roll, pitch, c, c_p are those of P
     for i in (ROLL, PITCH):
         for j in range(N_STATE):
             s = 0.0
             for m in range(nb):
                 s += F[i, m] * P[m, j]
             FP[i, j] = s
-    Pn = FP.copy()  # (F P) F^T: columns other than roll and pitch are those of F P
+    for i in (C, CP):
+        for j in range(N_STATE):
+            s = 0.0
+            for m in range(N_STATE):
+                s += F[i, m] * P[m, j]
+            FP[i, j] = s
+    Pn = FP.copy()  # (F P) F^T: columns other than roll, pitch, c, c_p are those of F P
     for i in range(N_STATE):
         for j in (ROLL, PITCH):
             s = 0.0
             for m in range(nb):
+                s += FP[i, m] * F[j, m]
+            Pn[i, j] = s
+        for j in (C, CP):
+            s = 0.0
+            for m in range(N_STATE):
                 s += FP[i, m] * F[j, m]
             Pn[i, j] = s
     # Q is diagonal (see process_noise): added in place
@@ -225,7 +267,14 @@ def transition(x: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: floa
     row is bounded by flooring ``hypot(u_y, u_z)`` at ``cos(MAX_PITCH_RAD)``). To first order in ``dt`` this
     is the Z-Y-X Euler kinematics of :func:`fusion.conventions.euler_rates`.
 
-    Returns ``(x_next, F)`` with ``F = d x_next / d x`` (exact analytic Jacobian of this map).
+    The vision chain offsets ``(c, c_p)`` are a world-fixed tilt of the chain's level seen in body axes
+    (:mod:`fusion.models`), so they rotate with the heading: ``[c, c_p] <- [[cos d, sin d], [-sin d, cos d]]
+    [c, c_p]`` with the step's heading increment ``d = ((q - b_y) sin roll + (r - b_z) cos roll) / cos pitch
+    * dt`` (the Euler yaw rate at the step start; ``cos pitch`` evaluated at most ``MAX_PITCH_RAD`` from level).
+    The biases are constant.
+
+    Returns ``(x_next, F)`` with ``F = d x_next / d x`` (exact analytic Jacobian of this map, including the
+    derivative of ``d`` w.r.t. roll, pitch and the biases times the offsets).
     """
     xn, F, _ = _transition_kernel(np.ascontiguousarray(x, dtype=float), float(gyro_rad_s[0]), float(gyro_rad_s[1]),
                                   float(gyro_rad_s[2]), float(dt_s))

@@ -6,12 +6,18 @@ State vector (indices below): ``x = [roll, pitch, b_x, b_y, b_z, c, c_p]``
   of :mod:`fusion.conventions`; the vibration-free attitude is this minus the band model's vibration angle.
 * ``b_x, b_y, b_z`` (rad/s): gyro biases in base_link.
 * ``c`` (rad): offset of the vision chain, ``vision roll = roll + c``. The chain composes registrations along
-  keyframes, so its error is constant within a keyframe and jumps at keyframe changes: ``c`` is a random
-  walk that moves only at keyframe changes. Without it the filter would either trust the chain's absolute
-  value (and inherit its drift) or treat every frame as independent (and throw away the within-keyframe
-  precision that is the point of the method).
-* ``c_p`` (rad): the same for the chain's pitch, ``vision pitch = pitch + c_p``. Pitch matters for roll: in a
-  headland turn the yaw rate couples a pitch error into the roll rate (``r tan(pitch)``).
+  keyframes, starting from the fused attitude at its first frame, so its error is a fixed tilt of its level
+  in the WORLD frame (a small rotation vector ``eps``) that jumps at keyframe changes: ``c`` is a random walk
+  that moves only at keyframe changes. In body axes the roll error is ``c = eps . x_body`` (the horizontal
+  forward axis), so it is constant on a straight run but rotates with the heading ``psi`` through a turn:
+  ``dc/dpsi = c_p`` (:func:`fusion.ekf.transition` rotates ``(c, c_p)`` by each step's heading increment).
+  Without ``c`` the filter would either trust the chain's absolute value (and inherit its drift) or treat
+  every frame as independent (and throw away the within-keyframe precision that is the point of the method).
+* ``c_p`` (rad): the same tilt seen by the chain's pitch, ``vision pitch = pitch + c_p``, ``c_p = eps .
+  y_body`` (``dc_p/dpsi = -c``): through a 90 deg turn the roll error becomes a pitch error and back, so
+  ``c_p`` is needed for ``c`` even when the chain's pitch is not fused (``vision.use_pitch``). Pitch also
+  matters for roll directly: in a headland turn the yaw rate couples a pitch error into the roll rate
+  (``r tan(pitch)``).
 """
 
 from __future__ import annotations

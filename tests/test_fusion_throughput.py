@@ -63,7 +63,12 @@ def test_predict_kernel_equals_the_matrix_form() -> None:
         xt, Ft = ekf.transition(x, gyro, dt)
         np.testing.assert_array_equal(xp, xt)
         np.testing.assert_array_equal(F, Ft)
-        assert np.array_equal(F[2:], np.eye(models.N_STATE)[2:]) and not F[:2, models.BZ + 1:].any()
+        # the sparsity the written-out product relies on: bias rows identity, roll/pitch rows zero beyond the
+        # biases, the chain-offset rows without a b_x column
+        eye = np.eye(models.N_STATE)
+        assert np.array_equal(F[models.BX:models.BZ + 1], eye[models.BX:models.BZ + 1])
+        assert not F[:2, models.BZ + 1:].any() and not F[models.C:, models.BX].any()
+        assert F[models.C:, models.ROLL].any() and F[models.C, models.CP] != 0.0  # the rotation is there
         ref = F @ P @ F.T + ekf.process_noise(x, dt, cfg, gyro)
         np.testing.assert_allclose(Pp, ref, rtol=0.0, atol=FAST_TOL)
         _, _, _, rate_r, rate_p = ekf._predict_step(x, P, gyro, dt, cfg)
