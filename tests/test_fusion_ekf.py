@@ -48,6 +48,24 @@ def test_transition_jacobian_matches_finite_differences() -> None:
         assert np.max(np.abs(F - F_num)) < JAC_TOL
 
 
+def test_chain_offsets_rotate_with_the_heading() -> None:
+    """A world-fixed chain tilt about the initial forward axis (c = 1 mrad, c_p = 0), level, through a left turn
+    of 90 deg at 20 deg/s: in body axes it becomes a pitch error c_p = -1 mrad (c' = r c_p, c_p' = -r c), and
+    after 360 deg it is back; a roll/pitch-free heading change leaves the attitude and the biases alone."""
+    x = np.zeros(models.N_STATE)
+    x[models.C] = 1e-3
+    r = math.radians(20.0)
+    dt = 0.02
+    n90 = int(round(math.radians(90.0) / (r * dt)))
+    for k in range(4 * n90):
+        x, _ = ekf.transition(x, (0.0, 0.0, r), dt)
+        if k == n90 - 1:
+            assert x[models.C] == pytest.approx(0.0, abs=KIN_TOL_RAD)
+            assert x[models.CP] == pytest.approx(-1e-3, abs=KIN_TOL_RAD)
+    assert x[models.C] == pytest.approx(1e-3, abs=KIN_TOL_RAD) and x[models.CP] == pytest.approx(0.0, abs=KIN_TOL_RAD)
+    assert not x[:models.BZ + 1].any()
+
+
 @pytest.mark.parametrize("model,arg", [(models.accel_tilt, np.array([0.3, -0.8, 9.7])),
                                        (models.vision_roll, 0.12), (models.vision_pitch, -0.03),
                                        (models.zero_rate, np.array([0.01, -0.02, 0.005]))])
