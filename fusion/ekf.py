@@ -3,9 +3,11 @@
 * :func:`transition` / :func:`predict`: gyro-driven propagation as a rotation: the body-frame up direction
   is rotated by the step's rotation vector (exact for any rate and attitude: headland turns, a handheld IMU
   tumbling through pitch +-90 deg) and roll/pitch are read back; to first order this is the Z-Y-X Euler
-  kinematics of :func:`fusion.conventions.euler_rates`. Plain-float arithmetic (the filter step runs at
-  50 Hz and small numpy arrays cost more than the arithmetic). The gyro is a *control input*; its white
-  noise and the bias random walk are the process noise.
+  kinematics of :func:`fusion.conventions.euler_rates`; the vision chain offsets rotate with the heading
+  (a world-fixed level error seen in body axes). The per-step work (transition, covariance
+  prediction, the accelerometer's roll/pitch update) is written as scalar kernels compiled by numba
+  (:func:`compiled`; at 50 Hz small numpy calls cost more than their arithmetic). The gyro is a *control
+  input*; its white noise and the bias random walk are the process noise.
 * :func:`update`: Kalman update in Joseph form, symmetrised, with the normalised innovation squared (NIS);
   never raises: an innovation covariance that is not positive definite returns the prior and NIS NaN.
   :func:`repair_covariance` floors eigenvalues.
@@ -21,42 +23,105 @@ used at run time because (1) its ``update`` with a 1-D ``z`` silently turns the 
 from __future__ import annotations
 
 import math
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg
 
 from fusion.config import EstimatorConfig, Vibration
-from fusion.models import BX, BY, BZ, N_STATE, PITCH, ROLL
+from fusion.models import BX, BY, BZ, CP, N_STATE, PITCH, ROLL, C
 
 MAX_PITCH_RAD = math.radians(85.0)
 """The process noise's ``tan(pitch)`` and the roll row of the Jacobian are evaluated at most this far from
 level (both are singular at 90 deg, where roll is undefined); the mean propagation itself is exact."""
 _EYE = np.eye(N_STATE)
 _ZEROS = np.zeros((N_STATE, N_STATE))
-_EYE_ROWS = tuple(tuple(r) for r in _EYE.tolist())
 _H_MIN = math.cos(MAX_PITCH_RAD)
 _Q_CACHE: tuple[object, float, float, float] = (None, 0.0, 0.0, 0.0)
 """(config, gyro + attitude noise density^2, bias random-walk density^2, scale noise density^2) of the last
-:func:`predict` call."""
+:func:`_predict_step` call."""
+JIT: bool | None = None
+"""Whether the per-step kernels (:func:`compiled`) are compiled by numba: ``None`` until
+:func:`compile_kernels` ran (at the first kernel call), then False when numba is missing or
+``NUMBA_DISABLE_JIT=1``."""
+_KERNELS: list[tuple[dict[str, Any], str, Callable[..., Any]]] = []
+_numba: Any = None  # the numba module once compile_kernels() imported it
 
 
-def _transition_rows(x: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float,
-                     ) -> tuple[list[float], list[float], list[float], float]:
-    """Propagated state (list) and the two non-trivial rows of ``F`` (roll and pitch; the other rows are those
-    of the identity), in plain floats (a few hundred float operations: cheaper than small numpy arrays), and
-    the squared rotation angle of the step."""
-    return _transition_rows_list(x.tolist(), gyro_rad_s, dt_s)
+class _Deferred:
+    """A kernel's stand-in until the first call of any kernel compiles them all (:func:`compile_kernels`):
+    numba is imported only then, so importing fusion (every ``fieldroll`` command) does not pay for it."""
+
+    __slots__ = ("namespace", "name", "py_func")
+
+    def __init__(self, namespace: dict[str, Any], name: str, fn: Callable[..., Any]) -> None:
+        self.namespace, self.name, self.py_func = namespace, name, fn
+
+    def __call__(self, *args: Any) -> Any:
+        compile_kernels()
+        return self.namespace[self.name](*args)
 
 
-def _transition_rows_list(xl: list[float], gyro_rad_s: tuple[float, float, float], dt_s: float,
-                          ) -> tuple[list[float], list[float], list[float], float]:
-    """:func:`_transition_rows` of a state given as a list of floats (``xl`` is not modified)."""
-    xl = list(xl)
-    roll, pitch = xl[ROLL], xl[PITCH]
-    tx = (gyro_rad_s[0] - xl[BX]) * dt_s
-    ty = (gyro_rad_s[1] - xl[BY]) * dt_s
-    tz = (gyro_rad_s[2] - xl[BZ]) * dt_s
+def compiled(fn: Callable[..., Any], *, namespace: dict[str, Any] | None = None, name: str | None = None) -> Any:
+    """Register ``fn`` as a kernel: the module-level name ``name`` (default ``fn.__name__``) in ``namespace``
+    (default ``fn``'s module) becomes ``numba.njit(cache=True)(fn)`` at :func:`compile_kernels`, or stays
+    ``fn`` itself without numba: one source for both (the uncompiled function, ``.py_func``, is the reference
+    the tests compare the compiled one with). Kernels take float64 arrays and floats and return new arrays
+    (the estimator's output kernel also steps the band-model state in place). The machine code is cached
+    next to the source (``__pycache__``), so a fresh checkout compiles once (a few seconds) and later
+    processes load it (a few tenths of a second with numba's import, at the first filter step). numba's cache
+    is invalidated by changes to the kernel's own source file only, not by changes to what it took from other
+    modules at compile time (the state indices of :mod:`fusion.models`,
+    :func:`fusion.conventions.wrap_angle_rad`): ``tests/test_fusion_throughput.py`` compares every compiled
+    kernel with its source and fails on such a stale cache (delete ``fusion/__pycache__/*.nb*`` then)."""
+    ns = fn.__globals__ if namespace is None else namespace
+    nm = fn.__name__ if name is None else name
+    _KERNELS.append((ns, nm, fn))
+    if JIT is not None:  # registered after the others were compiled (a module imported later)
+        _bind(ns, nm, fn)
+        return ns[nm]
+    return _Deferred(ns, nm, fn)
+
+
+def _bind(namespace: dict[str, Any], name: str, fn: Callable[..., Any]) -> None:
+    namespace[name] = _numba.njit(cache=True)(fn) if _numba is not None else fn
+
+
+def compile_kernels() -> bool:
+    """Import numba and bind every registered kernel to its compiled form (compiled lazily by numba at its
+    first call, or loaded from the cache); idempotent. Returns :data:`JIT`. Without numba the kernels stay
+    plain Python (same numbers, about 40,000 instead of more than 200,000 IMU samples/s) and a
+    ``RuntimeWarning`` says so."""
+    global JIT, _numba
+    if JIT is not None:
+        return JIT
+    try:
+        import numba
+    except ImportError:
+        warnings.warn("numba is not installed: fusion's per-step kernels run as plain Python (about 40,000 "
+                      "instead of more than 200,000 IMU samples/s)", RuntimeWarning, stacklevel=2)
+        numba = None
+    _numba = numba
+    JIT = numba is not None and not numba.config.DISABLE_JIT
+    for ns, nm, fn in _KERNELS:
+        _bind(ns, nm, fn)
+    return JIT
+
+
+@compiled
+def _transition_kernel(x: np.ndarray, gx: float, gy: float, gz: float, dt_s: float,
+                       ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Propagated state ``x_next`` (new array), ``F = d x_next / d x`` (the identity but for the roll, pitch,
+    c and c_p rows) and the squared rotation angle of the step (see :func:`transition`). Scalar arithmetic
+    (compiled by numba when available)."""
+    xn = x.copy()
+    roll, pitch = x[ROLL], x[PITCH]
+    tx = (gx - x[BX]) * dt_s
+    ty = (gy - x[BY]) * dt_s
+    tz = (gz - x[BZ]) * dt_s
     a2 = tx * tx + ty * ty + tz * tz
     if a2 < 1e-12:
         c1, c2, d2 = 1.0 - a2 / 6.0, 0.5 - a2 / 24.0, 1.0 / 6.0 - a2 / 120.0
@@ -77,8 +142,8 @@ def _transition_rows_list(xl: list[float], gyro_rad_s: tuple[float, float, float
     uz = m20 * u0 + m21 * u1 + m22 * u2
     h2 = uy * uy + uz * uz
     h = math.sqrt(h2)
-    xl[ROLL] = math.atan2(uy, uz)
-    xl[PITCH] = math.atan2(-ux, h)
+    xn[ROLL] = math.atan2(uy, uz)
+    xn[PITCH] = math.atan2(-ux, h)
     he = max(h, _H_MIN)
     he2 = he * he
     n2 = ux * ux + h2
@@ -92,10 +157,11 @@ def _transition_rows_list(xl: list[float], gyro_rad_s: tuple[float, float, float
     # d up / d(roll, pitch) of the old up direction
     dr0, dr1, dr2 = 0.0, cr * cp, -sr * cp
     dp0, dp1, dp2 = -cp, -sr * sp, -cr * sp
-    f00 = ar0 * dr0 + ar1 * dr1 + ar2 * dr2
-    f01 = ar0 * dp0 + ar1 * dp1 + ar2 * dp2
-    f10 = ap0 * dr0 + ap1 * dr1 + ap2 * dr2
-    f11 = ap0 * dp0 + ap1 * dp1 + ap2 * dp2
+    F = np.eye(N_STATE)
+    F[ROLL, ROLL] = ar0 * dr0 + ar1 * dr1 + ar2 * dr2
+    F[ROLL, PITCH] = ar0 * dp0 + ar1 * dp1 + ar2 * dp2
+    F[PITCH, ROLL] = ap0 * dr0 + ap1 * dr1 + ap2 * dr2
+    F[PITCH, PITCH] = ap0 * dp0 + ap1 * dp1 + ap2 * dp2
     # biases: d up_new / d b = -dt M [u]x Jl(theta), Jl = I + c2 [t]x + d2 (t t^T - a2 I); a^T [u]x = (a x u)^T
     br0, br1, br2 = ar1 * u2 - ar2 * u1, ar2 * u0 - ar0 * u2, ar0 * u1 - ar1 * u0
     bp0, bp1, bp2 = ap1 * u2 - ap2 * u1, ap2 * u0 - ap0 * u2, ap0 * u1 - ap1 * u0
@@ -104,11 +170,91 @@ def _transition_rows_list(xl: list[float], gyro_rad_s: tuple[float, float, float
     l10, l11, l12 = d2 * ty * tx + c2 * tz, g + d2 * ty * ty, d2 * ty * tz - c2 * tx
     l20, l21, l22 = d2 * tz * tx - c2 * ty, d2 * tz * ty + c2 * tx, g + d2 * tz * tz
     k = -dt_s
-    row_r = [f00, f01, k * (br0 * l00 + br1 * l10 + br2 * l20), k * (br0 * l01 + br1 * l11 + br2 * l21),
-             k * (br0 * l02 + br1 * l12 + br2 * l22), 0.0, 0.0]
-    row_p = [f10, f11, k * (bp0 * l00 + bp1 * l10 + bp2 * l20), k * (bp0 * l01 + bp1 * l11 + bp2 * l21),
-             k * (bp0 * l02 + bp1 * l12 + bp2 * l22), 0.0, 0.0]
-    return xl, row_r, row_p, a2
+    F[ROLL, BX] = k * (br0 * l00 + br1 * l10 + br2 * l20)
+    F[ROLL, BY] = k * (br0 * l01 + br1 * l11 + br2 * l21)
+    F[ROLL, BZ] = k * (br0 * l02 + br1 * l12 + br2 * l22)
+    F[PITCH, BX] = k * (bp0 * l00 + bp1 * l10 + bp2 * l20)
+    F[PITCH, BY] = k * (bp0 * l01 + bp1 * l11 + bp2 * l21)
+    F[PITCH, BZ] = k * (bp0 * l02 + bp1 * l12 + bp2 * l22)
+    # chain offsets: a world-fixed tilt of the vision chain's level seen in body axes, rotated by the step's
+    # heading increment dpsi (Z-Y-X Euler yaw rate at the step start times dt); F gets the rotation and the
+    # derivative of dpsi w.r.t. roll, pitch, b_y, b_z times the rotated offsets (exact for this map)
+    pc = max(-MAX_PITCH_RAD, min(MAX_PITCH_RAD, pitch))
+    inv_c = 1.0 / math.cos(pc)
+    qb, rb = gy - x[BY], gz - x[BZ]
+    dpsi = (qb * sr + rb * cr) * inv_c * dt_s
+    cs, sn = math.cos(dpsi), math.sin(dpsi)
+    c0, cp0 = x[C], x[CP]
+    c1n = cs * c0 + sn * cp0
+    cp1n = cs * cp0 - sn * c0
+    xn[C] = c1n
+    xn[CP] = cp1n
+    F[C, C] = cs
+    F[C, CP] = sn
+    F[CP, C] = -sn
+    F[CP, CP] = cs
+    d_roll = (qb * cr - rb * sr) * inv_c * dt_s
+    d_pitch = dpsi * math.tan(pc) if pc == pitch else 0.0  # constant while the pitch is clamped
+    d_by = -sr * inv_c * dt_s
+    d_bz = -cr * inv_c * dt_s
+    F[C, ROLL] = cp1n * d_roll  # d c_new / d dpsi = c_p_new, d c_p_new / d dpsi = -c_new
+    F[C, PITCH] = cp1n * d_pitch
+    F[C, BY] = cp1n * d_by
+    F[C, BZ] = cp1n * d_bz
+    F[CP, ROLL] = -c1n * d_roll
+    F[CP, PITCH] = -c1n * d_pitch
+    F[CP, BY] = -c1n * d_by
+    F[CP, BZ] = -c1n * d_bz
+    return xn, F, a2
+
+
+@compiled
+def _predict_kernel(x: np.ndarray, P: np.ndarray, gx: float, gy: float, gz: float, dt_s: float, q_att: float,
+                    q_bias: float, q_scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """One prediction in one call: ``(x_pred, P_pred, F, rate_roll, rate_pitch)``, ``P_pred = F P F^T + Q``
+    (:func:`process_noise`, with the densities squared: ``q_att`` gyro + attitude, ``q_bias`` bias random
+    walk, ``q_scale`` scale noise) and the step's mean roll/pitch rates ``(x_pred - x) / dt`` (rad/s).
+    ``F`` differs from the identity only in its roll and pitch rows (in their first ``BZ + 1`` columns) and in
+    its c and c_p rows (the chain-offset rotation), so ``F P F^T`` is written out for those rows (the same
+    sums as the matrix product)."""
+    xn, F, rot2 = _transition_kernel(x, gx, gy, gz, dt_s)
+    nb = BZ + 1
+    FP = P.copy()  # F P: rows other than roll, pitch, c, c_p are those of P
+    for i in (ROLL, PITCH):
+        for j in range(N_STATE):
+            s = 0.0
+            for m in range(nb):
+                s += F[i, m] * P[m, j]
+            FP[i, j] = s
+    for i in (C, CP):
+        for j in range(N_STATE):
+            s = 0.0
+            for m in range(N_STATE):
+                s += F[i, m] * P[m, j]
+            FP[i, j] = s
+    Pn = FP.copy()  # (F P) F^T: columns other than roll, pitch, c, c_p are those of F P
+    for i in range(N_STATE):
+        for j in (ROLL, PITCH):
+            s = 0.0
+            for m in range(nb):
+                s += FP[i, m] * F[j, m]
+            Pn[i, j] = s
+        for j in (C, CP):
+            s = 0.0
+            for m in range(N_STATE):
+                s += FP[i, m] * F[j, m]
+            Pn[i, j] = s
+    # Q is diagonal (see process_noise): added in place
+    pc = max(-MAX_PITCH_RAD, min(MAX_PITCH_RAD, x[PITCH]))
+    tp = math.tan(pc)
+    n2 = q_att * dt_s + q_scale * rot2 / dt_s  # rot2 = |omega dt|^2
+    b2 = q_bias * dt_s
+    Pn[ROLL, ROLL] += n2 * (1.0 + tp * tp)
+    Pn[PITCH, PITCH] += n2
+    Pn[BX, BX] += b2
+    Pn[BY, BY] += b2
+    Pn[BZ, BZ] += b2
+    return xn, Pn, F, (xn[ROLL] - x[ROLL]) / dt_s, (xn[PITCH] - x[PITCH]) / dt_s
 
 
 def transition(x: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -121,13 +267,18 @@ def transition(x: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: floa
     row is bounded by flooring ``hypot(u_y, u_z)`` at ``cos(MAX_PITCH_RAD)``). To first order in ``dt`` this
     is the Z-Y-X Euler kinematics of :func:`fusion.conventions.euler_rates`.
 
-    Returns ``(x_next, F)`` with ``F = d x_next / d x`` (exact analytic Jacobian of this map).
+    The vision chain offsets ``(c, c_p)`` are a world-fixed tilt of the chain's level seen in body axes
+    (:mod:`fusion.models`), so they rotate with the heading: ``[c, c_p] <- [[cos d, sin d], [-sin d, cos d]]
+    [c, c_p]`` with the step's heading increment ``d = ((q - b_y) sin roll + (r - b_z) cos roll) / cos pitch
+    * dt`` (the Euler yaw rate at the step start; ``cos pitch`` evaluated at most ``MAX_PITCH_RAD`` from level).
+    The biases are constant.
+
+    Returns ``(x_next, F)`` with ``F = d x_next / d x`` (exact analytic Jacobian of this map, including the
+    derivative of ``d`` w.r.t. roll, pitch and the biases times the offsets).
     """
-    xl, row_r, row_p, _ = _transition_rows(x, gyro_rad_s, dt_s)
-    F = _EYE.copy()
-    F[ROLL] = row_r
-    F[PITCH] = row_p
-    return np.array(xl), F
+    xn, F, _ = _transition_kernel(np.ascontiguousarray(x, dtype=float), float(gyro_rad_s[0]), float(gyro_rad_s[1]),
+                                  float(gyro_rad_s[2]), float(dt_s))
+    return xn, F
 
 
 def process_noise(x: np.ndarray, dt_s: float, cfg: EstimatorConfig,
@@ -149,36 +300,31 @@ def process_noise(x: np.ndarray, dt_s: float, cfg: EstimatorConfig,
 
 def predict(x: np.ndarray, P: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float,
             cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One EKF prediction: ``(x_pred, P_pred, F)``."""
-    xl, Pn, F = _predict_list(x.tolist(), P, gyro_rad_s, dt_s, cfg)
-    return np.array(xl), Pn, F
+    """One EKF prediction: ``(x_pred, P_pred, F)``, ``P_pred = F P F^T + process_noise(...)``."""
+    xn, Pn, F, _, _ = _predict_step(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(P, dtype=float),
+                                    (float(gyro_rad_s[0]), float(gyro_rad_s[1]), float(gyro_rad_s[2])),
+                                    float(dt_s), cfg)
+    return xn, Pn, F
 
 
 def _predict_list(x0: list[float], P: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float,
                   cfg: EstimatorConfig) -> tuple[list[float], np.ndarray, np.ndarray]:
-    """:func:`predict` with the state as a list of floats in and out (the estimator's fast path; the same
-    arithmetic, so the same numbers)."""
-    x0_pitch = x0[PITCH]
-    xl, row_r, row_p, rot2 = _transition_rows_list(x0, gyro_rad_s, dt_s)
-    F = _EYE.copy()  # copy + two row writes: about half the cost of building F from nested lists
-    F[ROLL] = row_r
-    F[PITCH] = row_p
-    Pn = F @ P @ F.T
-    # Q is diagonal (see process_noise): add it in place
+    """:func:`predict` with the state as a list of floats in and out (the same kernel, so the same numbers)."""
+    xn, Pn, F = predict(np.array(x0, dtype=float), P, gyro_rad_s, dt_s, cfg)
+    return xn.tolist(), Pn, F
+
+
+def _predict_step(x: np.ndarray, P: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float,
+                  cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """The estimator's prediction: :func:`_predict_kernel` with the configuration's noise densities (cached);
+    ``x``/``P`` float64 arrays, gyro and ``dt_s`` floats. Returns ``(x_pred, P_pred, F, rate_roll_rad_s,
+    rate_pitch_rad_s)``."""
     global _Q_CACHE
-    if _Q_CACHE[0] is not cfg:
-        _Q_CACHE = (cfg, cfg.imu.gyro_noise_rad_s_rthz**2 + cfg.attitude_process_rad_s_rthz**2,
-                    cfg.imu.gyro_bias_rw_rad_s2_rthz**2, cfg.imu.gyro_scale_noise_rthz**2)
-    pc = max(-MAX_PITCH_RAD, min(MAX_PITCH_RAD, x0_pitch))
-    tp = math.tan(pc)
-    n2 = _Q_CACHE[1] * dt_s + _Q_CACHE[3] * rot2 / dt_s  # rot2 = |omega dt|^2
-    b2 = _Q_CACHE[2] * dt_s
-    Pn[ROLL, ROLL] += n2 * (1.0 + tp * tp)
-    Pn[PITCH, PITCH] += n2
-    Pn[BX, BX] += b2
-    Pn[BY, BY] += b2
-    Pn[BZ, BZ] += b2
-    return xl, Pn, F
+    q = _Q_CACHE
+    if q[0] is not cfg:
+        q = _Q_CACHE = (cfg, cfg.imu.gyro_noise_rad_s_rthz**2 + cfg.attitude_process_rad_s_rthz**2,
+                        cfg.imu.gyro_bias_rw_rad_s2_rthz**2, cfg.imu.gyro_scale_noise_rthz**2)
+    return _predict_kernel(x, P, gyro_rad_s[0], gyro_rad_s[1], gyro_rad_s[2], dt_s, q[1], q[2], q[3])
 
 
 def update(x: np.ndarray, P: np.ndarray, innov: np.ndarray, H: np.ndarray, R: np.ndarray,
@@ -211,25 +357,46 @@ def update(x: np.ndarray, P: np.ndarray, innov: np.ndarray, H: np.ndarray, R: np
     return xn, Pn, float(y @ Sinv @ y)
 
 
+@compiled
 def _update_roll_pitch(x: np.ndarray, P: np.ndarray, y0: float, y1: float, var_rad2: float,
                        ) -> tuple[np.ndarray, np.ndarray, float]:
     """:func:`update` for ``H`` selecting (roll, pitch) (:func:`fusion.models.accel_tilt`) and ``R = var I``:
-    the same Joseph-form update with the 2x2 innovation covariance inverted in plain floats (fewer numpy
-    calls; equal to :func:`update` up to rounding order). Same contract: ``(x, P, nan)`` when ``S`` is not
-    positive definite or anything is not finite."""
-    (p00, p01), (p10, p11) = P[:2, :2].tolist()
+    the same Joseph-form update with the 2x2 innovation covariance inverted in plain floats and the products
+    written out for that ``H`` (a compiled kernel; equal to :func:`update` up to rounding order). Same
+    contract: ``(x, P, nan)`` (the same objects) when ``S`` is not positive definite or anything is not
+    finite."""
+    p00, p01, p10, p11 = P[0, 0], P[0, 1], P[1, 0], P[1, 1]
     s00, s01, s10, s11 = p00 + var_rad2, p01, p10, p11 + var_rad2
     det = s00 * s11 - s01 * s10
     if not (s00 > 0.0 and det > 0.0 and math.isfinite(det + y0 + y1)):
         return x, P, math.nan
     i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
-    K = P[:, :2] @ np.array(((i00, i01), (i10, i11)))
-    xn = x + K @ np.array((y0, y1))
-    IKH = _EYE.copy()
-    IKH[:, :2] -= K
-    Pn = IKH @ P @ IKH.T + (K * var_rad2) @ K.T
-    Pn = 0.5 * (Pn + Pn.T)
-    if not math.isfinite(float(xn.sum()) + float(Pn.sum())):
+    n = P.shape[0]
+    K = np.empty((n, 2))  # P H^T S^-1
+    xn = np.empty(n)
+    for i in range(n):
+        K[i, 0] = P[i, 0] * i00 + P[i, 1] * i10
+        K[i, 1] = P[i, 0] * i01 + P[i, 1] * i11
+        xn[i] = x[i] + (K[i, 0] * y0 + K[i, 1] * y1)
+    A = np.empty((n, n))  # (I - K H) P
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = P[i, j] - (K[i, 0] * P[0, j] + K[i, 1] * P[1, j])
+    Pn = np.empty((n, n))  # A (I - K H)^T + K R K^T
+    for i in range(n):
+        for j in range(n):
+            Pn[i, j] = (A[i, j] - (A[i, 0] * K[j, 0] + A[i, 1] * K[j, 1])
+                        + (K[i, 0] * var_rad2 * K[j, 0] + K[i, 1] * var_rad2 * K[j, 1]))
+    total = 0.0
+    for i in range(n):
+        total += xn[i]
+        for j in range(i):
+            v = 0.5 * (Pn[i, j] + Pn[j, i])
+            Pn[i, j] = v
+            Pn[j, i] = v
+            total += v
+        total += Pn[i, i]
+    if not math.isfinite(total):
         return x, P, math.nan
     return xn, Pn, y0 * (i00 * y0 + i10 * y1) + y1 * (i01 * y0 + i11 * y1)
 

@@ -147,3 +147,29 @@ def test_goals_judge_the_imu_and_lowpass_rows_against_vqf():
     del rec["estimators"]["imu_lowpass_inst"]
     g = goals([rec])["imu_tilt_rmse_le_vqf"]["BROAD 07"]
     assert g["ok_lowpass"] is False and g["imu_lowpass_inst"] is None
+
+
+def test_our_rows_at_imu_rate_and_the_50hz_rows_beside():
+    """``imu``/``imu_inst`` come at every IMU sample from the first filter step on (the IMU-rate output); the
+    ``*_50hz`` rows are the step outputs; at a step stamp both give the same direction."""
+    from tools.bench.anchors import run_ours_imu
+
+    t, g, a = still_tilted_imu()
+    t, g, a = t[:1000], g[:1000], a[:1000]
+    rec = Recording("x", "synthetic", "", t, g, a, np.eye(3), t[:1], np.zeros(1), np.zeros(1), "instantaneous")
+    est = run_ours_imu(rec)
+    assert set(est) == {"imu", "imu_inst", "imu_50hz", "imu_inst_50hz"}
+    fast, slow = est["imu_inst"], est["imu_inst_50hz"]
+    np.testing.assert_array_equal(fast.t_ns, t[t >= slow.t_ns[0]])
+    assert 5 * len(slow.t_ns) > len(fast.t_ns) > 3 * len(slow.t_ns)  # 200 Hz samples vs 50 Hz steps
+    idx = np.searchsorted(fast.t_ns, slow.t_ns)
+    np.testing.assert_allclose(fast.up_body[idx], slow.up_body, atol=INTERP_TOL_RAD)
+    np.testing.assert_allclose(est["imu"].up_body[idx], est["imu_50hz"].up_body, atol=INTERP_TOL_RAD)
+
+
+def test_goals_report_the_50hz_row_beside_the_imu_rate_row():
+    rec = {"name": "BROAD 21", "kind": "broad", "errors": {},
+           "estimators": {"vqf": {"tilt_rmse_deg": 1.7}, "imu": {"tilt_rmse_deg": 9.0},
+                          "imu_inst": {"tilt_rmse_deg": 1.6}, "imu_inst_50hz": {"tilt_rmse_deg": 1.8}}}
+    g = goals([rec])["imu_tilt_rmse_le_vqf"]["BROAD 21"]
+    assert g["ok"] is True and g["imu_inst"] == 1.6 and g["imu_inst_50hz"] == 1.8

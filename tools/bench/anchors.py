@@ -18,9 +18,13 @@ recorded, rotated into base_link with the log's ``/tf_static``), so every estima
 
 Evaluation points are the truth points (``/truth/inclinometer``) with a finite reference, at least
 ``--warmup-s`` after the first IMU sample, inside the importer's evaluation intervals when it wrote some.
-Estimates are taken at the truth stamp: anchors run at every IMU sample (BROAD truth stamps *are* sample
-stamps); our filter outputs every 20 ms, and its gravity direction is interpolated linearly between the two
-outputs around the stamp (at most ~0.1 deg of interpolation error at BROAD's fastest rotations).
+Estimates are taken at the truth stamp: anchors output at every IMU sample (BROAD truth stamps *are* sample
+stamps), and so do our rows (:func:`fusion.offline.imu_rate_attitude`: the latest 20 ms filter step's posterior
+propagated causally with the gyro samples since, PX4 EKF2's output predictor), so the comparison is like for
+like; between IMU samples (EuRoC, simulated inclinometer) the gravity direction is interpolated linearly
+between the two outputs around the stamp. The ``*_50hz`` rows (``imu_50hz``, ``imu_inst_50hz``,
+``fused_inst_50hz``, ...) are the same estimators evaluated from their 20 ms step outputs only, interpolated
+to the truth stamps (the rows' meaning before the IMU-rate output existed; kept so that nothing is hidden).
 
 Our filter separates the vehicle's attitude (vibration-free, what a level ruler reads: ``imu``/``fused``)
 from the instantaneous one (``imu_inst``/``fused_inst``). Motion capture (BROAD, EuRoC) measures the
@@ -254,17 +258,14 @@ def run_ours_imu(rec: Recording, cfg: Any = None, name: str = "imu") -> dict[str
     """Our ``imu`` estimator (gyro + accelerometer, + odometry when the log has it) with ``cfg`` (default:
     the default :class:`fusion.config.EstimatorConfig`).
 
-    Returns ``<name>`` (vibration-free vehicle attitude) and ``<name>_inst`` (instantaneous attitude)."""
+    Returns ``<name>`` (vibration-free vehicle attitude) and ``<name>_inst`` (instantaneous attitude) at every
+    IMU sample, and the same two at the 20 ms filter steps only as ``<name>_50hz``/``<name>_inst_50hz``
+    (see :func:`_states_estimates`)."""
     from fusion.offline import ImuArrays, run_filter
 
     states, _ = run_filter(ImuArrays(rec.t_ns, rec.gyro_imu_rad_s, rec.accel_imu_m_s2), (), cfg=cfg,
                            use_vision=False, odom=rec.odom, R_body_from_imu=rec.R_base_from_imu)
-    t = np.array([s.t_ns for s in states], dtype=np.int64)
-    r = np.array([s.roll_rad for s in states])
-    p = np.array([s.pitch_rad for s in states])
-    ri = np.array([s.roll_inst_rad for s in states])
-    pi = np.array([s.pitch_inst_rad for s in states])
-    return {name: Estimate(t, up_from_roll_pitch(r, p)), f"{name}_inst": Estimate(t, up_from_roll_pitch(ri, pi))}
+    return _states_estimates(states, name, rec, cfg)
 
 
 def lowpass_config() -> Any:
@@ -275,29 +276,40 @@ def lowpass_config() -> Any:
     return EstimatorConfig(accel=AccelUpdate.lowpass())
 
 
-def _states_estimates(states: list[Any], name: str) -> dict[str, Estimate]:
+def _states_estimates(states: list[Any], name: str, rec: Recording, cfg: Any = None) -> dict[str, Estimate]:
+    """``<name>``/``<name>_inst``: the IMU-rate output (:func:`fusion.offline.imu_rate_attitude` of the step
+    outputs over the recording's IMU samples, ``cfg`` the estimator's configuration); ``<name>_50hz``/
+    ``<name>_inst_50hz``: the step outputs themselves (every ``timing.filter_period_s``)."""
+    from fusion.offline import ImuArrays, imu_rate_attitude
+
     t = np.array([s.t_ns for s in states], dtype=np.int64)
     r = np.array([s.roll_rad for s in states])
     p = np.array([s.pitch_rad for s in states])
     ri = np.array([s.roll_inst_rad for s in states])
     pi = np.array([s.pitch_inst_rad for s in states])
-    return {name: Estimate(t, up_from_roll_pitch(r, p)), f"{name}_inst": Estimate(t, up_from_roll_pitch(ri, pi))}
+    fast = imu_rate_attitude(states, ImuArrays(rec.t_ns, rec.gyro_imu_rad_s, rec.accel_imu_m_s2),
+                             R_body_from_imu=rec.R_base_from_imu, cfg=cfg)
+    return {name: Estimate(fast.t_ns, up_from_roll_pitch(fast.roll_rad, fast.pitch_rad)),
+            f"{name}_inst": Estimate(fast.t_ns, up_from_roll_pitch(fast.roll_inst_rad, fast.pitch_inst_rad)),
+            f"{name}_50hz": Estimate(t, up_from_roll_pitch(r, p)),
+            f"{name}_inst_50hz": Estimate(t, up_from_roll_pitch(ri, pi))}
 
 
 def run_ours(rec: Recording, *, vision: bool) -> dict[str, Estimate]:
     """Our estimators exactly as ``fieldroll replay`` runs them (:func:`tools.replay.compute_estimates` on the
     log, default :class:`tools.replay.ReplayConfig`, mounts from the log's ``/tf_static``).
 
-    Returns ``imu``/``imu_inst`` and, with ``vision``, ``fused``/``fused_inst``, ``smoothed`` and ``vision``
-    (the registration chain alone, at its frames)."""
+    Returns ``imu``/``imu_inst`` and, with ``vision``, ``fused``/``fused_inst`` at every IMU sample (each with
+    its ``*_50hz`` step-output rows), ``smoothed`` (at the steps: offline, not an IMU-rate output) and
+    ``vision`` (the registration chain alone, at its frames)."""
     from fusion.offline import vision_series
     from tools.replay import ReplayConfig, compute_estimates
 
     cfg = ReplayConfig()
     res = compute_estimates(rec.path, cfg, run_vision=vision)
-    est = _states_estimates(res.imu_states, "imu")
+    est = _states_estimates(res.imu_states, "imu", rec, cfg.estimator)
     if vision:
-        est.update(_states_estimates(res.fused_states, "fused"))
+        est.update(_states_estimates(res.fused_states, "fused", rec, cfg.estimator))
         sm = res.smoothed
         est["smoothed"] = Estimate(np.asarray(sm.t_ns, dtype=np.int64), up_from_roll_pitch(sm.roll_rad, sm.pitch_rad))
         vs = vision_series(res.vision, cfg.estimator)
@@ -584,8 +596,10 @@ def bench(data: Path, work: Path, *, sim_seeds: tuple[int, ...] = DEFAULT_SIM_SE
 
 
 def goals(results: list[dict[str, Any]]) -> dict[str, Any]:
-    """The issue's goals: ``imu`` (instantaneous, like-for-like with motion capture) tilt RMSE <= VQF's on
-    every BROAD trial and EuRoC; ``fused`` mean absolute roll error below every anchor's on simulated logs."""
+    """The issue's goals: ``imu`` (instantaneous, like-for-like with motion capture: the IMU-rate row
+    ``imu_inst``, as VQF outputs at every sample) tilt RMSE <= VQF's on every BROAD trial and EuRoC (the 20 ms
+    step-output row ``imu_inst_50hz`` is reported beside it); ``fused`` mean absolute roll error below every
+    anchor's on simulated logs."""
     g: dict[str, Any] = {"imu_tilt_rmse_le_vqf": {}, "fused_roll_beats_anchors_sim": {}}
     for r in results:
         e = r["estimators"]
@@ -596,7 +610,8 @@ def goals(results: list[dict[str, Any]]) -> dict[str, Any]:
         elif r["kind"] in ("broad", "euroc") and "vqf" in e:
             ours, vqf = e["imu_inst"]["tilt_rmse_deg"], e["vqf"]["tilt_rmse_deg"]
             g["imu_tilt_rmse_le_vqf"][r["name"]] = {"imu_inst": ours, "imu": e["imu"]["tilt_rmse_deg"], "vqf": vqf,
-                                                   "ok": bool(ours is not None and vqf is not None and ours <= vqf)}
+                                                   "ok": bool(ours is not None and vqf is not None and ours <= vqf),
+                                                   "imu_inst_50hz": e.get("imu_inst_50hz", {}).get("tilt_rmse_deg")}
             lp = e.get("imu_lowpass_inst", {}).get("tilt_rmse_deg")
             g["imu_tilt_rmse_le_vqf"][r["name"]].update(
                 imu_lowpass_inst=lp, ok_lowpass=bool(lp is not None and vqf is not None and lp <= vqf))
@@ -641,11 +656,11 @@ def format_text(res: dict[str, Any]) -> str:
     for r in res["recordings"]:
         lines.append("")
         lines.append(f"{r['name']} ({r['truth']} truth, {r['n_eval']} points)")
-        lines.append(f"  {'estimator':12s} {'tilt RMSE':>9s} {'mean':>6s} {'max':>7s} {'roll mean':>9s} "
+        lines.append(f"  {'estimator':17s} {'tilt RMSE':>9s} {'mean':>6s} {'max':>7s} {'roll mean':>9s} "
                      f"{'roll max':>8s} {'missing':>7s} {'wall s':>7s}")
         for en, s in r["estimators"].items():
             wall = r["wall_s"].get(en)
-            lines.append(f"  {en:12s} {_fmt(s['tilt_rmse_deg']):>9s} {_fmt(s['tilt_mean_deg']):>6s} "
+            lines.append(f"  {en:17s} {_fmt(s['tilt_rmse_deg']):>9s} {_fmt(s['tilt_mean_deg']):>6s} "
                          f"{_fmt(s['tilt_max_deg']):>7s} {_fmt(s['roll_mean_abs_deg'], 3):>9s} "
                          f"{_fmt(s['roll_max_abs_deg']):>8s} {s['n_missing']:7d} {_fmt(wall, 1):>7s}")
         for en, err in r["errors"].items():
@@ -656,8 +671,9 @@ def format_text(res: dict[str, Any]) -> str:
     lines.append("goals:")
     for rec, v in res["goals"]["imu_tilt_rmse_le_vqf"].items():
         why = f" ({v['reason']})" if v.get("reason") else ""
-        lines.append(f"  {rec}: imu_inst tilt RMSE {_fmt(v['imu_inst'])} vs VQF {_fmt(v['vqf'])} deg -> "
-                     f"{'met' if v['ok'] else 'NOT met'}{why}")
+        at50 = f" (step outputs only, imu_inst_50hz: {_fmt(v['imu_inst_50hz'])})" if "imu_inst_50hz" in v else ""
+        lines.append(f"  {rec}: imu_inst (IMU-rate) tilt RMSE {_fmt(v['imu_inst'])} vs VQF {_fmt(v['vqf'])} deg -> "
+                     f"{'met' if v['ok'] else 'NOT met'}{why}{at50}")
         if "imu_lowpass_inst" in v:
             lines.append(f"  {rec}: imu_lowpass_inst (accel low-pass profile) {_fmt(v['imu_lowpass_inst'])} vs VQF "
                          f"{_fmt(v['vqf'])} deg -> {'met' if v['ok_lowpass'] else 'NOT met'}")
