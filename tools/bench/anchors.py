@@ -656,11 +656,11 @@ def format_text(res: dict[str, Any]) -> str:
     for r in res["recordings"]:
         lines.append("")
         lines.append(f"{r['name']} ({r['truth']} truth, {r['n_eval']} points)")
-        lines.append(f"  {'estimator':17s} {'tilt RMSE':>9s} {'mean':>6s} {'max':>7s} {'roll mean':>9s} "
+        lines.append(f"  {'estimator':21s} {'tilt RMSE':>9s} {'mean':>6s} {'max':>7s} {'roll mean':>9s} "
                      f"{'roll max':>8s} {'missing':>7s} {'wall s':>7s}")
         for en, s in r["estimators"].items():
             wall = r["wall_s"].get(en)
-            lines.append(f"  {en:17s} {_fmt(s['tilt_rmse_deg']):>9s} {_fmt(s['tilt_mean_deg']):>6s} "
+            lines.append(f"  {en:21s} {_fmt(s['tilt_rmse_deg']):>9s} {_fmt(s['tilt_mean_deg']):>6s} "
                          f"{_fmt(s['tilt_max_deg']):>7s} {_fmt(s['roll_mean_abs_deg'], 3):>9s} "
                          f"{_fmt(s['roll_max_abs_deg']):>8s} {s['n_missing']:7d} {_fmt(wall, 1):>7s}")
         for en, err in r["errors"].items():
