@@ -314,3 +314,23 @@ def _check_message_indexes(path: Path) -> None:
                     assert (op, ch, lt) == (0x05, cid, t)
                     entries += 1
         assert entries == summary.statistics.message_count
+
+
+def test_offline_outputs_use_the_relevelled_chain_and_the_causal_ones_do_not() -> None:
+    """``relevel_chain`` (default on) re-levels the vision chain against the accelerometer over the whole log for
+    the offline outputs (vision, smoothed); the causal fused and imu estimates must not see it."""
+    import dataclasses
+
+    on = compute_estimates(str(SHORT_LOG), ReplayConfig())
+    off = compute_estimates(str(SHORT_LOG), dataclasses.replace(ReplayConfig(), relevel_chain=False))
+    assert on.chain_level is not None and off.chain_level is None
+    assert on.vision_series is not None and off.vision_series is None
+    assert [s.roll_rad for s in on.fused_states] == [s.roll_rad for s in off.fused_states]
+    assert [s.roll_rad for s in on.imu_states] == [s.roll_rad for s in off.imu_states]
+    from fusion.offline import vision_series
+
+    plain = vision_series(off.vision, ReplayConfig().estimator)
+    assert len(plain) == len(on.vision_series) > 0
+    # the levelling moves the chain by a constant world tilt: a non-zero, bounded change of the vision roll
+    d = np.abs(np.asarray(on.vision_series.roll_rad) - np.asarray(plain.roll_rad))
+    assert 0.0 < float(d.max()) < math.radians(3.0)

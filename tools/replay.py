@@ -123,6 +123,9 @@ class ReplayConfig:
     """Rate of ``/fieldroll/diagnostics`` (plus one message at every flag change), Hz."""
     clock_step_min_s: float = 0.5
     """A change of the IMU's ``log_time - stamp`` offset larger than this is a clock step (re-mapped), s; 0 off."""
+    relevel_chain: bool = True
+    """The offline outputs (vision, smoothed) use the vision chain re-levelled against the accelerometer over
+    the whole log (:func:`fusion.offline.levelled_offline`); the fused output stays causal."""
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
@@ -145,6 +148,10 @@ class ReplayResult:
     """CPU time of parts of the run (thread CPU), s: ``vision_cpu_s`` decode + tracker, ``decode_cpu_s`` of it the
     image decoding, ``smoother_cpu_s`` the RTS smoother (the estimators' IMU steps are not timed one by one:
     a clock read per sample would cost ~5 % of their time)."""
+    vision_series: Any = None
+    """fusion.offline.Series written on the vision topic (None: ``vision_series(vision)``)."""
+    chain_level: Any = None
+    """fusion.offline.ChainLevel of the re-levelled chain, or None."""
     nonfinite_replaced: dict[str, int] = field(default_factory=dict)
     """Output messages per topic in which a non-finite value was replaced (filled by :func:`write_output`)."""
 
@@ -265,6 +272,10 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     clock = ClockStepRemap(int(round(cfg.clock_step_min_s * NS_PER_S)))
     last_kf: list[int | None] = [None]  # keyframe id of the last measurement (re-anchor detection)
     no_mount_warned = False
+    imu_t: list[int] = []
+    imu_g: list[tuple[float, float, float]] = []
+    imu_a: list[tuple[float, float, float]] = []
+    odom_l: list[tuple[int, float]] = []
 
     def hint_at(t_ns: int) -> tuple[float, float]:
         """The fused instantaneous (roll, pitch) extrapolated to ``t_ns`` with the last rates."""
@@ -342,6 +353,9 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             while queue and queue[0][0] <= t:
                 fused_est.feed_roll(queue.popleft()[1])
             gyro, acc = s.gyro_rad_s, s.accel_m_s2  # float tuples (logs.reader.ImuTuple)
+            imu_t.append(t)
+            imu_g.append(gyro)
+            imu_a.append(acc)
             st = imu_est.feed_imu(t, gyro, acc)
             if st is not None:
                 imu_states.append(st)
@@ -370,6 +384,7 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
         elif topic == tp.tf_static:
             transforms.extend(rec.value)
         elif topic == tp.odom:
+            odom_l.append((rec.t_ns, rec.value.speed_m_s))
             if imu_est is not None and fused_est is not None:
                 imu_est.feed_odom(rec.t_ns, rec.value.speed_m_s)
                 fused_est.feed_odom(rec.t_ns, rec.value.speed_m_s)
@@ -383,14 +398,26 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     while queue:
         fused_est.feed_roll(queue.popleft()[1])
     cs = time.thread_time()
-    smoothed = smoothed_series(fused_est)
+    smoothed = vis_series = level = None
+    if cfg.relevel_chain and any(m.ok for m in vision):
+        # the offline outputs over the chain re-levelled against the accelerometer (a second fused-filter run
+        # over the re-levelled measurements, then the smoother); the causal fused output is the one above
+        from fusion.offline import ImuArrays, levelled_offline
+
+        arr = ImuArrays(np.array(imu_t, dtype=np.int64), np.array(imu_g), np.array(imu_a))
+        vs_l, sm_l, level = levelled_offline(arr, vision, cfg=ecfg, odom=odom_l, R_body_from_imu=R_imu,
+                                             p_imu_in_body_m=p_imu)
+        if level is not None:
+            vis_series, smoothed = vs_l, sm_l
+    if smoothed is None:
+        smoothed = smoothed_series(fused_est)
     cs = time.thread_time() - cs
     dur = ((t_last or 0) - (t_first or 0)) / NS_PER_S
     counters = dict(fused_est.counters._asdict())
     counters["imu_clock_steps"] = len(clock.steps)
     timing = {"vision_cpu_s": vision_cpu[0], "decode_cpu_s": vision_cpu[1], "smoother_cpu_s": cs}
     return ReplayResult(imu_states, fused_states, smoothed, vision, vision_wall, n_imu, n_img, dur, counters,
-                        warnings_, timing_s=timing)
+                        warnings_, timing_s=timing, vision_series=vis_series, chain_level=level)
 
 
 def _decimate(states: list[EstimatorState], hz: float) -> list[EstimatorState]:
@@ -513,7 +540,11 @@ def _write_estimates(w: Any, res: ReplayResult, cfg: ReplayConfig) -> dict[str, 
         a, sg = f
         w.write_vector3(topic_rpy("smoothed"), t, a)
         w.write_vector3(topic_sigma("smoothed"), t, sg)
-    vs = vision_series(res.vision, cfg.estimator)
+    vs = res.vision_series if res.vision_series is not None else vision_series(res.vision, cfg.estimator)
+    if res.chain_level is not None:
+        w.add_metadata("fieldroll.chain_level", {"tilt_x_rad": repr(res.chain_level.tilt_x_rad),
+                                                 "tilt_y_rad": repr(res.chain_level.tilt_y_rad),
+                                                 "n_windows": str(res.chain_level.n_windows)})
     for i in range(len(vs)):
         t = int(vs.t_ns[i])
         # the tracker gives one variance for its rotation: used for pitch too; its yaw is relative to the first
