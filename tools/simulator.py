@@ -372,6 +372,12 @@ def imu_mount(cfg: SimConfig) -> tuple[np.ndarray, np.ndarray]:
     return R, np.array([cfg.imu_forward_m, 0.0, cfg.imu_height_m])
 
 
+def _write_truth_attitude(w: Any, t_ns: int, ktr: Any, i: int) -> None:
+    """``/truth/attitude`` (vibration-free) and ``/truth/attitude_instantaneous`` of truth sample ``i``."""
+    w.write_vector3(TOPIC_TRUTH_ATTITUDE, t_ns, (ktr.roll_rad[i], ktr.pitch_rad[i], ktr.yaw_rad[i]))
+    w.write_vector3(TOPIC_TRUTH_ATTITUDE_INST, t_ns, (ktr.roll_inst_rad[i], ktr.pitch_inst_rad[i], ktr.yaw_inst_rad[i]))
+
+
 def _write_mounts(w: Any, log_ns: int, p_ib: np.ndarray, R_bi: np.ndarray, p_cb: np.ndarray, R_bo: np.ndarray,
                   ) -> None:
     """``/tf_static``: base_link -> imu_link and base_link -> camera optical frame."""
@@ -1324,10 +1330,7 @@ def simulate(cfg: SimConfig, out_path: str | Path, *, force: bool = False, progr
             if kind == "imu":
                 w.write_imu(c.TOPIC_IMU, t0 + int(imu_rel_ns[i]), g_meas[i], a_meas[i], log_time_ns=log_ns)
             elif kind == "truth":
-                t_ns = t0 + int(tr_rel_ns[i])
-                w.write_vector3(TOPIC_TRUTH_ATTITUDE, t_ns, (ktr.roll_rad[i], ktr.pitch_rad[i], ktr.yaw_rad[i]))
-                w.write_vector3(TOPIC_TRUTH_ATTITUDE_INST, t_ns,
-                                (ktr.roll_inst_rad[i], ktr.pitch_inst_rad[i], ktr.yaw_inst_rad[i]))
+                _write_truth_attitude(w, t0 + int(tr_rel_ns[i]), ktr, i)
             elif kind == "image":
                 img = _render_exposure(cfg, traj, texture, float(cam_t[i]), kcam, i)
                 gain, offset = exposure_drift(float(cam_t[i]), cfg.exposure_drift, drift_ph)
@@ -1532,10 +1535,7 @@ def simulate_calibration(cfg: SimConfig, out_path: str | Path, *, scenario: Cali
             if kind == "imu":
                 w.write_imu(c.TOPIC_IMU, t0 + int(imu_rel_ns[i]), g_meas[i], a_meas[i], log_time_ns=log_ns)
             elif kind == "truth":
-                t_ns = t0 + int(tr_rel_ns[i])
-                w.write_vector3(TOPIC_TRUTH_ATTITUDE, t_ns, (ktr.roll_rad[i], ktr.pitch_rad[i], ktr.yaw_rad[i]))
-                w.write_vector3(TOPIC_TRUTH_ATTITUDE_INST, t_ns,
-                                (ktr.roll_inst_rad[i], ktr.pitch_inst_rad[i], ktr.yaw_inst_rad[i]))
+                _write_truth_attitude(w, t0 + int(tr_rel_ns[i]), ktr, i)
             elif kind == "odom":
                 w.write_odometry(c.TOPIC_ODOM, log_ns, float(od_speed[i]), float(od_yaw_rate[i]))
             elif kind == "tf":
