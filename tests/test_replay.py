@@ -316,9 +316,10 @@ def _check_message_indexes(path: Path) -> None:
         assert entries == summary.statistics.message_count
 
 
-def test_offline_outputs_use_the_relevelled_chain_and_the_causal_ones_do_not() -> None:
+def test_vision_output_uses_the_relevelled_chain_and_the_filters_do_not() -> None:
     """``relevel_chain`` (default on) re-levels the vision chain against the accelerometer over the whole log for
-    the offline outputs (vision, smoothed); the causal fused and imu estimates must not see it."""
+    the vision output (the paper's chain alone); the causal fused and imu estimates and the smoother over the fused
+    filter must not see it."""
     import dataclasses
 
     on = compute_estimates(str(SHORT_LOG), ReplayConfig())
@@ -327,6 +328,7 @@ def test_offline_outputs_use_the_relevelled_chain_and_the_causal_ones_do_not() -
     assert on.vision_series is not None and off.vision_series is None
     assert [s.roll_rad for s in on.fused_states] == [s.roll_rad for s in off.fused_states]
     assert [s.roll_rad for s in on.imu_states] == [s.roll_rad for s in off.imu_states]
+    assert np.array_equal(on.smoothed.roll_rad, off.smoothed.roll_rad)
     from fusion.offline import vision_series
 
     plain = vision_series(off.vision, ReplayConfig().estimator)

@@ -124,8 +124,9 @@ class ReplayConfig:
     clock_step_min_s: float = 0.5
     """A change of the IMU's ``log_time - stamp`` offset larger than this is a clock step (re-mapped), s; 0 off."""
     relevel_chain: bool = True
-    """The offline outputs (vision, smoothed) use the vision chain re-levelled against the accelerometer over
-    the whole log (:func:`fusion.offline.levelled_offline`); the fused output stays causal."""
+    """The vision output (the paper's chain alone) takes its absolute level from the accelerometer over the whole
+    log (:func:`fusion.offline.level_chain`) instead of the fused attitude at its first frame; offline only: the
+    causal imu/fused outputs and the smoother over the fused filter do not use it."""
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
@@ -398,19 +399,18 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     while queue:
         fused_est.feed_roll(queue.popleft()[1])
     cs = time.thread_time()
-    smoothed = vis_series = level = None
+    # the smoother runs over the fused filter's stored predictions (its definition); the vision output, the
+    # paper's chain alone, takes its absolute level from the accelerometer over the whole log (offline: the
+    # causal fused filter cannot wait for it, and with the heading-rotating chain offsets it does not need it)
+    smoothed = smoothed_series(fused_est)
+    vis_series = level = None
     if cfg.relevel_chain and any(m.ok for m in vision):
-        # the offline outputs over the chain re-levelled against the accelerometer (a second fused-filter run
-        # over the re-levelled measurements, then the smoother); the causal fused output is the one above
-        from fusion.offline import ImuArrays, levelled_offline
+        from fusion.offline import ImuArrays, level_chain
 
         arr = ImuArrays(np.array(imu_t, dtype=np.int64), np.array(imu_g), np.array(imu_a))
-        vs_l, sm_l, level = levelled_offline(arr, vision, cfg=ecfg, odom=odom_l, R_body_from_imu=R_imu,
-                                             p_imu_in_body_m=p_imu)
+        lev, level = level_chain(arr, vision, cfg=ecfg, odom=odom_l, R_body_from_imu=R_imu, p_imu_in_body_m=p_imu)
         if level is not None:
-            vis_series, smoothed = vs_l, sm_l
-    if smoothed is None:
-        smoothed = smoothed_series(fused_est)
+            vis_series = vision_series(lev, ecfg, level_sigma_rad=level.sigma_rad)
     cs = time.thread_time() - cs
     dur = ((t_last or 0) - (t_first or 0)) / NS_PER_S
     counters = dict(fused_est.counters._asdict())
