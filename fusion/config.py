@@ -245,7 +245,11 @@ class EstimatorConfig:
     zero_rate: ZeroRateUpdate = field(default_factory=ZeroRateUpdate)
     vibration: Vibration = field(default_factory=Vibration)
     timing: Timing = field(default_factory=Timing)
-    attitude_sigma0_rad: float = math.radians(2.0)
-    """Initial 1-sigma of roll and pitch after levelling, rad."""
+    attitude_sigma0_rad: float = math.radians(1.34)
+    """Initial 1-sigma of roll and pitch after levelling, rad. The levelling averages
+    ``timing.init_s / accel.period_s`` = 5 accelerometer windows, each a tilt measurement of ``accel.sigma_rad``
+    = 3 deg in the filter's own model: 3 / sqrt(5) = 1.34 deg (2 deg before: the levelling then counted for
+    less than the windows it averages, and the first accelerometer updates moved the attitude by up to
+    0.5 deg)."""
     attitude_process_rad_s_rthz: float = math.radians(0.02)
     """Extra attitude process noise for unmodelled kinematics (coning, scale factor), rad/s/sqrt(Hz)."""

@@ -544,6 +544,8 @@ class Estimator:
         self._initialising = True
         self._init_sum = [0.0, 0.0, 0.0]
         self._init_n = 0
+        self._init_thz = 0.0  # integral of the z rate over the levelling, rad
+        self._init_g0 = (0.0, 0.0, 0.0)  # rate of the first levelling sample, rad/s
         self._init_t0: int | None = None
         self._x: np.ndarray | None = None
         self._P: np.ndarray | None = None
@@ -725,10 +727,12 @@ class Estimator:
         th = self._init_theta
         if self._init_t0 is None:
             self._init_t0 = t_ns
+            self._init_g0 = (gx, gy, gz)
         else:
             dt = (t_ns - self._t_last_ns) * 1e-9  # type: ignore[operator]
             th[0] += gx * dt
             th[1] += gy * dt
+            self._init_thz += gz * dt
         th[2] += th[0]
         th[3] += th[1]
         self._t_last_ns = t_ns
@@ -741,7 +745,17 @@ class Estimator:
         if t_ns - self._init_t0 < int(self.cfg.timing.init_s * NS_PER_S):
             return None
         n = self._init_n
-        roll0, pitch0 = roll_pitch_from_accel(np.array(s) / n)
+        f_mean = np.array(s) / n
+        T_s = (t_ns - self._init_t0) * 1e-9
+        if self._has_lever and T_s > 0.0:
+            # lever arm, as in the accelerometer windows: the mean angular acceleration over the window is the
+            # rate difference of its ends over its length (the bias cancels); centripetal from the mean rate
+            # (its bias enters only times the rate: small on a vehicle)
+            r = self._lever
+            alpha = (np.array(self._g_last) - np.array(self._init_g0)) / T_s
+            omega = np.array([th[0], th[1], self._init_thz]) / T_s
+            f_mean = f_mean - np.cross(alpha, r) - np.cross(omega, np.cross(omega, r))
+        roll0, pitch0 = roll_pitch_from_accel(f_mean)
         # the mean specific force gives the mean attitude over the window; move it to the window's end with
         # the gyro (small-angle: the mean over samples of the rate integral from each sample to the end)
         roll0 += th[0] - th[2] / n

@@ -14,6 +14,7 @@ from scipy.stats import chi2
 
 from fusion import ekf, models
 from fusion.config import AccelUpdate, EstimatorConfig, Vibration, VisionUpdate
+from fusion.conventions import gravity_dir_body
 from fusion.estimator import FLAG_GAP, FLAG_INITIALISING, FLAG_INPUT_REJECTED, Estimator
 from fusion.offline import ImuArrays, interp_at, run_all, run_filter, synthetic_scenario
 
@@ -125,6 +126,46 @@ def test_shell_equals_pure_functions() -> None:
     snap = est.state
     assert snap.roll_inst_rad == pytest.approx(float(x[models.ROLL]), abs=SHELL_TOL)
     assert est.counters.vision_delayed == 1 and est.counters.vision_fused == 1
+
+
+# levelling of a noise-free rocking IMU on a mast, compensated: measured 0.021 deg (what is left is the gyro
+# integral's sample-and-hold at 200 Hz in the move to the window's end, not the lever arm)
+LEVER_LEVEL_TOL_DEG = 0.05
+LEVER_EFFECT_MIN_DEG = 0.3  # ... the same window's error without the lever arm (measured 0.60 deg)
+
+
+def _rocking_imu(r_m: np.ndarray, duration_s: float = 1.5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Noise-free IMU at ``r_m`` on a body rocking in roll about its origin (2 deg + 0.3 deg at 2.2 Hz, a chassis
+    mode): stamps, gyro, specific force at the IMU (gravity + tangential + centripetal), true roll."""
+    t_s = np.arange(0.0, duration_s, 0.005)
+    w = 2 * math.pi * 2.2
+    amp = math.radians(0.3)
+    roll = math.radians(2.0) + amp * np.sin(w * t_s + 0.7)
+    rate = amp * w * np.cos(w * t_s + 0.7)
+    acc = -amp * w * w * np.sin(w * t_s + 0.7)
+    gyro = np.column_stack([rate, np.zeros_like(t_s), np.zeros_like(t_s)])
+    f = np.array([9.80665 * gravity_dir_body(float(r), 0.0) for r in roll])
+    f += np.cross(np.column_stack([acc, 0 * acc, 0 * acc]), r_m)
+    f += np.cross(gyro, np.cross(gyro, r_m))
+    return (t_s * 1e9).astype(np.int64) + 10**18, gyro, f, roll
+
+
+def test_levelling_compensates_the_lever_arm() -> None:
+    """The accelerometer on a 1.2 m mast of a rocking chassis sees the tangential acceleration of the roll
+    oscillation; its mean over the levelling window is (rate at the end - rate at the start) / window x lever
+    arm, which the levelling removes (as the accelerometer windows do)."""
+    r_m = np.array([0.0, 0.0, 1.2])
+    t, g, f, roll = _rocking_imu(r_m)
+    errs = {}
+    for name, lever in (("with", r_m), ("without", None)):
+        est = Estimator(EstimatorConfig(), p_imu_in_body_m=lever, use_vision=False)
+        for i in range(len(t)):
+            st = est.feed_imu(int(t[i]), g[i].tolist(), f[i].tolist())
+            if st is not None and st.flags & FLAG_INITIALISING:
+                errs[name] = math.degrees(st.roll_inst_rad - roll[i])
+                break
+    assert abs(errs["with"]) < LEVER_LEVEL_TOL_DEG
+    assert abs(errs["without"]) > LEVER_EFFECT_MIN_DEG  # the compensation matters on this motion
 
 
 def test_nan_inf_out_of_range_samples_rejected_and_counted() -> None:
@@ -258,8 +299,9 @@ def test_nees_inside_chi2_bounds() -> None:
     assert lo <= np.mean(nees) <= hi, np.mean(nees)
 
 
-@pytest.mark.xfail(strict=True, reason="measured mean vision NIS 1.13 over ~600 updates, just above the 95 % "
-                                       "upper bound 1.106: the vision variance model is slightly optimistic")
+@pytest.mark.xfail(strict=True, reason="measured mean vision NIS 1.1061 over 720 updates, just above the 95 % "
+                                       "upper bound 1.1059 (1.13 before attitude_sigma0 1.34 deg): the vision "
+                                       "variance model is slightly optimistic")
 def test_vision_nis_inside_chi2_bounds() -> None:
     """Mean NIS of all vision updates inside its two-sided 95 % chi-square bounds."""
     _, nis = _consistency_runs()
