@@ -124,20 +124,10 @@ def _lp_stage(L: tuple[float, float, float], D: tuple[float, ...], f: tuple[floa
     ``T`` s) and mixed with the input ``f`` (sensitivity ``Df``) with weight ``a``. ``R^T L = L - theta x L``
     with ``d theta / d b = -T I``, so ``D <- (1 - a) (R^T D - T [v]x) + a Df``. Returns (new L, new D, v).
     """
-    ex, ey, ez = e
-    lx = L[0] + D[0] * ex + D[1] * ey + D[2] * ez
-    ly = L[1] + D[3] * ex + D[4] * ey + D[5] * ez
-    lz = L[2] + D[6] * ex + D[7] * ey + D[8] * ez
-    vx = R[0] * lx + R[3] * ly + R[6] * lz
-    vy = R[1] * lx + R[4] * ly + R[7] * lz
-    vz = R[2] * lx + R[5] * ly + R[8] * lz
+    (vx, vy, vz), Dc = _lp_carry(L, D, R, T, e)
     k = 1.0 - a
     Ln = (vx + a * (f[0] - vx), vy + a * (f[1] - vy), vz + a * (f[2] - vz))
-    RD = [R[i] * D[j] + R[3 + i] * D[3 + j] + R[6 + i] * D[6 + j] for i in range(3) for j in range(3)]
-    kT = k * T
-    Dn = (k * RD[0] + a * Df[0], k * RD[1] + kT * vz + a * Df[1], k * RD[2] - kT * vy + a * Df[2],
-          k * RD[3] - kT * vz + a * Df[3], k * RD[4] + a * Df[4], k * RD[5] + kT * vx + a * Df[5],
-          k * RD[6] + kT * vy + a * Df[6], k * RD[7] - kT * vx + a * Df[7], k * RD[8] + a * Df[8])
+    Dn = tuple(k * dc + a * df for dc, df in zip(Dc, Df, strict=True))
     return Ln, Dn, (vx, vy, vz)
 
 
