@@ -44,6 +44,7 @@ import heapq
 import math
 import os
 import time
+from array import array
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -273,9 +274,10 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     clock = ClockStepRemap(int(round(cfg.clock_step_min_s * NS_PER_S)))
     last_kf: list[int | None] = [None]  # keyframe id of the last measurement (re-anchor detection)
     no_mount_warned = False
-    imu_t: list[int] = []
-    imu_g: list[tuple[float, float, float]] = []
-    imu_a: list[tuple[float, float, float]] = []
+    # the IMU samples as flat arrays for the offline chain levelling (48 bytes a sample: an hour at 200 Hz is ~35 MB)
+    imu_t = array("q")
+    imu_g = array("d")
+    imu_a = array("d")
     odom_l: list[tuple[int, float]] = []
 
     def hint_at(t_ns: int) -> tuple[float, float]:
@@ -355,8 +357,8 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
                 fused_est.feed_roll(queue.popleft()[1])
             gyro, acc = s.gyro_rad_s, s.accel_m_s2  # float tuples (logs.reader.ImuTuple)
             imu_t.append(t)
-            imu_g.append(gyro)
-            imu_a.append(acc)
+            imu_g.extend(gyro)
+            imu_a.extend(acc)
             st = imu_est.feed_imu(t, gyro, acc)
             if st is not None:
                 imu_states.append(st)
@@ -407,7 +409,8 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     if cfg.relevel_chain and any(m.ok for m in vision):
         from fusion.offline import ImuArrays, level_chain
 
-        arr = ImuArrays(np.array(imu_t, dtype=np.int64), np.array(imu_g), np.array(imu_a))
+        arr = ImuArrays(np.frombuffer(imu_t, dtype=np.int64), np.frombuffer(imu_g).reshape(-1, 3),
+                        np.frombuffer(imu_a).reshape(-1, 3))
         lev, level = level_chain(arr, vision, cfg=ecfg, odom=odom_l, R_body_from_imu=R_imu, p_imu_in_body_m=p_imu)
         if level is not None:
             vis_series = vision_series(lev, ecfg, level_sigma_rad=level.sigma_rad)
