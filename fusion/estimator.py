@@ -505,7 +505,8 @@ class Estimator:
             raise ValueError(f"estimator.accel.lowpass_mode: {mode!r} is not one of auto, always, never")
         self._lp_on = cfg.accel.lowpass_tau_s > 0.0 and mode != "never"
         self._lp_always = mode == "always" and self._lp_on
-        self._lp_n_seed = max(int(cfg.timing.init_s / max(cfg.accel.period_s, 1e-9)), 1)
+        self._lp_fill = max(math.ceil(cfg.accel.lowpass_tau_s / max(cfg.accel.period_s, 1e-9)), 1)
+        """Windows of data the low-pass needs after a (re)start before it is a measurement (one time constant)."""
         self._lp_mode_a = 1.0 - math.exp(-cfg.accel.period_s / max(cfg.accel.lowpass_mode_tau_s, 1e-9))
         tau = cfg.accel.lowpass_tau_s if self._lp_on else 1.0
         self._bw = _butterworth_coefficients(tau, cfg.accel.period_s)
@@ -756,11 +757,6 @@ class Estimator:
         self._t_step_end_ns = t_ns + self._period_ns
         self._acc_t_ns = t_ns
         self._acc_g_start = self._g_last
-        if self._lp_warm:  # the levelling starts the low-pass (as that many windows of it) along its gravity
-            f0 = math.sqrt(s[0] * s[0] + s[1] * s[1] + s[2] * s[2]) / n
-            sr, cr, sp, cp = math.sin(roll0), math.cos(roll0), math.sin(pitch0), math.cos(pitch0)
-            self._lp = self._lp_start((-sp * f0, sr * cp * f0, cr * cp * f0))
-            self._lp_n = self._lp_n_seed
         return self._emit_initial(t_ns)
 
     def _emit_initial(self, t_ns: int) -> EstimatorState:
@@ -899,6 +895,7 @@ class Estimator:
         # d vector / d gyro bias that propagated it, row-major 3x3, s m/s^2); the last one is the measurement
         self._lp: list[tuple[tuple[float, float, float], tuple[float, ...]]] | None = None
         self._lp_n = 0  # windows in the low-pass so far (running mean until 1 / n < its weight)
+        self._lp_real = 0  # windows of measured specific force mixed in since the low-pass (re)started
         self._lp_var = 0.0  # low-passed |window mean - low-passed vector|^2, m^2/s^4
         self._lp_rate_up = 0.0  # low-passed body rate about the up direction, rad/s
         self._lp_rate_h2 = 0.0  # low-passed squared body rate about horizontal axes, rad^2/s^2
@@ -976,9 +973,10 @@ class Estimator:
                 self._lp_warm = False
                 self._lp = None
             use_lp = self._lp_mode
-        if use_lp:
+        if use_lp and self._lp_real >= self._lp_fill:
             self._lp_measurement(step, speed_known)
             return
+        # (while the low-pass is filling after a start, reset or gap, the window path measures)
         if win_reject is not None:
             cnt[win_reject] += 1
             step.flags |= FLAG_ACCEL_REJECTED
@@ -1025,19 +1023,19 @@ class Estimator:
         cfg = self.cfg.accel
         lp = self._lp
         n = self._lp_n + 1
-        if lp is None:  # (re)start from the estimated gravity direction, as that many windows of it
-            x = self._x
-            assert x is not None
-            r, p = float(x[ROLL]), float(x[PITCH])
-            g = GRAVITY_M_S2
-            lp = self._lp_start((-math.sin(p) * g, math.sin(r) * math.cos(p) * g, math.cos(r) * math.cos(p) * g))
-            n = self._lp_n_seed
-            a_lp = 1.0 / n
+        if lp is None:
+            # (re)start from this window's measured specific force: starting from the state's own gravity would
+            # feed the prediction back as a measurement (after a gap, the state is what is uncertain)
+            lp = self._lp_start(f)
+            n = 1
+            a_lp = 1.0
             var_lin = 0.0
+            self._lp_real = 1
         else:
             pb = self._lp_b
             e = (b[0] - pb[0], b[1] - pb[1], b[2] - pb[2])
             a_lp = max(1.0 - math.exp(-T / cfg.lowpass_tau_s), 1.0 / n)
+            self._lp_real += 1
             L1, D1, v0 = _lp_stage(lp[0][0], lp[0][1], f, _ZERO9, R, a_lp, T, e)
             lp = [(L1, D1), *_butterworth_step(lp[1:], f, R, T, e, self._bw)]
             dx, dy, dz = f[0] - v0[0], f[1] - v0[1], f[2] - v0[2]

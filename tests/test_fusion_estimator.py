@@ -401,13 +401,14 @@ def test_lowpass_measurement_exact_for_a_turning_still_imu() -> None:
     """A noise-free IMU at a fixed place, still for 1.5 s, then turning at 200 deg/s about a tilted axis (no
     linear acceleration): the rotation within steps and windows is handled, so the low-pass path's measurement
     is the true tilt (second-order residual only), while the window path's turn gate rejects every window.
-    Convention: accelerometer sample j is in the frame at the start of gyro sample j's interval."""
+    Convention: accelerometer sample j is in the frame at the start of gyro sample j's interval. The low-pass
+    measures once it has been filled for one time constant after the start (before that, the window path)."""
     from scipy.spatial.transform import Rotation
 
     from fusion.conventions import GRAVITY_M_S2, roll_pitch_from_accel, tilt_error_rad
 
     hz = 400.0
-    t = np.arange(int(hz * 6.0)) / hz
+    t = np.arange(int(hz * 9.0)) / hz
     t_ns = (t * 1e9).astype(np.int64)
     w = np.radians(200.0) * np.array([0.6, 0.0, 0.8])  # body rate, rad/s
     gyro = np.where((t >= 1.5)[:, None], w, 0.0)  # sample j: the rate over (t_j-1, t_j]
@@ -420,17 +421,19 @@ def test_lowpass_measurement_exact_for_a_turning_still_imu() -> None:
                               accel=AccelUpdate(lowpass_mode=mode), vibration=Vibration(enabled=False))
         est = Estimator(cfg)
         err = []
+        c_first = None  # counters when the first measurement in the turn was made
         for i in range(len(t)):
             st = est.feed_imu(int(t_ns[i]), gyro[i].tolist(), acc[i].tolist())
             step = est._steps[-1] if st is not None and est._steps else None
             if step is not None and step.accel is not None and t[i] > 2.0:
                 z = roll_pitch_from_accel(step.accel[0])
                 err.append(math.degrees(tilt_error_rad(*roll_pitch_from_accel(up[i]), *z)))
-        results[mode] = (err, est.counters)
-    err, c = results["always"]
+                c_first = c_first or est.counters
+        results[mode] = (err, est.counters, c_first)
+    err, c, c_first = results["always"]
     assert len(err) > 15 and max(err) < LP_STATIC_TILT_TOL_DEG, max(err)
-    assert c.accel_rejected_turn == 0
-    err, c = results["never"]
+    assert c_first is not None and c.accel_rejected_turn == c_first.accel_rejected_turn  # none once measuring
+    err, c, _ = results["never"]
     assert not err and c.accel_fused < 10 and c.accel_rejected_turn > 15  # fused only while still
 
 
@@ -501,3 +504,36 @@ def test_three_second_gap_smoother_finite_and_fused_recovers() -> None:
     assert gap.fused_states[-1].counters.vision_resets == clean.fused_states[-1].counters.vision_resets
     assert err(gap.series["fused"]) <= err(clean.series["fused"]) + GAP_RECOVERED_TOL_DEG
     assert err(gap.series["smoothed"]) <= err(clean.series["smoothed"]) + GAP_RECOVERED_TOL_DEG
+
+
+GAP_RECOVERY_TOL_DEG = 0.2
+
+
+@pytest.mark.parametrize("mode", ["always", "never"])
+def test_low_pass_does_not_mistake_its_own_prediction_for_a_measurement_after_a_gap(mode: str) -> None:
+    """A still IMU tilts from 2 to 12 deg during a 2 s IMU gap: after the gap the low-pass restarts from measured
+    specific force (not from the filter's own gravity, which would be fused back as a precise measurement and
+    freeze the wrong attitude), so the attitude comes back to 12 deg like the window path's, and the claimed
+    sigma covers the error."""
+    rng = np.random.default_rng(0)
+    cfg = EstimatorConfig(accel=AccelUpdate(lowpass_mode=mode), vibration=Vibration(enabled=False))
+    est = Estimator(cfg)
+    hz, t = 200, 0
+    out = []
+
+    def feed(n: int, roll_rad: float) -> None:
+        nonlocal t
+        f = np.array([0.0, math.sin(roll_rad), math.cos(roll_rad)]) * 9.80665
+        for _ in range(n):
+            t += int(1e9 / hz)
+            st = est.feed_imu(t, tuple(rng.normal(0, 0.002, 3)), tuple(f + rng.normal(0, 0.05, 3)))
+            if st is not None:
+                out.append(st)
+
+    feed(hz * 20, math.radians(2.0))
+    t += int(2.0e9)
+    feed(hz * 10, math.radians(12.0))
+    last = out[-1]
+    err_deg = math.degrees(last.roll_inst_rad) - 12.0
+    assert abs(err_deg) < GAP_RECOVERY_TOL_DEG, err_deg
+    assert abs(err_deg) < 3.0 * math.degrees(last.sigma_roll_inst_rad)
