@@ -37,7 +37,6 @@ from fusion.models import BX, BY, BZ, CP, N_STATE, PITCH, ROLL, C
 MAX_PITCH_RAD = math.radians(85.0)
 """The process noise's ``tan(pitch)`` and the roll row of the Jacobian are evaluated at most this far from
 level (both are singular at 90 deg, where roll is undefined); the mean propagation itself is exact."""
-_EYE = np.eye(N_STATE)
 _ZEROS = np.zeros((N_STATE, N_STATE))
 _H_MIN = math.cos(MAX_PITCH_RAD)
 _Q_CACHE: tuple[object, float, float, float] = (None, 0.0, 0.0, 0.0)

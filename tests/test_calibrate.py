@@ -210,3 +210,10 @@ def test_real_outdoor_drive_is_refused_not_miscalibrated(tmp_path: Path) -> None
     assert not out.exists()
     with pytest.raises(ValueError, match="found 0 stand"):  # hand-moved sensor: never still for 5 s
         calibrate.calibrate_log(str(REAL / "sparkfun_razor" / "sparkfun_razor.mcap"))
+
+
+def test_up_axis_is_refused_when_the_log_has_the_imu_mount(cal_logs: dict) -> None:
+    """Two sources for the turn axis would be ambiguous: with a /tf_static IMU mount, --up-axis is an error."""
+    _, p = cal_logs["level"]
+    with pytest.raises(ValueError, match="--up-axis given"):
+        calibrate.calibrate_log(str(p), axis_imu=(0.0, 0.0, 1.0))

@@ -234,7 +234,10 @@ def calibrate_log(path: str, *, remap: dict[str, str] | None = None, cfg: Calibr
                 from_tf = True
     if not rows:
         raise LogFormatError("no IMU samples; use --remap OLD:=NEW", path=path, topic=topic)
-    if axis_imu is not None and not from_tf:
+    if axis_imu is not None and from_tf:
+        raise ValueError(f"{path}: --up-axis given, but {tp.tf_static} has the IMU mount (the up axis comes from it); "
+                         "drop --up-axis")
+    if axis_imu is not None:
         axis = np.asarray(axis_imu, dtype=float)
         if axis.shape != (3,) or not np.all(np.isfinite(axis)) or np.linalg.norm(axis) == 0:
             raise ValueError(f"{path}: --up-axis must be three finite numbers, not all zero")

@@ -414,6 +414,9 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
         lev, level = level_chain(arr, vision, cfg=ecfg, odom=odom_l, R_body_from_imu=R_imu, p_imu_in_body_m=p_imu)
         if level is not None:
             vis_series = vision_series(lev, ecfg, level_sigma_rad=level.sigma_rad)
+        else:
+            warnings_.append("vision chain not re-levelled against the accelerometer (too few usable gravity "
+                             "windows overlap it): the vision output keeps the fused attitude at its first frame")
     cs = time.thread_time() - cs
     dur = ((t_last or 0) - (t_first or 0)) / NS_PER_S
     counters = dict(fused_est.counters._asdict())
