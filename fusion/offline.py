@@ -251,9 +251,9 @@ def accel_gravity_windows(imu: ImuArrays, *, R_body_from_imu: np.ndarray | None 
     Each window's mean specific force (bias subtracted, rotated into base_link) minus the kinematic
     acceleration that is known: forward acceleration and centripetal ``u r`` from odometry (when given), the
     lever arm's ``omega x (omega x r)`` and ``alpha x r`` from the gyro. Windows whose mean |f| is off g by more
-    than ``max_norm_dev_m_s2`` or that rotate faster than ``max_rate_rad_s`` are dropped, and without odometry
-    those turning faster than ``max_yaw_rate_no_speed_rad_s`` (their centripetal acceleration is unknown). The
-    stamp is the window's mid time (its mean attitude)."""
+    than ``max_norm_dev_m_s2``, that rotate faster than ``max_rate_rad_s`` or span an IMU gap are dropped, and
+    without odometry those turning faster than ``max_yaw_rate_no_speed_rad_s`` (their centripetal acceleration
+    is unknown). The stamp is the window's mid time (its mean attitude)."""
     t = imu.t_ns
     if len(t) < 2:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
@@ -274,7 +274,8 @@ def accel_gravity_windows(imu: ImuArrays, *, R_body_from_imu: np.ndarray | None 
         fk = f[sl].mean(axis=0)
         wk = w[sl].mean(axis=0)
         T = (tk[-1] - tk[0]) * 1e-9
-        if not (np.all(np.isfinite(fk)) and np.all(np.isfinite(wk))) or T <= 0:
+        # a window that spans an IMU gap (longer than 1.5 windows) mixes the attitudes of both sides: dropped
+        if not (np.all(np.isfinite(fk)) and np.all(np.isfinite(wk))) or T <= 0 or T > 1.5 * window_s:
             continue
         if np.linalg.norm(wk) > max_rate_rad_s or (not len(od) and abs(wk[2]) > max_yaw_rate_no_speed_rad_s):
             continue

@@ -128,3 +128,19 @@ def test_levelled_vision_sigma_uses_the_level_uncertainty() -> None:
     expect = EstimatorConfig().vision.offset_sigma0_rad ** 2 - (2 * math.radians(0.4) / math.sqrt(59)) ** 2
     np.testing.assert_allclose(diff, expect, rtol=1e-9)
     np.testing.assert_array_equal(levelled.sigma_yaw_rad, default.sigma_yaw_rad)  # yaw has no level term
+
+
+def test_gravity_windows_spanning_an_imu_gap_are_dropped() -> None:
+    """A still IMU tilted from 0 to 5 deg of roll during a 3 s gap: every window is level or tilted, none mixes
+    the two attitudes (a window made of samples from both sides of the gap would)."""
+    hz = 100
+    t_a = np.arange(0, 5 * hz + hz // 2) * (1_000_000_000 // hz)  # 5.5 s: one window straddles the gap
+    t_b = t_a[-1] + 3_000_000_000 + np.arange(1, 5 * hz + 1) * (1_000_000_000 // hz)
+    t = np.concatenate([t_a, t_b]).astype(np.int64)
+    rolls = np.where(t > t_a[-1], math.radians(5.0), 0.0)
+    accel = GRAVITY_M_S2 * np.stack([np.zeros_like(rolls), np.sin(rolls), np.cos(rolls)], axis=1)
+    imu = off.ImuArrays(t, np.zeros((len(t), 3)), accel)
+    tw, gw = off.accel_gravity_windows(imu)
+    seen_deg = np.degrees(np.arctan2(gw[:, 1], gw[:, 2]))
+    assert len(tw) >= 8
+    assert np.all(np.minimum(np.abs(seen_deg), np.abs(seen_deg - 5.0)) < 1e-9), seen_deg
