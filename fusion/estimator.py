@@ -894,8 +894,8 @@ class Estimator:
         # low-pass stages: (low-passed specific force in the current body frame, its bias sensitivity D =
         # d vector / d gyro bias that propagated it, row-major 3x3, s m/s^2); the last one is the measurement
         self._lp: list[tuple[tuple[float, float, float], tuple[float, ...]]] | None = None
-        self._lp_n = 0  # windows in the low-pass so far (running mean until 1 / n < its weight)
-        self._lp_real = 0  # windows of measured specific force mixed in since the low-pass (re)started
+        self._lp_n = 0  # windows of measured specific force in the low-pass since it (re)started (running
+        # mean until 1 / n < its weight; a measurement from lowpass_tau_s worth of windows on)
         self._lp_var = 0.0  # low-passed |window mean - low-passed vector|^2, m^2/s^4
         self._lp_rate_up = 0.0  # low-passed body rate about the up direction, rad/s
         self._lp_rate_h2 = 0.0  # low-passed squared body rate about horizontal axes, rad^2/s^2
@@ -973,7 +973,7 @@ class Estimator:
                 self._lp_warm = False
                 self._lp = None
             use_lp = self._lp_mode
-        if use_lp and self._lp_real >= self._lp_fill:
+        if use_lp and self._lp_n >= self._lp_fill:
             self._lp_measurement(step, speed_known)
             return
         # (while the low-pass is filling after a start, reset or gap, the window path measures)
@@ -1030,12 +1030,10 @@ class Estimator:
             n = 1
             a_lp = 1.0
             var_lin = 0.0
-            self._lp_real = 1
         else:
             pb = self._lp_b
             e = (b[0] - pb[0], b[1] - pb[1], b[2] - pb[2])
             a_lp = max(1.0 - math.exp(-T / cfg.lowpass_tau_s), 1.0 / n)
-            self._lp_real += 1
             L1, D1, v0 = _lp_stage(lp[0][0], lp[0][1], f, _ZERO9, R, a_lp, T, e)
             lp = [(L1, D1), *_butterworth_step(lp[1:], f, R, T, e, self._bw)]
             dx, dy, dz = f[0] - v0[0], f[1] - v0[1], f[2] - v0[2]
