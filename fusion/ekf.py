@@ -306,13 +306,6 @@ def predict(x: np.ndarray, P: np.ndarray, gyro_rad_s: tuple[float, float, float]
     return xn, Pn, F
 
 
-def _predict_list(x0: list[float], P: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float,
-                  cfg: EstimatorConfig) -> tuple[list[float], np.ndarray, np.ndarray]:
-    """:func:`predict` with the state as a list of floats in and out (the same kernel, so the same numbers)."""
-    xn, Pn, F = predict(np.array(x0, dtype=float), P, gyro_rad_s, dt_s, cfg)
-    return xn.tolist(), Pn, F
-
-
 def _predict_step(x: np.ndarray, P: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float,
                   cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
     """The estimator's prediction: :func:`_predict_kernel` with the configuration's noise densities (cached);

@@ -306,15 +306,14 @@ def _rand_spd(rng: np.random.Generator) -> np.ndarray:
     return A @ A.T + np.diag(rng.uniform(1e-8, 1e-3, models.N_STATE))
 
 
-def test_fast_predict_and_roll_pitch_update_equal_the_pure_functions() -> None:
+def test_fast_roll_pitch_update_equals_the_pure_update() -> None:
+    """(The compiled prediction against its matrix form: tests/test_fusion_throughput.py.)"""
     rng = np.random.default_rng(RNG_SEED + 1)
     cfg = EstimatorConfig()
     for _ in range(200):
         x, P = _rand_state(rng), _rand_spd(rng)
         gyro = tuple(rng.normal(0.0, 0.5, 3))
-        xp, Pp, F = ekf.predict(x, P, gyro, 0.02, cfg)
-        xl, Pl, Fl = ekf._predict_list(x.tolist(), P, gyro, 0.02, cfg)
-        assert np.array_equal(np.array(xl), xp) and np.array_equal(Pl, Pp) and np.array_equal(Fl, F)
+        xp, Pp, _ = ekf.predict(x, P, gyro, 0.02, cfg)
         f = rng.normal(0.0, 1.0, 3) + np.array([0.0, 0.0, 9.81])
         y, H = models.accel_tilt(xp, f)
         var = float(rng.uniform(1e-6, 1e-2))
