@@ -274,7 +274,9 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     clock = ClockStepRemap(int(round(cfg.clock_step_min_s * NS_PER_S)))
     last_kf: list[int | None] = [None]  # keyframe id of the last measurement (re-anchor detection)
     no_mount_warned = False
-    # the IMU samples as flat arrays for the offline chain levelling (48 bytes a sample: an hour at 200 Hz is ~35 MB)
+    # the IMU samples as flat arrays for the offline chain levelling (48 bytes a sample: an hour at 200 Hz is ~35 MB),
+    # kept only when the levelling can run
+    keep_imu = cfg.relevel_chain and run_vision
     imu_t = array("q")
     imu_g = array("d")
     imu_a = array("d")
@@ -356,9 +358,10 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             while queue and queue[0][0] <= t:
                 fused_est.feed_roll(queue.popleft()[1])
             gyro, acc = s.gyro_rad_s, s.accel_m_s2  # float tuples (logs.reader.ImuTuple)
-            imu_t.append(t)
-            imu_g.extend(gyro)
-            imu_a.extend(acc)
+            if keep_imu:
+                imu_t.append(t)
+                imu_g.extend(gyro)
+                imu_a.extend(acc)
             st = imu_est.feed_imu(t, gyro, acc)
             if st is not None:
                 imu_states.append(st)
@@ -405,8 +408,9 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     # paper's chain alone, takes its absolute level from the accelerometer over the whole log (offline: the
     # causal fused filter cannot wait for it, and with the heading-rotating chain offsets it does not need it)
     smoothed = smoothed_series(fused_est)
+    cs = time.thread_time() - cs
     vis_series = level = None
-    if cfg.relevel_chain and any(m.ok for m in vision):
+    if keep_imu and any(m.ok for m in vision):
         from fusion.offline import ImuArrays, level_chain
 
         arr = ImuArrays(np.frombuffer(imu_t, dtype=np.int64), np.frombuffer(imu_g).reshape(-1, 3),
@@ -417,7 +421,6 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
         else:
             warnings_.append("vision chain not re-levelled against the accelerometer (too few usable gravity "
                              "windows overlap it): the vision output keeps the fused attitude at its first frame")
-    cs = time.thread_time() - cs
     dur = ((t_last or 0) - (t_first or 0)) / NS_PER_S
     counters = dict(fused_est.counters._asdict())
     counters["imu_clock_steps"] = len(clock.steps)
