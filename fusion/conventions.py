@@ -82,6 +82,14 @@ def gravity_dir_body(roll_rad: float, pitch_rad: float) -> np.ndarray:
     return np.array([-math.sin(pitch_rad), cp * math.sin(roll_rad), cp * math.cos(roll_rad)])
 
 
+def gravity_dir_body_batch(roll_rad: np.ndarray, pitch_rad: np.ndarray) -> np.ndarray:
+    """:func:`gravity_dir_body` of arrays of roll and pitch: (N, 3)."""
+    r = np.asarray(roll_rad, dtype=float)
+    p = np.asarray(pitch_rad, dtype=float)
+    cp = np.cos(p)
+    return np.column_stack([-np.sin(p), cp * np.sin(r), cp * np.cos(r)])
+
+
 def euler_rates(roll_rad: float, pitch_rad: float, gyro_rad_s: np.ndarray) -> tuple[float, float, float]:
     """Z-Y-X Euler angle rates (roll_dot, pitch_dot, yaw_dot) from body rates.
 

@@ -42,6 +42,8 @@ from fusion.conventions import (
     NS_PER_S,
     R_world_from_body,
     euler_from_R,
+    gravity_dir_body,
+    gravity_dir_body_batch,
     wrap_angle_rad,
 )
 from fusion.estimator import FLAG_GAP, FLAG_INITIALISING, FLAG_STANDSTILL, Estimator, EstimatorState
@@ -512,7 +514,7 @@ def imu_rate_attitude(states: Sequence[EstimatorState], imu: ImuArrays, *, R_bod
     theta = (g - bias[seg]) * dte_s[:, None]
     # up direction of each segment's state, then propagated sample by sample within every segment at once
     ri, pi = col["roll_inst_rad"], col["pitch_inst_rad"]
-    u_state = np.column_stack([-np.sin(pi), np.sin(ri) * np.cos(pi), np.cos(ri) * np.cos(pi)])
+    u_state = gravity_dir_body_batch(ri, pi)
     starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
     lengths = np.diff(np.r_[starts, n])
     up = np.empty((n, 3))
@@ -596,7 +598,7 @@ class ImuRateOutput:
         if state is not None and (self._state is None or state.t_ns >= self._state.t_ns):
             self._state = state
             r, p = state.roll_inst_rad, state.pitch_inst_rad
-            self._u = np.array([[-math.sin(p), math.sin(r) * math.cos(p), math.cos(r) * math.cos(p)]])
+            self._u = gravity_dir_body(r, p)[None, :]
             self._dead = False
         g = np.asarray(gyro_rad_s, dtype=float)
         a = np.asarray(accel_m_s2, dtype=float)

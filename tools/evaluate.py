@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from fusion.conventions import gravity_dir_body_batch
 from logs import contract as c
 
 HELP = "compare each estimator of a replayed log with the inclinometer truth (paper's Table 1 style)"
@@ -58,11 +59,7 @@ def tilt_stats(roll_t: np.ndarray, pitch_t: np.ndarray, roll_e: np.ndarray, pitc
     ok = np.isfinite(roll_t) & np.isfinite(pitch_t) & np.isfinite(roll_e) & np.isfinite(pitch_e)
     if not np.any(ok):
         return {"rmse_deg": math.nan, "mean_deg": math.nan, "max_deg": math.nan}
-
-    def gdir(r: np.ndarray, p: np.ndarray) -> np.ndarray:
-        return np.stack([-np.sin(p), np.cos(p) * np.sin(r), np.cos(p) * np.cos(r)], axis=1)
-
-    a, b = gdir(roll_t[ok], pitch_t[ok]), gdir(roll_e[ok], pitch_e[ok])
+    a, b = gravity_dir_body_batch(roll_t[ok], pitch_t[ok]), gravity_dir_body_batch(roll_e[ok], pitch_e[ok])
     ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.sum(a * b, axis=1)))
     return {"rmse_deg": float(math.sqrt(float(np.mean(ang * ang)))), "mean_deg": float(ang.mean()),
             "max_deg": float(ang.max())}

@@ -50,7 +50,14 @@ from typing import Any
 
 import numpy as np
 
-from fusion.conventions import GRAVITY_M_S2, gravity_dir_body, roll_pitch_from_accel, tilt_error_rad, wrap_angle_rad
+from fusion.conventions import (
+    GRAVITY_M_S2,
+    gravity_dir_body,
+    gravity_dir_body_batch,
+    roll_pitch_from_accel,
+    tilt_error_rad,
+    wrap_angle_rad,
+)
 
 HELP = "tilt error of VQF, imufusion, ahrs Madgwick/Mahony/EKF and ours on BROAD, EuRoC and simulated logs"
 EXAMPLE = "fieldroll bench anchors --work /tmp/anchors --json > anchors.json"
@@ -247,11 +254,8 @@ class Estimate:
     up_body: np.ndarray
 
 
-def up_from_roll_pitch(roll_rad: np.ndarray, pitch_rad: np.ndarray) -> np.ndarray:
-    """Vectorised :func:`fusion.conventions.gravity_dir_body`."""
-    r = np.asarray(roll_rad, dtype=float)
-    p = np.asarray(pitch_rad, dtype=float)
-    return np.column_stack([-np.sin(p), np.cos(p) * np.sin(r), np.cos(p) * np.cos(r)])
+up_from_roll_pitch = gravity_dir_body_batch
+"""Up direction (unit gravity direction) in the body frame of arrays of roll and pitch, (N, 3)."""
 
 
 def run_ours_imu(rec: Recording, cfg: Any = None, name: str = "imu") -> dict[str, Estimate]:
