@@ -165,10 +165,11 @@ PRED_ERR_DEG = 0.5  # prediction error of the predicted path (constant-velocity 
 PRED_ERR_PX = 3.0
 
 
-@pytest.mark.parametrize("coarse_half", [False, True])
+@pytest.mark.parametrize(("coarse_half", "coarse_iterations"), [(False, 30), (True, 30), (False, 10)])
 @pytest.mark.parametrize("angle_deg", [2.0, -2.0])
 def test_predicted_registration_recovers_the_rotation_without_detecting_b(maize: np.ndarray, angle_deg: float,
-                                                                          coarse_half: bool) -> None:
+                                                                          coarse_half: bool,
+                                                                          coarse_iterations: int) -> None:
     from vision.register import register_predicted, track_points
 
     rng = np.random.default_rng(SEED)
@@ -181,13 +182,15 @@ def test_predicted_registration_recovers_the_rotation_without_detecting_b(maize:
     Mp[:, 2] = M[:, 2] + rng.uniform(-PRED_ERR_PX, PRED_ERR_PX, 2)
     pts = track_points(maize, max_points=300)
     assert len(pts) >= 150
-    r = register_predicted(pts, maize, b, np.vstack([Mp, [0, 0, 1]]), (w, h), (w, h), coarse_half=coarse_half)
+    r = register_predicted(pts, maize, b, np.vstack([Mp, [0, 0, 1]]), (w, h), (w, h), coarse_half=coarse_half,
+                           coarse_iterations=coarse_iterations)
     assert r.ok, r.reason
     assert r.features_b == 0 and r.refined_points == r.inliers >= 100
     assert math.degrees(r.rotation_rad) == pytest.approx(angle_deg, abs=ROT_TOL_DEG)
     # a prediction far off (beyond what the pyramid can pull in) is a failed result, not a wrong angle
     Mbad = cv2.getRotationMatrix2D(c, angle_deg + 25.0, 1.0)
-    bad = register_predicted(pts, maize, b, np.vstack([Mbad, [0, 0, 1]]), (w, h), (w, h), coarse_half=coarse_half)
+    bad = register_predicted(pts, maize, b, np.vstack([Mbad, [0, 0, 1]]), (w, h), (w, h), coarse_half=coarse_half,
+                             coarse_iterations=coarse_iterations)
     assert not bad.ok and bad.reason.startswith("prediction")
 
 

@@ -114,6 +114,8 @@ def test_keyframe_mode_needs_intrinsics() -> None:
         RollTracker(TrackerConfig(), K=None, D=None, image_size=(640, 480), R_base_from_optical=np.eye(3))
     with pytest.raises(ValueError, match="mode"):
         TrackerConfig(mode="slam")
+    with pytest.raises(ValueError, match="predict_coarse_iterations"):
+        TrackerConfig(predict_coarse_iterations=0)
 
 
 def test_predicted_tracking_keeps_the_keyframe(sim: tuple) -> None:

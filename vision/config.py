@@ -161,6 +161,14 @@ class TrackerConfig:
         may be off by ~10 px in the near field when the speed changes).
     predict_max_shift_px : a tracked point that moves more than this from its predicted position is
         dropped (default 12 px).
+    predict_coarse_iterations : Lucas-Kanade iterations per pyramid level of the predicted path's first (coarse)
+        pass (``vision.register.register_predicted``'s ``coarse_iterations``; default 10, the full-resolution pass
+        keeps 30). The first pass only corrects the prediction (2-5 px, up to ~10 px) well enough to seed the
+        full-resolution pass, which re-warps with its fit and sets the accuracy. On ``fieldroll bench registration
+        --sections sim --sim-modes keyframe --sim-seeds 0 1 2 3 4 5 6 7`` 10 iterations (against 30) left the
+        frame-vs-keyframe roll error median / p95 / max at 0.00317 / 0.01051 / 0.0242 deg (30: 0.00327 / 0.01051 /
+        0.0262; the same 30 with the MSAC seeds 1 and 2: 0.00312-0.00321 / 0.01065-0.01073 / 0.0206-0.0216), NIS
+        mean 0.758 (0.765), and cut the tracker's CPU time per frame by ~5 %.
     predict_coarse_half : the predicted path's first (coarse) pass runs on half-resolution images and stops
         one pyramid level above the full resolution (``vision.register.register_predicted``'s ``coarse_half``),
         so only the second pass iterates on the full resolution. Default False: it cut the tracker's CPU time
@@ -186,8 +194,11 @@ class TrackerConfig:
     predict_levels: int = 2
     predict_max_shift_px: float = 12.0
     predict_coarse_half: bool = False
+    predict_coarse_iterations: int = 10
 
     def __post_init__(self) -> None:
+        if self.predict_coarse_iterations < 1:
+            raise ValueError(f"predict_coarse_iterations: {self.predict_coarse_iterations} must be >= 1")
         if self.predict_max_points < 4:
             raise ValueError(f"predict_max_points: {self.predict_max_points} must be >= 4")
         if self.mode not in TRACKER_MODES:

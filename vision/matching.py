@@ -253,6 +253,16 @@ def estimate_transform(xy_a_px: np.ndarray, xy_b_px: np.ndarray, *, model: str =
     raise ValueError(f"model: {model!r} is not one of homography, similarity")
 
 
+def _mean_std(v: np.ndarray) -> tuple[float, float]:
+    """(mean, population std) of a 1-D array: the same float64 operations as ``v.mean()``, ``v.std()`` (equal
+    results) without numpy's reduction wrappers, and the mean computed once."""
+    vf = v.astype(np.float64)
+    n = vf.size
+    m = float(np.add.reduce(vf)) / n
+    d = vf - m
+    return m, math.sqrt(float(np.add.reduce(d * d)) / n)
+
+
 ROI_BORDER_PX = 4
 """Pyramid-level pixels kept beyond a tracking window around the points (pyramid and derivative borders)."""
 
@@ -260,7 +270,7 @@ ROI_BORDER_PX = 4
 def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.ndarray, xy_a_px: np.ndarray, *,
                          window_px: int = 15, threshold_px: float = 1.0, max_shift_px: float = 3.0,
                          seed: int = 0, min_inliers: int = 8, model: str = "homography",
-                         max_level: int = 0) -> RobustFit:
+                         max_level: int = 0, max_iterations: int = 30) -> RobustFit:
     """Photometric refinement of a homography: sub-pixel correspondences by Lucas-Kanade, then a refit.
 
     Image B is warped into A's frame with ``H_b_from_a`` (so that scale and rotation are undone), its
@@ -269,7 +279,8 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
     aligns to about a pixel; a predicted ``H`` that may be several pixels off needs ``max_level`` 2-3 and a
     larger ``max_shift_px``), and ``H`` is refitted with MSAC (``threshold_px``) on
     the pairs ``(p, H(p + d))`` (a similarity when ``model="similarity"``). Points that move more than
-    ``max_shift_px`` or lose track are dropped.
+    ``max_shift_px`` or lose track are dropped. ``max_iterations``: Lucas-Kanade iterations per pyramid level
+    (each point also stops when its step is below 0.01 px).
     Returns a failed fit (``ok=False``) when too few points survive; the caller keeps the unrefined model.
     """
     a = np.asarray(gray_a)
@@ -279,8 +290,9 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
     pts = np.asarray(xy_a_px, np.float64).reshape(-1, 2)
     if len(pts) == 0:
         return _fail(0, "refinement: no points")
-    x0, y0 = (int(v) for v in np.clip(np.floor(pts.min(0)).astype(int), 0, [w - 1, h - 1]))
-    x1, y1 = (int(v) for v in np.clip(np.ceil(pts.max(0)).astype(int) + 1, 1, [w, h]))
+    (lo_x, lo_y), (hi_x, hi_y) = pts.min(0).tolist(), pts.max(0).tolist()
+    x0, y0 = min(max(math.floor(lo_x), 0), w - 1), min(max(math.floor(lo_y), 0), h - 1)
+    x1, y1 = min(max(math.ceil(hi_x) + 1, 1), w), min(max(math.ceil(hi_y) + 1, 1), h)
     # only the part of A around the points is tracked in (the ground; the sky above it is never looked at):
     # warp and pyramids cover that box plus what the pyramid tracking can reach, with its origin on the
     # coarsest level's pixel grid, so that every level sees the same pixels as with the whole image
@@ -300,8 +312,8 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
     va, vb = sa_[sel], sb_[sel]
     if va.size < 100:
         return _fail(len(xy_a_px), "refinement: no overlap")
-    ma, sa = float(va.mean()), float(va.std())
-    mb, sb = float(vb.mean()), float(vb.std())
+    ma, sa = _mean_std(va)
+    mb, sb = _mean_std(vb)
     if sb < 1e-3 or sa < 1e-3:
         return _fail(len(xy_a_px), "refinement: flat image")
     gain = sa / sb
@@ -311,7 +323,8 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
     q0 = p0 - origin  # exact: integer shifts of float32 pixel coordinates
     q1, st, _ = cv2.calcOpticalFlowPyrLK(
         a[ry0:ry1, rx0:rx1], comp, q0, q0.copy(), winSize=(window_px, window_px), maxLevel=int(max_level),
-        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01), flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, int(max_iterations), 0.01),
+        flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     if q1 is None:
         return _fail(len(xy_a_px), "refinement: tracking failed")
     p0, p1, st = p0.reshape(-1, 2), (q1 + origin).reshape(-1, 2), st.reshape(-1).astype(bool)

@@ -231,7 +231,7 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
                        attitude_a_rad: tuple[float, float] = (0.0, 0.0), max_normal_error_rad: float = math.pi,
                        max_points: int = 300, max_level: int = 2, max_shift_px: float = 12.0,
                        refine_passes: int = 1, max_point_scale: float = 2.0, coarse_half: bool = False,
-                       half_a: np.ndarray | None = None) -> Registration:
+                       half_a: np.ndarray | None = None, coarse_iterations: int = 30) -> Registration:
     """Register B to A starting from a predicted homography, without detecting or matching features in B.
 
     The points ``xy_a_px`` (N, 2) of A (e.g. :func:`track_points`) that the prediction maps inside B (at
@@ -249,6 +249,8 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
     level less, i.e. it stops at the full image's first pyramid level instead of iterating on the full
     resolution twice: its result only seeds the full-resolution pass, whose error (about 0.1 px after the
     coarse pass) it removes.
+    ``coarse_iterations``: Lucas-Kanade iterations per pyramid level of that first pass (the refine passes keep 30):
+    when ``refine_passes >= 1`` the first pass only seeds the full-resolution pass, which starts from its fit.
     The images are the *preprocessed* grays (:func:`prepare`), undistorted: ``H`` maps pixel coordinates
     of undistorted images (the tracker undistorts its frames first).
 
@@ -292,13 +294,14 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
         ref = refine_homography_lk(ha, cv2.pyrDown(gray_b), S @ Hp @ S_inv, 0.5 * pts, window_px=cfg.refine_window_px,
                                    threshold_px=0.5 * cfg.refine_threshold_px, max_shift_px=0.5 * max_shift_px,
                                    seed=cfg.seed, min_inliers=cfg.min_inliers, model=cfg.model,
-                                   max_level=max_level - 1)
+                                   max_level=max_level - 1, max_iterations=coarse_iterations)
         if ref.ok:
             ref = RobustFit(True, "", S_inv @ ref.H_b_from_a @ S, ref.inlier_mask, ref.inliers, 2.0 * ref.rms_px)
     else:
         ref = refine_homography_lk(gray_a, gray_b, Hp, pts, window_px=cfg.refine_window_px,
                                    threshold_px=cfg.refine_threshold_px, max_shift_px=max_shift_px, seed=cfg.seed,
-                                   min_inliers=cfg.min_inliers, model=cfg.model, max_level=max_level)
+                                   min_inliers=cfg.min_inliers, model=cfg.model, max_level=max_level,
+                                   max_iterations=coarse_iterations)
     if not ref.ok:
         return Registration(False, f"prediction: {ref.reason}", **base, matches=len(pts),  # type: ignore[arg-type]
                             inliers=ref.inliers, time_s=time.perf_counter() - t0)
