@@ -144,6 +144,26 @@ def test_ground_fraction_is_the_mask_fraction(roll_deg: float, pitch_deg: float,
     assert got == pytest.approx(np.count_nonzero(m) / m.size, abs=GROUND_FRACTION_TOL)
 
 
+def test_ground_mask_follows_the_camera_when_several_are_used() -> None:
+    """The ray grid is cached per camera: another K (or distortion) in between must not leak into the mask. Reference:
+    the ground test evaluated directly at every pixel's ray."""
+    R = R_world_from_body(math.radians(4), math.radians(-3)) @ R_BO
+    K2 = K.copy()
+    K2[1, 2] += 60.0  # principal point 60 px lower: the horizon moves down by 60 px, less ground in view
+    D = np.array([-0.2, 0.05, 0.0, 0.0, 0.0])
+
+    def reference(Kc: np.ndarray) -> np.ndarray:
+        uu, vv = np.meshgrid(np.arange(640.0), np.arange(480.0))
+        rays = np.stack([uu, vv, np.ones_like(uu)], -1) @ np.linalg.inv(Kc).T @ R.T
+        return rays[..., 2] + math.sin(math.radians(3)) * np.linalg.norm(rays, axis=-1) < 0
+
+    for Kc in (K, K2, K, K2):
+        m = ground_mask((640, 480), Kc, R) > 0
+        assert np.mean(m != reference(Kc)) < 1e-3  # bilinear interpolation of the grid: boundary pixels only
+        ground_mask((640, 480), Kc, R, D=D)  # a distorted camera in between
+    assert ground_fraction((640, 480), K2, R) < ground_fraction((640, 480), K, R) - 0.1
+
+
 def test_median_auto_decision_equals_impulse_fraction_rule() -> None:
     """preprocess("auto") filters exactly the frames whose impulse_fraction exceeds IMPULSE_FRACTION (its shortcut
     for frames with few 0/255 pixels must not change the decision), around the threshold too."""

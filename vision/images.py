@@ -124,20 +124,32 @@ def _ground_test_grid(w: int, h: int, K: np.ndarray, R_world_from_optical: np.nd
                       D: np.ndarray | None, step: int) -> np.ndarray:
     """``f = ray_z + sin(margin) |ray|`` (float32; < 0: ground) at the pixels ``(k step, l step)`` covering the
     image (one node beyond its right and bottom edges)."""
-    us = np.arange(0, w + step, step, dtype=np.float64)
-    vs = np.arange(0, h + step, step, dtype=np.float64)
     Kf = np.asarray(K, dtype=float)
     Rz = np.asarray(R_world_from_optical, dtype=float)[2]
-    uu, vv = np.meshgrid(us, vs)
-    if D is not None and np.any(np.asarray(D, float) != 0):
-        pts = np.stack([uu.ravel(), vv.ravel()], 1).reshape(-1, 1, 2)
-        n = cv2.undistortPoints(pts, Kf, np.asarray(D, float).ravel()).reshape(uu.shape + (2,))
-        x, y = n[..., 0], n[..., 1]
-    else:
-        Kinv = np.linalg.inv(Kf)
-        x = Kinv[0, 0] * uu + Kinv[0, 1] * vv + Kinv[0, 2]
-        y = Kinv[1, 1] * vv + Kinv[1, 2]
-    return (Rz[0] * x + Rz[1] * y + Rz[2] + math.sin(margin_rad) * np.sqrt(x * x + y * y + 1.0)).astype(np.float32)
+    Df = None if D is None or not np.any(np.asarray(D, float) != 0) else np.asarray(D, float).ravel()
+    key = (w, h, step, Kf.tobytes(), b"" if Df is None else Df.tobytes())
+    rays = _RAY_GRIDS.get(key)
+    if rays is None:  # the rays of the grid nodes depend on the camera only: computed once per camera and step
+        us = np.arange(0, w + step, step, dtype=np.float64)
+        vs = np.arange(0, h + step, step, dtype=np.float64)
+        uu, vv = np.meshgrid(us, vs)
+        if Df is not None:
+            pts = np.stack([uu.ravel(), vv.ravel()], 1).reshape(-1, 1, 2)
+            n = cv2.undistortPoints(pts, Kf, Df).reshape(uu.shape + (2,))
+            x, y = n[..., 0], n[..., 1]
+        else:
+            Kinv = np.linalg.inv(Kf)
+            x = Kinv[0, 0] * uu + Kinv[0, 1] * vv + Kinv[0, 2]
+            y = Kinv[1, 1] * vv + Kinv[1, 2]
+        if len(_RAY_GRIDS) > 8:
+            _RAY_GRIDS.clear()
+        rays = _RAY_GRIDS[key] = (x, y, np.sqrt(x * x + y * y + 1.0))
+    x, y, norm = rays
+    return (Rz[0] * x + Rz[1] * y + Rz[2] + math.sin(margin_rad) * norm).astype(np.float32)
+
+
+_RAY_GRIDS: dict[tuple[int, int, int, bytes, bytes], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+"""Normalised ray coordinates (x, y) and ray length of the :func:`_ground_test_grid` nodes, per camera and step."""
 
 
 GROUND_FRACTION_STEP_PX = 8
