@@ -112,7 +112,8 @@ def preprocess(gray: np.ndarray, *, median_prefilter: str | bool = "auto") -> np
         # impulses are 0/255 pixels of impulse_fraction's subsample: when even those are too few, no median
         # is needed to know the frame is clean (the same decision, without the 3x3 median of the whole frame)
         gs = g[::2, ::2]
-        if np.count_nonzero((gs == 0) | (gs == 255)) <= IMPULSE_FRACTION * gs.size:
+        n_extreme = gs.size - cv2.countNonZero(cv2.inRange(gs, 1, 254))  # pixels that are 0 or 255
+        if n_extreme <= IMPULSE_FRACTION * gs.size:
             return g
     m = cv2.medianBlur(g, 3)
     if mode == "on" or impulse_fraction(g, m) > IMPULSE_FRACTION:
