@@ -4,6 +4,9 @@ homography), both on one core. Goals (issue 4): replay >= 15x real time and no s
 
 Both are measured as CPU time of this process (``time.process_time``) and wall time; on a shared machine
 only the CPU figures mean anything. OpenCV is limited to one thread (``cv2.setNumThreads(1)``).
+The goal compares the first replay of the process (what ``fieldroll replay`` costs, numba's import and kernel
+cache load included). ``--warm`` also replays the log a second time in the same process and reports it as
+``replay_warm_cpu_s`` (an embedded estimator pays the once-per-process costs once).
 """
 
 from __future__ import annotations
@@ -50,6 +53,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workdir", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "fieldroll-bench"),
                    help="where the simulated log is cached")
     p.add_argument("--duration-s", type=float, default=60.0, help="simulated log length, s")
+    p.add_argument("--warm", action="store_true", help="also time a second replay in the same process")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -68,6 +72,11 @@ def run(args: argparse.Namespace) -> int:
     summ = replay(p, out, force=True)
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     bare = bare_opencv_loop(p)
+    warm = None
+    if args.warm:
+        c1 = time.process_time()
+        replay(p, out, force=True)
+        warm = time.process_time() - c1
     res = {"log": p, "duration_s": summ["duration_s"], "images": summ["images"],
            "replay_cpu_s": cpu, "replay_wall_s": wall, "replay_realtime_factor_cpu": summ["duration_s"] / cpu,
            "replay_realtime_factor_wall": summ["duration_s"] / wall,
@@ -76,6 +85,8 @@ def run(args: argparse.Namespace) -> int:
            "replay_vs_bare_cpu": cpu / bare["cpu_s"] if bare["cpu_s"] > 0 else None,
            "goal_15x_realtime": summ["duration_s"] / cpu >= 15.0,
            "goal_not_slower_than_bare": cpu <= bare["cpu_s"],
+           "replay_warm_cpu_s": warm,
+           "replay_warm_vs_bare_cpu": warm / bare["cpu_s"] if warm and bare["cpu_s"] > 0 else None,
            "note": "CPU time of this process; wall times are noise on a shared machine"}
     if args.json:
         print_json(res)
@@ -84,6 +95,9 @@ def run(args: argparse.Namespace) -> int:
               f"({res['replay_realtime_factor_cpu']:.1f}x real time), wall {wall:.2f} s; bare OpenCV loop "
               f"{bare['cpu_s']:.2f} s CPU ({bare['registered']}/{bare['frames']} registered); "
               f"replay/bare = {res['replay_vs_bare_cpu']:.2f}")
+        if warm is not None:
+            print(f"second replay in the same process: {warm:.2f} s CPU "
+                  f"(replay/bare = {res['replay_warm_vs_bare_cpu']:.2f})")
         sp = summ["cpu_s"]
         rest = sp["read_copy_estimate_track"] - sp["vision_decode_track"] - sp["smoother"]
         print(f"replay CPU split (main thread): decode {sp['vision_decode']:.2f} s + track "
