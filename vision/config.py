@@ -157,8 +157,17 @@ class TrackerConfig:
         False: always global (the first tracker's behaviour, which changed keyframe every ~2 frames at
         1 m/s because the ratio test on re-detected ORB features loses the near field's points fast).
     predict_max_points : keyframe points tracked per frame on the predicted path (default 300).
-    predict_levels : pyramid levels of the tracking on the predicted path (default 2: the prediction
-        may be off by ~10 px in the near field when the speed changes).
+    predict_levels : pyramid levels above the full resolution in the predicted path's first pass (default 1; it
+        was 2). The prediction may be off by ~10 px in the near field when the speed changes, but a point that moves
+        more than ``predict_max_shift_px`` (12 px) is dropped anyway, and one level with the 15 px window
+        (``RegisterConfig.refine_window_px``) already reaches about 2 x 7 = 14 px; a second level extends the reach
+        to ~28 px, beyond what is kept. The first pass's fixed cost (pyramids and derivatives of both images) falls with
+        it. On ``fieldroll bench registration --sections sim --sim-modes keyframe --sim-seeds 0 1 2 3 4 5 6 7``
+        (with ``predict_coarse_iterations`` 10): frame-vs-keyframe roll error median / p95 / max 0.00317 / 0.01051 /
+        0.0242 -> 0.00309 / 0.0106 / 0.0230 deg (the MSAC-seed noise band of p95 is 0.01051-0.01073), NIS mean
+        0.758 -> 0.768, mean |drift| over 60 s 0.034 -> 0.022 deg, tracker CPU per frame -13 %; replays of three
+        logs with frames dropped (the speed doubling or tripling for 20 s) needed the same global fallbacks (1, 1,
+        17) with 1 and 2 levels and never failed.
     predict_max_shift_px : a tracked point that moves more than this from its predicted position is
         dropped (default 12 px).
     predict_coarse_iterations : Lucas-Kanade iterations per pyramid level of the predicted path's first (coarse)
@@ -191,12 +200,14 @@ class TrackerConfig:
     variance: VarianceModel = field(default_factory=VarianceModel)
     predict: bool = True
     predict_max_points: int = 300
-    predict_levels: int = 2
+    predict_levels: int = 1
     predict_max_shift_px: float = 12.0
     predict_coarse_half: bool = False
     predict_coarse_iterations: int = 10
 
     def __post_init__(self) -> None:
+        if self.predict_levels < 0:
+            raise ValueError(f"predict_levels: {self.predict_levels} must be >= 0")
         if self.predict_coarse_iterations < 1:
             raise ValueError(f"predict_coarse_iterations: {self.predict_coarse_iterations} must be >= 1")
         if self.predict_max_points < 4:
