@@ -116,6 +116,8 @@ def test_keyframe_mode_needs_intrinsics() -> None:
         TrackerConfig(mode="slam")
     with pytest.raises(ValueError, match="predict_coarse_iterations"):
         TrackerConfig(predict_coarse_iterations=0)
+    with pytest.raises(ValueError, match="predict_levels"):
+        TrackerConfig(predict_levels=-1)
 
 
 def test_predicted_tracking_keeps_the_keyframe(sim: tuple) -> None:
