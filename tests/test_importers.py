@@ -17,7 +17,7 @@ from logs import contract as c
 from logs.reader import LogReader, LogWarning, read_metadata, topic_summary
 from logs.samples import CameraInfo, ImageFrame
 from tools.cli import main
-from tools.importers.broad import import_broad
+from tools.importers.broad import BROAD_GYRO_LAG_SAMPLES, gyro_lag_samples, import_broad, load_trial
 from tools.importers.common import eval_intervals_ns
 from tools.importers.csv_imu import import_csv, normalise_name, parse_time_ns
 from tools.importers.euroc import import_euroc
@@ -34,6 +34,11 @@ BROAD_STATIC_P95_TOL_DEG = 1.0
 # gravity direction before the trial starts (IMU lying still, z up): within 2 deg of +z (a wrong axis would be
 # 90 or 180 deg off; the support is not exactly level: 1.08 deg measured on trial 16)
 AT_REST_UP_TOL_DEG = 2.0
+# BROAD's gyro lag behind motion capture, measured 1.25 samples on 07, 16 and 21 (quarter-sample grid): the
+# importer's one-sample re-alignment must stay the nearest integer to the measurement
+BROAD_GYRO_LAG_RANGE = (0.75, 1.75)
+# rms gyro - mocap rate difference at the best shift over unshifted: 0.46 / 0.61 / 0.78 measured (07 / 16 / 21)
+BROAD_GYRO_LAG_RMS_RATIO_MAX = 0.85
 # EuRoC at rest on the floor (first 1-4 s): accel vs OpenVINS GT within 0.4 deg measured; 1 deg allowed
 EUROC_REST_TOL_DEG = 1.0
 EUROC_REST_WINDOW_S = (1.0, 4.0)
@@ -86,14 +91,15 @@ def broad_log(request, data_dir, tmp_path_factory):
 
 def test_broad_counts_units_and_stamps(broad_log):
     summary, recs, mat, _ = broad_log
-    n = len(mat["imu_gyr"])
+    lag = BROAD_GYRO_LAG_SAMPLES
+    n = len(mat["imu_gyr"]) - lag
     assert len(recs[c.TOPIC_IMU]) == n == summary.counts[c.TOPIC_IMU]
     assert len(recs[c.TOPIC_TRUTH]) == math.ceil(n / BROAD_TRUTH_STEP)
     assert len(recs[c.TOPIC_TF_STATIC]) == 1
     t, gyro, accel = _imu_arrays(recs)
-    # units: the samples are BROAD's rad/s and m/s^2 unchanged, one every 3.5 ms
-    np.testing.assert_array_equal(gyro, mat["imu_gyr"])
-    np.testing.assert_array_equal(accel, mat["imu_acc"])
+    # units: the samples are BROAD's rad/s and m/s^2 unchanged, one every 3.5 ms; the gyro re-aligned by `lag`
+    np.testing.assert_array_equal(gyro, mat["imu_gyr"][lag:])
+    np.testing.assert_array_equal(accel, mat["imu_acc"][:n])
     assert float(mat["sampling_rate"]) == pytest.approx(BROAD_RATE_HZ)
     assert np.all(np.diff(t) == 3_500_000)
     assert abs(np.median(np.linalg.norm(accel, axis=1)) - GRAVITY_M_S2) < 0.2
@@ -111,7 +117,7 @@ def test_broad_gravity_on_plus_z_at_rest(broad_log):
 def test_broad_truth_matches_accelerometer_when_quasi_static(broad_log):
     _, recs, mat, _ = broad_log
     t_tr, roll, pitch = _truth_arrays(recs)
-    idx = np.arange(0, len(mat["imu_gyr"]), BROAD_TRUTH_STEP)
+    idx = np.arange(0, len(mat["imu_gyr"]) - BROAD_GYRO_LAG_SAMPLES, BROAD_TRUTH_STEP)
     gyro, accel = mat["imu_gyr"][idx], mat["imu_acc"][idx]
     ok = np.isfinite(roll)
     qs = ok & (np.linalg.norm(gyro, axis=1) < QUASI_STATIC_GYRO_RAD_S) & (
@@ -126,7 +132,7 @@ def test_broad_truth_matches_accelerometer_when_quasi_static(broad_log):
 def test_broad_nan_truth_and_movement_mask(broad_log):
     summary, recs, mat, out = broad_log
     _, roll, _ = _truth_arrays(recs)
-    idx = np.arange(0, len(mat["imu_gyr"]), BROAD_TRUTH_STEP)
+    idx = np.arange(0, len(mat["imu_gyr"]) - BROAD_GYRO_LAG_SAMPLES, BROAD_TRUTH_STEP)
     untracked = np.isnan(mat["opt_quat"][idx, 0])
     assert untracked.sum() > 0
     np.testing.assert_array_equal(np.isnan(roll), untracked)
@@ -137,7 +143,31 @@ def test_broad_nan_truth_and_movement_mask(broad_log):
     in_mask = np.zeros(len(t_ns), bool)
     for a, b in intervals:
         in_mask |= (t_ns >= a) & (t_ns <= b)
-    np.testing.assert_array_equal(in_mask, mat["movement"].astype(bool))
+    np.testing.assert_array_equal(in_mask, mat["movement"].astype(bool)[:len(t_ns)])
+
+
+@pytest.mark.parametrize("trial", BROAD_TRIALS)
+def test_broad_gyro_lag_is_measured_one_sample(data_dir, trial):
+    """The importer's gyro re-alignment is justified by the data: the gyro matches the motion capture's body
+    rate best about one sample later (1.25 measured), on every trial, far better than unshifted."""
+    d = load_trial(data_dir / "broad_imu_attitude" / f"{trial}.mat")
+    lag, shifts, rms = gyro_lag_samples(d["gyr"], d["quat_wxyz"], float(d["rate_hz"]))
+    assert BROAD_GYRO_LAG_RANGE[0] <= lag <= BROAD_GYRO_LAG_RANGE[1]
+    assert round(lag) == BROAD_GYRO_LAG_SAMPLES
+    assert rms[np.argmin(np.abs(shifts - lag))] < BROAD_GYRO_LAG_RMS_RATIO_MAX * rms[np.argmin(np.abs(shifts))]
+
+
+def test_broad_gyro_lag_zero_writes_the_data_as_published(data_dir, tmp_path):
+    src = data_dir / "broad_imu_attitude" / f"{BROAD_TRIALS[0]}.mat"
+    out = tmp_path / "b.mcap"
+    summary = import_broad(src, out, gyro_lag_samples=0)
+    mat = scipy.io.loadmat(src, squeeze_me=True)
+    _, gyro, accel = _imu_arrays(_read(out))
+    assert summary.counts[c.TOPIC_IMU] == len(mat["imu_gyr"])
+    np.testing.assert_array_equal(gyro, mat["imu_gyr"])
+    np.testing.assert_array_equal(accel, mat["imu_acc"])
+    with pytest.raises(ValueError, match="gyro_lag_samples"):
+        import_broad(src, tmp_path / "c.mcap", gyro_lag_samples=-1)
 
 
 # -- EuRoC ------------------------------------------------------------------------------------------------

@@ -40,6 +40,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="decimate truth points to at most this rate (default 50)")
     p.add_argument("--gt", metavar="FILE", default=None, help="euroc: ground-truth file (ASL/OpenVINS CSV or TUM)")
     p.add_argument("--no-images", action="store_true", help="euroc: leave out cam0")
+    p.add_argument("--gyro-lag-samples", type=int, default=None, metavar="N",
+                   help="broad: pair accelerometer sample k with gyro sample k+N (default 1, the measured lag; "
+                        "0 = as published)")
     p.add_argument("--mount-rpy-deg", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("R", "P", "Y"),
                    help="csv: IMU mounting R_base_from_imu as Z-Y-X Euler angles, deg (default 0 0 0)")
 
@@ -50,9 +53,11 @@ def run(args: argparse.Namespace) -> int:
 
     summary: ImportSummary
     if args.format == "broad":
-        from tools.importers.broad import import_broad
+        from tools.importers.broad import BROAD_GYRO_LAG_SAMPLES, import_broad
 
-        summary = import_broad(args.src, args.output, force=args.force, truth_max_hz=args.truth_max_hz)
+        lag = BROAD_GYRO_LAG_SAMPLES if args.gyro_lag_samples is None else args.gyro_lag_samples
+        summary = import_broad(args.src, args.output, force=args.force, truth_max_hz=args.truth_max_hz,
+                               gyro_lag_samples=lag)
     elif args.format == "euroc":
         from tools.importers.euroc import import_euroc
 
