@@ -173,3 +173,23 @@ def test_goals_report_the_50hz_row_beside_the_imu_rate_row():
                           "imu_inst": {"tilt_rmse_deg": 1.6}, "imu_inst_50hz": {"tilt_rmse_deg": 1.8}}}
     g = goals([rec])["imu_tilt_rmse_le_vqf"]["BROAD 21"]
     assert g["ok"] is True and g["imu_inst"] == 1.6 and g["imu_inst_50hz"] == 1.8
+
+
+def test_broad_logs_get_the_importer_gyro_realignment_for_every_estimator(data_dir, tmp_path):
+    """The bench imports BROAD with the importer's gyro re-alignment (one log per trial that every estimator reads);
+    ``broad_gyro_lag_samples=0`` imports the data as published into its own file."""
+    import scipy.io
+
+    from tools.bench.anchors import BROAD_TRIALS, load_recording, prepare_logs
+    from tools.importers.broad import BROAD_GYRO_LAG_SAMPLES
+
+    mat = scipy.io.loadmat(data_dir / "broad_imu_attitude" / f"{BROAD_TRIALS[0]}.mat", squeeze_me=True)
+    for lag in (None, 0):
+        ((name, _, truth_kind, path),) = prepare_logs(data_dir, tmp_path, sim_seeds=(), sim_duration_s=1.0,
+                                                      only={"BROAD 07"}, broad_gyro_lag_samples=lag)
+        k = BROAD_GYRO_LAG_SAMPLES if lag is None else lag
+        rec = load_recording(path, name, "broad", truth_kind)
+        assert len(rec.t_ns) == len(mat["imu_gyr"]) - k
+        np.testing.assert_array_equal(rec.gyro_imu_rad_s, mat["imu_gyr"][k:])
+        np.testing.assert_array_equal(rec.accel_imu_m_s2, mat["imu_acc"][:len(rec.t_ns)])
+    assert {p.name for p in tmp_path.glob("*.mcap")} == {"broad_07.mcap", "broad_07_lag0.mcap"}

@@ -13,7 +13,10 @@ In one run, on the same samples, the tilt error (angle between the true and the 
   path rejects many windows, which it does on BROAD but not on EuRoC or the simulated tractor),
 
 on the real BROAD trials 07, 16, 21 (evaluated over BROAD's movement mask), EuRoC V1_01_easy and simulated
-field logs (``tools.simulator``, several seeds). Inputs come from the imported/simulated MCAP logs (IMU as
+field logs (``tools.simulator``, several seeds). The BROAD logs are imported with the importer's gyro
+re-alignment (:data:`tools.importers.broad.BROAD_GYRO_LAG_SAMPLES`: BROAD's gyro lags its accelerometer and motion
+capture by about one sample; ``--broad-gyro-lag-samples 0`` imports the data as published), so every estimator,
+anchors and ours, gets the same re-aligned samples. Inputs come from the imported/simulated MCAP logs (IMU as
 recorded, rotated into base_link with the log's ``/tf_static``), so every estimator sees the same samples.
 
 Evaluation points are the truth points (``/truth/inclinometer``) with a finite reference, at least
@@ -498,10 +501,11 @@ def _default_data_dir() -> Path:
 
 
 def prepare_logs(data: Path, work: Path, *, sim_seeds: tuple[int, ...], sim_duration_s: float,
-                 only: set[str] | None) -> list[tuple[str, str, str, Path]]:
+                 only: set[str] | None, broad_gyro_lag_samples: int | None = None) -> list[tuple[str, str, str, Path]]:
     """Import / simulate the logs into ``work`` (kept there: re-runs reuse them). Returns (name, kind,
-    truth_kind, path) rows."""
-    from tools.importers.broad import import_broad
+    truth_kind, path) rows. ``broad_gyro_lag_samples``: the BROAD importer's gyro re-alignment (None: its
+    default; another value is imported into its own file name)."""
+    from tools.importers.broad import BROAD_GYRO_LAG_SAMPLES, import_broad
     from tools.importers.euroc import import_euroc
 
     work.mkdir(parents=True, exist_ok=True)
@@ -518,9 +522,11 @@ def prepare_logs(data: Path, work: Path, *, sim_seeds: tuple[int, ...], sim_dura
         name = f"BROAD {trial[:2]}"
         if only and "broad" not in only and name not in only:
             continue
-        out = work / f"broad_{trial[:2]}.mcap"
+        lag = BROAD_GYRO_LAG_SAMPLES if broad_gyro_lag_samples is None else int(broad_gyro_lag_samples)
+        suffix = "" if lag == BROAD_GYRO_LAG_SAMPLES else f"_lag{lag}"
+        out = work / f"broad_{trial[:2]}{suffix}.mcap"
         if stale(out, importers_mtime):
-            import_broad(data / "broad_imu_attitude" / f"{trial}.mat", out, force=True)
+            import_broad(data / "broad_imu_attitude" / f"{trial}.mat", out, force=True, gyro_lag_samples=lag)
         rows.append((name, "broad", "instantaneous", out))
     if not only or "euroc" in only:
         out = work / "euroc_v1_01_easy.mcap"
@@ -540,11 +546,16 @@ def prepare_logs(data: Path, work: Path, *, sim_seeds: tuple[int, ...], sim_dura
 
 def bench(data: Path, work: Path, *, sim_seeds: tuple[int, ...] = DEFAULT_SIM_SEEDS,
           sim_duration_s: float = DEFAULT_SIM_DURATION_S, warmup_s: float = DEFAULT_WARMUP_S,
-          only: set[str] | None = None, with_nan: bool = True, progress: bool = False) -> dict[str, Any]:
+          only: set[str] | None = None, with_nan: bool = True, progress: bool = False,
+          broad_gyro_lag_samples: int | None = None) -> dict[str, Any]:
     from tools.common import progress as progress_bar
 
     t_start = time.perf_counter()
-    logs = prepare_logs(data, work, sim_seeds=sim_seeds, sim_duration_s=sim_duration_s, only=only)
+    from tools.importers.broad import BROAD_GYRO_LAG_SAMPLES
+
+    logs = prepare_logs(data, work, sim_seeds=sim_seeds, sim_duration_s=sim_duration_s, only=only,
+                        broad_gyro_lag_samples=broad_gyro_lag_samples)
+    lag = BROAD_GYRO_LAG_SAMPLES if broad_gyro_lag_samples is None else int(broad_gyro_lag_samples)
     results = []
     pooled: dict[str, list[np.ndarray]] = {}
     for name, kind, truth_kind, path in progress_bar(logs, desc="anchors", enabled=progress, unit="log"):
@@ -590,7 +601,8 @@ def bench(data: Path, work: Path, *, sim_seeds: tuple[int, ...] = DEFAULT_SIM_SE
                         "estimators": stats, "wall_s": {}, "errors": {}, "notes": []})
     out: dict[str, Any] = {
         "command": "fieldroll bench anchors", "versions": anchor_versions(), "warmup_s": warmup_s,
-        "sim": {"seeds": list(sim_seeds), "duration_s": sim_duration_s}, "recordings": results,
+        "sim": {"seeds": list(sim_seeds), "duration_s": sim_duration_s}, "broad_gyro_lag_samples": lag,
+        "recordings": results,
         "goals": goals(results),
     }
     if with_nan:
@@ -645,6 +657,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", nargs="*", default=None, metavar="WHAT",
                    help="subset: broad, euroc, sim, or a name such as 'BROAD 07'")
     p.add_argument("--no-nan", action="store_true", help="skip the NaN poisoning table")
+    p.add_argument("--broad-gyro-lag-samples", type=int, default=None, metavar="N",
+                   help="BROAD import: pair accelerometer sample k with gyro sample k+N for every estimator "
+                        "(default: the importer's measured 1; 0 = the data as published)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--from-json", type=Path, default=None, metavar="FILE",
                    help="only print the tables of a saved `--json` result (no run)")
@@ -657,6 +672,9 @@ def _fmt(v: Any, nd: int = 2) -> str:
 def format_text(res: dict[str, Any]) -> str:
     lines = [f"anchors: {', '.join(f'{k} {v}' for k, v in res['versions'].items())}; tilt = angle between true "
              "and estimated gravity, deg; roll = |roll error|, deg"]
+    if "broad_gyro_lag_samples" in res:
+        lines.append(f"BROAD gyro re-aligned by {res['broad_gyro_lag_samples']} sample(s) for every estimator "
+                     "(importer; 0 = as published)")
     for r in res["recordings"]:
         lines.append("")
         lines.append(f"{r['name']} ({r['truth']} truth, {r['n_eval']} points)")
@@ -713,10 +731,12 @@ def run(args: argparse.Namespace) -> int:
     if args.work is None:
         with tempfile.TemporaryDirectory(prefix="fieldroll-anchors-") as tmp:
             res = bench(args.data, Path(tmp), sim_seeds=tuple(args.sim_seeds), sim_duration_s=args.sim_duration_s,
-                        warmup_s=args.warmup_s, only=only, with_nan=not args.no_nan, progress=not args.json)
+                        warmup_s=args.warmup_s, only=only, with_nan=not args.no_nan, progress=not args.json,
+                        broad_gyro_lag_samples=args.broad_gyro_lag_samples)
     else:
         res = bench(args.data, args.work, sim_seeds=tuple(args.sim_seeds), sim_duration_s=args.sim_duration_s,
-                    warmup_s=args.warmup_s, only=only, with_nan=not args.no_nan, progress=not args.json)
+                    warmup_s=args.warmup_s, only=only, with_nan=not args.no_nan, progress=not args.json,
+                    broad_gyro_lag_samples=args.broad_gyro_lag_samples)
     if args.json:
         print_json(res)
     else:
