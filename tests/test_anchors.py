@@ -193,3 +193,45 @@ def test_broad_logs_get_the_importer_gyro_realignment_for_every_estimator(data_d
         np.testing.assert_array_equal(rec.gyro_imu_rad_s, mat["imu_gyr"][k:])
         np.testing.assert_array_equal(rec.accel_imu_m_s2, mat["imu_acc"][:len(rec.t_ns)])
     assert {p.name for p in tmp_path.glob("*.mcap")} == {"broad_07.mcap", "broad_07_lag0.mcap"}
+
+
+# VQF 6D (defaults) against the accelerometer low-pass alone with VQF's own bias estimate, BROAD 07 after its
+# first 35 s (VQF averages its first time constant to start its low-pass; lowpass_tilt starts from sample 0):
+# 0.0001 deg max measured
+VQF_EQUIV_TOL_DEG = 0.001
+VQF_EQUIV_SKIP_SAMPLES = 10_000
+DIAG_STILL_TILT_TOL_DEG = 1e-6
+
+
+def test_lowpass_tilt_on_a_still_tilted_imu_and_its_frame_argument():
+    from tools.bench.anchors import NAN_PITCH_DEG, NAN_ROLL_DEG, lowpass_tilt
+
+    t, g, a = still_tilted_imu()
+    k = int(NAN_AT_S * 200.0)
+    up = lowpass_tilt(t[:k], np.zeros((k, 3)), np.tile(a[:k].mean(axis=0), (k, 1)), np.zeros(3))
+    ref = a[:k].mean(axis=0) / np.linalg.norm(a[:k].mean(axis=0))
+    assert math.degrees(math.acos(min(1.0, float(up[-1] @ ref)))) < DIAG_STILL_TILT_TOL_DEG
+    ref_true = gravity_dir_body(math.radians(NAN_ROLL_DEG), math.radians(NAN_PITCH_DEG))
+    up_noisy = lowpass_tilt(t[:k], g[:k], a[:k], g[:k].mean(axis=0))
+    assert math.degrees(math.acos(min(1.0, float(up_noisy[-1] @ ref_true)))) < ANCHOR_STILL_TILT_TOL_DEG
+    with pytest.raises(ValueError, match="frame"):
+        lowpass_tilt(t[:k], g[:k], a[:k], np.zeros(3), frame="middle")
+
+
+def test_vqf_is_the_accelerometer_lowpass_with_its_bias_on_broad_07(data_dir, tmp_path):
+    """The finding behind ``--diagnose-lp``: on a real trial VQF's 6D tilt equals the Butterworth low-pass of the
+    accelerometer in the frame integrated with VQF's own bias estimate, taken as the tilt (after start-up)."""
+    pytest.importorskip("vqf")
+    from vqf import VQF
+
+    from tools.bench.anchors import load_recording, lowpass_tilt, prepare_logs
+
+    ((name, _, truth_kind, path),) = prepare_logs(data_dir, tmp_path, sim_seeds=(), sim_duration_s=1.0,
+                                                  only={"BROAD 07"})
+    rec = load_recording(path, name, "broad", truth_kind)
+    g, a = rec.gyro_body_rad_s, rec.accel_body_m_s2
+    out = VQF(1.0 / 285.714).updateBatch(np.ascontiguousarray(g), np.ascontiguousarray(a))
+    up_vqf = up_from_quat_wxyz(out["quat6D"])[VQF_EQUIV_SKIP_SAMPLES:]
+    up_lp = lowpass_tilt(rec.t_ns, g, a, out["bias"])[VQF_EQUIV_SKIP_SAMPLES:]
+    ang = np.degrees(np.arccos(np.clip(np.sum(up_vqf * up_lp, axis=1), -1.0, 1.0)))
+    assert ang.max() < VQF_EQUIV_TOL_DEG

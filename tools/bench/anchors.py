@@ -420,6 +420,76 @@ def run_anchors(rec: Recording, names: tuple[str, ...] = ANCHOR_NAMES) -> tuple[
 
 
 # -------------------------------------------------------------------------------------------------------------
+# Diagnostic (--diagnose-lp): the accelerometer low-pass alone, with a given gyro bias
+# -------------------------------------------------------------------------------------------------------------
+DIAG_LP_TAU_S = 3.0
+"""Time constant of the diagnostic low-pass, s (VQF's default ``tauAcc``; cut-off sqrt(2) / (2 pi tau) Hz)."""
+
+
+def lowpass_tilt(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, bias: np.ndarray, *,
+                 tau_s: float = DIAG_LP_TAU_S, frame: str = "end") -> np.ndarray:
+    """Up direction in the body (N, 3) from the accelerometer alone, low-passed in a gyro-integrated frame.
+
+    The frame starts at the accelerometer's tilt of sample 0 and is integrated with ``gyro - bias`` (body rad/s,
+    ``bias`` (N, 3) or (3,), e.g. an estimator's causal bias estimate), gyro sample k over [t_{k-1}, t_k].
+    Accelerometer sample k is taken into that frame at the end of gyro sample k's interval (``frame="end"``,
+    the order of a filter that integrates the gyro sample, then uses the accelerometer sample) or at its start
+    (``"start"``), then a second-order Butterworth low-pass (cut-off ``sqrt(2) / (2 pi tau_s)`` Hz, started in
+    the steady state of sample 0) and back into the body frame: the tilt is the low-passed vector's direction,
+    fully trusted. Causal. This is a diagnostic, not an estimator of ours: with VQF's own bias estimate it
+    reproduces VQF's 6D tilt on the BROAD trials (``--diagnose-lp``), which shows where VQF's accuracy comes
+    from, and with our bias estimate it separates the bias estimation from the accelerometer fusion."""
+    from scipy.signal import butter, lfilter, lfilter_zi
+    from scipy.spatial.transform import Rotation
+
+    if frame not in ("end", "start"):
+        raise ValueError(f"frame: {frame!r} is not 'end' or 'start'")
+    g = np.asarray(gyro, dtype=float) - np.broadcast_to(np.asarray(bias, dtype=float), np.shape(gyro))
+    a = np.asarray(accel, dtype=float)
+    n = len(g)
+    dt = np.diff(np.asarray(t_ns, dtype=np.int64), prepend=int(t_ns[0])) * 1e-9
+    roll0, pitch0 = roll_pitch_from_accel(a[0])
+    q = Rotation.from_euler("ZYX", [0.0, pitch0, roll0]).as_quat()  # x, y, z, w of R_frame_from_body
+    inc = Rotation.from_rotvec(g * dt[:, None]).as_quat()
+    qs = np.empty((n, 4))
+    x, y, z, w = (float(v) for v in q)
+    for k in range(n):  # q_k = q_{k-1} * inc_k (Hamilton, x y z w), plain floats
+        bx, by, bz, bw = inc[k]
+        x, y, z, w = (w * bx + x * bw + y * bz - z * by, w * by - x * bz + y * bw + z * bx,
+                      w * bz + x * by - y * bx + z * bw, w * bw - x * bx - y * by - z * bz)
+        qs[k] = (x, y, z, w)
+    R = Rotation.from_quat(qs)
+    R_acc = R if frame == "end" else R * Rotation.from_quat(inc).inv()
+    f = R_acc.apply(a)
+    fc_hz = math.sqrt(2.0) / (2.0 * math.pi * tau_s)
+    b_, a_ = butter(2, fc_hz, fs=1.0 / float(np.median(dt[1:])))
+    zi = lfilter_zi(b_, a_)
+    lp = np.column_stack([lfilter(b_, a_, f[:, j], zi=zi * f[0, j])[0] for j in range(3)])
+    up = R.inv().apply(lp)
+    return up / np.linalg.norm(up, axis=1, keepdims=True)
+
+
+def diagnose_lp(rec: Recording) -> dict[str, Estimate]:
+    """The :func:`lowpass_tilt` rows of a recording: ``diag_lp_vqf_bias`` (VQF's bias estimate, frame "end"),
+    ``diag_lp_our_bias`` / ``diag_lp_our_bias_start`` (our ``imu`` estimator's causal bias estimate,
+    interpolated to the samples, frame "end" / "start")."""
+    from vqf import VQF
+
+    from fusion.offline import ImuArrays, run_filter
+
+    g, a = rec.gyro_body_rad_s, rec.accel_body_m_s2
+    out = VQF(1.0 / _rate_hz(rec.t_ns)).updateBatch(np.ascontiguousarray(g), np.ascontiguousarray(a))
+    states, _ = run_filter(ImuArrays(rec.t_ns, rec.gyro_imu_rad_s, rec.accel_imu_m_s2), (), use_vision=False,
+                           odom=rec.odom, R_body_from_imu=rec.R_base_from_imu)
+    st = np.array([s.t_ns for s in states], dtype=np.int64)
+    sb = np.array([s.gyro_bias_rad_s for s in states])
+    ours = np.column_stack([np.interp(rec.t_ns, st, sb[:, j]) for j in range(3)])
+    return {"diag_lp_vqf_bias": Estimate(rec.t_ns, lowpass_tilt(rec.t_ns, g, a, out["bias"])),
+            "diag_lp_our_bias": Estimate(rec.t_ns, lowpass_tilt(rec.t_ns, g, a, ours)),
+            "diag_lp_our_bias_start": Estimate(rec.t_ns, lowpass_tilt(rec.t_ns, g, a, ours, frame="start"))}
+
+
+# -------------------------------------------------------------------------------------------------------------
 # NaN poisoning
 # -------------------------------------------------------------------------------------------------------------
 NAN_RATE_HZ = 200.0
@@ -547,7 +617,7 @@ def prepare_logs(data: Path, work: Path, *, sim_seeds: tuple[int, ...], sim_dura
 def bench(data: Path, work: Path, *, sim_seeds: tuple[int, ...] = DEFAULT_SIM_SEEDS,
           sim_duration_s: float = DEFAULT_SIM_DURATION_S, warmup_s: float = DEFAULT_WARMUP_S,
           only: set[str] | None = None, with_nan: bool = True, progress: bool = False,
-          broad_gyro_lag_samples: int | None = None) -> dict[str, Any]:
+          broad_gyro_lag_samples: int | None = None, diagnose_lp_rows: bool = False) -> dict[str, Any]:
     from tools.common import progress as progress_bar
 
     t_start = time.perf_counter()
@@ -578,6 +648,11 @@ def bench(data: Path, work: Path, *, sim_seeds: tuple[int, ...] = DEFAULT_SIM_SE
             errors["imu_lowpass"] = f"{type(e).__name__}: {e}"
         else:
             wall["imu_lowpass"] = time.perf_counter() - t0
+        if diagnose_lp_rows and kind == "broad":
+            try:
+                est.update(diagnose_lp(rec))
+            except Exception as e:
+                errors["diag_lp"] = f"{type(e).__name__}: {e}"
         stats = evaluate(rec, est, warmup_s)
         if kind == "sim":
             m = rec.eval_mask(warmup_s)
@@ -657,6 +732,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", nargs="*", default=None, metavar="WHAT",
                    help="subset: broad, euroc, sim, or a name such as 'BROAD 07'")
     p.add_argument("--no-nan", action="store_true", help="skip the NaN poisoning table")
+    p.add_argument("--diagnose-lp", action="store_true",
+                   help="BROAD: add the diag_lp_* rows (accelerometer low-pass alone with VQF's / our gyro bias; "
+                        "see lowpass_tilt)")
     p.add_argument("--broad-gyro-lag-samples", type=int, default=None, metavar="N",
                    help="BROAD import: pair accelerometer sample k with gyro sample k+N for every estimator "
                         "(default: the importer's measured 1; 0 = the data as published)")
@@ -732,11 +810,11 @@ def run(args: argparse.Namespace) -> int:
         with tempfile.TemporaryDirectory(prefix="fieldroll-anchors-") as tmp:
             res = bench(args.data, Path(tmp), sim_seeds=tuple(args.sim_seeds), sim_duration_s=args.sim_duration_s,
                         warmup_s=args.warmup_s, only=only, with_nan=not args.no_nan, progress=not args.json,
-                        broad_gyro_lag_samples=args.broad_gyro_lag_samples)
+                        broad_gyro_lag_samples=args.broad_gyro_lag_samples, diagnose_lp_rows=args.diagnose_lp)
     else:
         res = bench(args.data, args.work, sim_seeds=tuple(args.sim_seeds), sim_duration_s=args.sim_duration_s,
                     warmup_s=args.warmup_s, only=only, with_nan=not args.no_nan, progress=not args.json,
-                    broad_gyro_lag_samples=args.broad_gyro_lag_samples)
+                    broad_gyro_lag_samples=args.broad_gyro_lag_samples, diagnose_lp_rows=args.diagnose_lp)
     if args.json:
         print_json(res)
     else:
