@@ -627,9 +627,17 @@ class Estimator:
         self._saz += az * dt
         # (angle turned in the step before this sample's gyro increment) x f: the sample's specific force in the
         # step start's frame, to first order (for the low-pass path; the window path sums the samples as measured).
-        # The sample is taken in the frame at the start of its gyro interval: on the BROAD trials this alignment
-        # is clearly better than the frame at the interval's end (tilt RMSE 1.44 vs 1.91 deg on trial 21; 1.53 vs
-        # 2.06 deg in an offline reference low-pass): that IMU's gyro sample describes the interval after its stamp
+        # The sample is taken in the frame at the start of its gyro interval, a convention chosen on BROAD. With
+        # the BROAD importer's gyro re-alignment (its gyro lags by 1.25 samples; the log pairs accel k with gyro
+        # k + 1) it is about neutral on trials 07 / 16 (imu_inst 0.612 / 0.387 deg vs 0.612 / 0.382 at the
+        # interval's end) and much better on 21 (1.29 vs 1.93). That is not a timing effect: the accelerometer
+        # then lags the gyro by a fraction of a sample, which favours the end, and the accelerometer low-pass
+        # alone on 21 keeps improving as the frame is taken earlier even beyond one sample (1.80 / 1.14 / 0.83 deg
+        # at the end / start / one sample before the start; 07 and 16 prefer the end): taking the sample in a
+        # frame rotated back by omega dt adds a term in omega x f, which on 21 partly cancels a systematic
+        # correlation of rotation and linear acceleration (a hand-held IMU's lever arm, presumably). End and start:
+        # `fieldroll bench anchors --diagnose-lp` (rows diag_lp_our_bias, diag_lp_our_bias_start); one sample
+        # earlier: the same low-pass with the frame rotated back by one more gyro increment (an offline check).
         if self._lp_warm:
             self._scx += (sy * az - sz * ay) * dt
             self._scy += (sz * ax - sx * az) * dt
