@@ -13,7 +13,10 @@ In one run, on the same samples, the tilt error (angle between the true and the 
   path rejects many windows, which it does on BROAD but not on EuRoC or the simulated tractor),
 
 on the real BROAD trials 07, 16, 21 (evaluated over BROAD's movement mask), EuRoC V1_01_easy and simulated
-field logs (``tools.simulator``, several seeds). Inputs come from the imported/simulated MCAP logs (IMU as
+field logs (``tools.simulator``, several seeds). The BROAD logs are imported with the importer's gyro
+re-alignment (:data:`tools.importers.broad.BROAD_GYRO_LAG_SAMPLES`: BROAD's gyro lags its accelerometer and motion
+capture by about one sample; ``--broad-gyro-lag-samples 0`` imports the data as published), so every estimator,
+anchors and ours, gets the same re-aligned samples. Inputs come from the imported/simulated MCAP logs (IMU as
 recorded, rotated into base_link with the log's ``/tf_static``), so every estimator sees the same samples.
 
 Evaluation points are the truth points (``/truth/inclinometer``) with a finite reference, at least
@@ -417,6 +420,76 @@ def run_anchors(rec: Recording, names: tuple[str, ...] = ANCHOR_NAMES) -> tuple[
 
 
 # -------------------------------------------------------------------------------------------------------------
+# Diagnostic (--diagnose-lp): the accelerometer low-pass alone, with a given gyro bias
+# -------------------------------------------------------------------------------------------------------------
+DIAG_LP_TAU_S = 3.0
+"""Time constant of the diagnostic low-pass, s (VQF's default ``tauAcc``; cut-off sqrt(2) / (2 pi tau) Hz)."""
+
+
+def lowpass_tilt(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, bias: np.ndarray, *,
+                 tau_s: float = DIAG_LP_TAU_S, frame: str = "end") -> np.ndarray:
+    """Up direction in the body (N, 3) from the accelerometer alone, low-passed in a gyro-integrated frame.
+
+    The frame starts at the accelerometer's tilt of sample 0 and is integrated with ``gyro - bias`` (body rad/s,
+    ``bias`` (N, 3) or (3,), e.g. an estimator's causal bias estimate), gyro sample k over [t_{k-1}, t_k].
+    Accelerometer sample k is taken into that frame at the end of gyro sample k's interval (``frame="end"``,
+    the order of a filter that integrates the gyro sample, then uses the accelerometer sample) or at its start
+    (``"start"``), then a second-order Butterworth low-pass (cut-off ``sqrt(2) / (2 pi tau_s)`` Hz, started in
+    the steady state of sample 0) and back into the body frame: the tilt is the low-passed vector's direction,
+    fully trusted. Causal. This is a diagnostic, not an estimator of ours: with VQF's own bias estimate it
+    reproduces VQF's 6D tilt on the BROAD trials (``--diagnose-lp``), which shows where VQF's accuracy comes
+    from, and with our bias estimate it separates the bias estimation from the accelerometer fusion."""
+    from scipy.signal import butter, lfilter, lfilter_zi
+    from scipy.spatial.transform import Rotation
+
+    if frame not in ("end", "start"):
+        raise ValueError(f"frame: {frame!r} is not 'end' or 'start'")
+    g = np.asarray(gyro, dtype=float) - np.broadcast_to(np.asarray(bias, dtype=float), np.shape(gyro))
+    a = np.asarray(accel, dtype=float)
+    n = len(g)
+    dt = np.diff(np.asarray(t_ns, dtype=np.int64), prepend=int(t_ns[0])) * 1e-9
+    roll0, pitch0 = roll_pitch_from_accel(a[0])
+    q = Rotation.from_euler("ZYX", [0.0, pitch0, roll0]).as_quat()  # x, y, z, w of R_frame_from_body
+    inc = Rotation.from_rotvec(g * dt[:, None]).as_quat()
+    qs = np.empty((n, 4))
+    x, y, z, w = (float(v) for v in q)
+    for k in range(n):  # q_k = q_{k-1} * inc_k (Hamilton, x y z w), plain floats
+        bx, by, bz, bw = inc[k]
+        x, y, z, w = (w * bx + x * bw + y * bz - z * by, w * by - x * bz + y * bw + z * bx,
+                      w * bz + x * by - y * bx + z * bw, w * bw - x * bx - y * by - z * bz)
+        qs[k] = (x, y, z, w)
+    R = Rotation.from_quat(qs)
+    R_acc = R if frame == "end" else R * Rotation.from_quat(inc).inv()
+    f = R_acc.apply(a)
+    fc_hz = math.sqrt(2.0) / (2.0 * math.pi * tau_s)
+    b_, a_ = butter(2, fc_hz, fs=1.0 / float(np.median(dt[1:])))
+    zi = lfilter_zi(b_, a_)
+    lp = np.column_stack([lfilter(b_, a_, f[:, j], zi=zi * f[0, j])[0] for j in range(3)])
+    up = R.inv().apply(lp)
+    return up / np.linalg.norm(up, axis=1, keepdims=True)
+
+
+def diagnose_lp(rec: Recording) -> dict[str, Estimate]:
+    """The :func:`lowpass_tilt` rows of a recording: ``diag_lp_vqf_bias`` (VQF's bias estimate, frame "end"),
+    ``diag_lp_our_bias`` / ``diag_lp_our_bias_start`` (our ``imu`` estimator's causal bias estimate,
+    interpolated to the samples, frame "end" / "start")."""
+    from vqf import VQF
+
+    from fusion.offline import ImuArrays, run_filter
+
+    g, a = rec.gyro_body_rad_s, rec.accel_body_m_s2
+    out = VQF(1.0 / _rate_hz(rec.t_ns)).updateBatch(np.ascontiguousarray(g), np.ascontiguousarray(a))
+    states, _ = run_filter(ImuArrays(rec.t_ns, rec.gyro_imu_rad_s, rec.accel_imu_m_s2), (), use_vision=False,
+                           odom=rec.odom, R_body_from_imu=rec.R_base_from_imu)
+    st = np.array([s.t_ns for s in states], dtype=np.int64)
+    sb = np.array([s.gyro_bias_rad_s for s in states])
+    ours = np.column_stack([np.interp(rec.t_ns, st, sb[:, j]) for j in range(3)])
+    return {"diag_lp_vqf_bias": Estimate(rec.t_ns, lowpass_tilt(rec.t_ns, g, a, out["bias"])),
+            "diag_lp_our_bias": Estimate(rec.t_ns, lowpass_tilt(rec.t_ns, g, a, ours)),
+            "diag_lp_our_bias_start": Estimate(rec.t_ns, lowpass_tilt(rec.t_ns, g, a, ours, frame="start"))}
+
+
+# -------------------------------------------------------------------------------------------------------------
 # NaN poisoning
 # -------------------------------------------------------------------------------------------------------------
 NAN_RATE_HZ = 200.0
@@ -498,10 +571,11 @@ def _default_data_dir() -> Path:
 
 
 def prepare_logs(data: Path, work: Path, *, sim_seeds: tuple[int, ...], sim_duration_s: float,
-                 only: set[str] | None) -> list[tuple[str, str, str, Path]]:
+                 only: set[str] | None, broad_gyro_lag_samples: int | None = None) -> list[tuple[str, str, str, Path]]:
     """Import / simulate the logs into ``work`` (kept there: re-runs reuse them). Returns (name, kind,
-    truth_kind, path) rows."""
-    from tools.importers.broad import import_broad
+    truth_kind, path) rows. ``broad_gyro_lag_samples``: the BROAD importer's gyro re-alignment (None: its
+    default; another value is imported into its own file name)."""
+    from tools.importers.broad import BROAD_GYRO_LAG_SAMPLES, import_broad
     from tools.importers.euroc import import_euroc
 
     work.mkdir(parents=True, exist_ok=True)
@@ -518,9 +592,11 @@ def prepare_logs(data: Path, work: Path, *, sim_seeds: tuple[int, ...], sim_dura
         name = f"BROAD {trial[:2]}"
         if only and "broad" not in only and name not in only:
             continue
-        out = work / f"broad_{trial[:2]}.mcap"
+        lag = BROAD_GYRO_LAG_SAMPLES if broad_gyro_lag_samples is None else int(broad_gyro_lag_samples)
+        suffix = "" if lag == BROAD_GYRO_LAG_SAMPLES else f"_lag{lag}"
+        out = work / f"broad_{trial[:2]}{suffix}.mcap"
         if stale(out, importers_mtime):
-            import_broad(data / "broad_imu_attitude" / f"{trial}.mat", out, force=True)
+            import_broad(data / "broad_imu_attitude" / f"{trial}.mat", out, force=True, gyro_lag_samples=lag)
         rows.append((name, "broad", "instantaneous", out))
     if not only or "euroc" in only:
         out = work / "euroc_v1_01_easy.mcap"
@@ -540,11 +616,16 @@ def prepare_logs(data: Path, work: Path, *, sim_seeds: tuple[int, ...], sim_dura
 
 def bench(data: Path, work: Path, *, sim_seeds: tuple[int, ...] = DEFAULT_SIM_SEEDS,
           sim_duration_s: float = DEFAULT_SIM_DURATION_S, warmup_s: float = DEFAULT_WARMUP_S,
-          only: set[str] | None = None, with_nan: bool = True, progress: bool = False) -> dict[str, Any]:
+          only: set[str] | None = None, with_nan: bool = True, progress: bool = False,
+          broad_gyro_lag_samples: int | None = None, diagnose_lp_rows: bool = False) -> dict[str, Any]:
     from tools.common import progress as progress_bar
 
     t_start = time.perf_counter()
-    logs = prepare_logs(data, work, sim_seeds=sim_seeds, sim_duration_s=sim_duration_s, only=only)
+    from tools.importers.broad import BROAD_GYRO_LAG_SAMPLES
+
+    logs = prepare_logs(data, work, sim_seeds=sim_seeds, sim_duration_s=sim_duration_s, only=only,
+                        broad_gyro_lag_samples=broad_gyro_lag_samples)
+    lag = BROAD_GYRO_LAG_SAMPLES if broad_gyro_lag_samples is None else int(broad_gyro_lag_samples)
     results = []
     pooled: dict[str, list[np.ndarray]] = {}
     for name, kind, truth_kind, path in progress_bar(logs, desc="anchors", enabled=progress, unit="log"):
@@ -567,6 +648,11 @@ def bench(data: Path, work: Path, *, sim_seeds: tuple[int, ...] = DEFAULT_SIM_SE
             errors["imu_lowpass"] = f"{type(e).__name__}: {e}"
         else:
             wall["imu_lowpass"] = time.perf_counter() - t0
+        if diagnose_lp_rows and kind == "broad":
+            try:
+                est.update(diagnose_lp(rec))
+            except Exception as e:
+                errors["diag_lp"] = f"{type(e).__name__}: {e}"
         stats = evaluate(rec, est, warmup_s)
         if kind == "sim":
             m = rec.eval_mask(warmup_s)
@@ -590,7 +676,8 @@ def bench(data: Path, work: Path, *, sim_seeds: tuple[int, ...] = DEFAULT_SIM_SE
                         "estimators": stats, "wall_s": {}, "errors": {}, "notes": []})
     out: dict[str, Any] = {
         "command": "fieldroll bench anchors", "versions": anchor_versions(), "warmup_s": warmup_s,
-        "sim": {"seeds": list(sim_seeds), "duration_s": sim_duration_s}, "recordings": results,
+        "sim": {"seeds": list(sim_seeds), "duration_s": sim_duration_s}, "broad_gyro_lag_samples": lag,
+        "recordings": results,
         "goals": goals(results),
     }
     if with_nan:
@@ -645,6 +732,12 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", nargs="*", default=None, metavar="WHAT",
                    help="subset: broad, euroc, sim, or a name such as 'BROAD 07'")
     p.add_argument("--no-nan", action="store_true", help="skip the NaN poisoning table")
+    p.add_argument("--diagnose-lp", action="store_true",
+                   help="BROAD: add the diag_lp_* rows (accelerometer low-pass alone with VQF's / our gyro bias; "
+                        "see lowpass_tilt)")
+    p.add_argument("--broad-gyro-lag-samples", type=int, default=None, metavar="N",
+                   help="BROAD import: pair accelerometer sample k with gyro sample k+N for every estimator "
+                        "(default: the importer's measured 1; 0 = the data as published)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--from-json", type=Path, default=None, metavar="FILE",
                    help="only print the tables of a saved `--json` result (no run)")
@@ -657,6 +750,9 @@ def _fmt(v: Any, nd: int = 2) -> str:
 def format_text(res: dict[str, Any]) -> str:
     lines = [f"anchors: {', '.join(f'{k} {v}' for k, v in res['versions'].items())}; tilt = angle between true "
              "and estimated gravity, deg; roll = |roll error|, deg"]
+    if "broad_gyro_lag_samples" in res:
+        lines.append(f"BROAD gyro re-aligned by {res['broad_gyro_lag_samples']} sample(s) for every estimator "
+                     "(importer; 0 = as published)")
     for r in res["recordings"]:
         lines.append("")
         lines.append(f"{r['name']} ({r['truth']} truth, {r['n_eval']} points)")
@@ -713,10 +809,12 @@ def run(args: argparse.Namespace) -> int:
     if args.work is None:
         with tempfile.TemporaryDirectory(prefix="fieldroll-anchors-") as tmp:
             res = bench(args.data, Path(tmp), sim_seeds=tuple(args.sim_seeds), sim_duration_s=args.sim_duration_s,
-                        warmup_s=args.warmup_s, only=only, with_nan=not args.no_nan, progress=not args.json)
+                        warmup_s=args.warmup_s, only=only, with_nan=not args.no_nan, progress=not args.json,
+                        broad_gyro_lag_samples=args.broad_gyro_lag_samples, diagnose_lp_rows=args.diagnose_lp)
     else:
         res = bench(args.data, args.work, sim_seeds=tuple(args.sim_seeds), sim_duration_s=args.sim_duration_s,
-                    warmup_s=args.warmup_s, only=only, with_nan=not args.no_nan, progress=not args.json)
+                    warmup_s=args.warmup_s, only=only, with_nan=not args.no_nan, progress=not args.json,
+                    broad_gyro_lag_samples=args.broad_gyro_lag_samples, diagnose_lp_rows=args.diagnose_lp)
     if args.json:
         print_json(res)
     else:
