@@ -208,6 +208,18 @@ def test_track_points_spread_over_the_low_contrast_part(maize: np.ndarray) -> No
     assert np.mean(glob[:, 1] < h // 2) < frac_top
 
 
+@pytest.mark.parametrize("iterations", [0, -1, 101, 2.5])
+def test_refinement_rejects_an_iteration_count_opencv_would_clamp(maize: np.ndarray, iterations: float) -> None:
+    """0 iterations would leave every point where the warp put it (OpenCV clamps the count to 0..100): a refit
+    of the unrefined model, not a refinement."""
+    from vision.matching import refine_homography_lk
+    from vision.register import track_points
+
+    pts = track_points(maize, max_points=50)
+    with pytest.raises(ValueError, match="max_iterations"):
+        refine_homography_lk(maize, maize, np.eye(3), pts, max_iterations=iterations)  # type: ignore[arg-type]
+
+
 def test_refinement_runs_with_lens_distortion(maize: np.ndarray) -> None:
     from vision.geometry import undistort_points_px
 

@@ -114,8 +114,9 @@ def test_keyframe_mode_needs_intrinsics() -> None:
         RollTracker(TrackerConfig(), K=None, D=None, image_size=(640, 480), R_base_from_optical=np.eye(3))
     with pytest.raises(ValueError, match="mode"):
         TrackerConfig(mode="slam")
-    with pytest.raises(ValueError, match="predict_coarse_iterations"):
-        TrackerConfig(predict_coarse_iterations=0)
+    for bad in (0, 101, 2.5):
+        with pytest.raises(ValueError, match="predict_coarse_iterations"):
+            TrackerConfig(predict_coarse_iterations=bad)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="predict_levels"):
         TrackerConfig(predict_levels=-1)
 

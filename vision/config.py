@@ -170,20 +170,21 @@ class TrackerConfig:
         17) with 1 and 2 levels and never failed.
     predict_max_shift_px : a tracked point that moves more than this from its predicted position is
         dropped (default 12 px).
-    predict_coarse_iterations : Lucas-Kanade iterations per pyramid level of the predicted path's first (coarse)
-        pass (``vision.register.register_predicted``'s ``coarse_iterations``; default 10, the full-resolution pass
-        keeps 30). The first pass only corrects the prediction (2-5 px, up to ~10 px) well enough to seed the
-        full-resolution pass, which re-warps with its fit and sets the accuracy. On ``fieldroll bench registration
-        --sections sim --sim-modes keyframe --sim-seeds 0 1 2 3 4 5 6 7`` 10 iterations (against 30) left the
-        frame-vs-keyframe roll error median / p95 / max at 0.00317 / 0.01051 / 0.0242 deg (30: 0.00327 / 0.01051 /
-        0.0262; the same 30 with the MSAC seeds 1 and 2: 0.00312-0.00321 / 0.01065-0.01073 / 0.0206-0.0216), NIS
-        mean 0.758 (0.765), and cut the tracker's CPU time per frame by ~5 %.
+    predict_coarse_iterations : Lucas-Kanade iterations per pyramid level of the predicted path's first (coarse) pass
+        (``vision.register.register_predicted``'s ``coarse_iterations``; default 10, the full-resolution pass keeps 30;
+        1 to 100, OpenCV's limit). The first pass only corrects the prediction (2-5 px, up to ~10 px) well enough to
+        seed the full-resolution pass, which re-warps with its fit and sets the accuracy. On ``fieldroll bench
+        registration --sections sim --sim-modes keyframe --sim-seeds 0 1 2 3 4 5 6 7`` 10 iterations (against 30) left
+        the frame-vs-keyframe roll error median / p95 / max at 0.00317 / 0.01051 / 0.0242 deg (30: 0.00327 / 0.01051 /
+        0.0262; the same 30 with the MSAC seeds 1 and 2: 0.00312-0.00321 / 0.01065-0.01073 / 0.0206-0.0216), NIS mean
+        0.758 (0.765), and cut the tracker's CPU time per frame by ~5 %.
     predict_coarse_half : the predicted path's first (coarse) pass runs on half-resolution images and stops
         one pyramid level above the full resolution (``vision.register.register_predicted``'s ``coarse_half``),
         so only the second pass iterates on the full resolution. Default False: it cut the tracker's CPU time
         per frame by 18 % (median 4.80 -> 3.93 ms, ``fieldroll bench registration --sections sim
         --sim-modes keyframe``) but made it less accurate (frame-vs-keyframe roll error p95 0.0113 -> 0.0116
-        deg, max 0.022 -> 0.030 deg, NIS mean 0.84 -> 0.98, mean |drift| over 60 s 0.034 -> 0.066 deg; 4 seeds):
+        deg, max 0.022 -> 0.030 deg, NIS mean 0.84 -> 0.98, mean |drift| over 60 s 0.034 -> 0.066 deg; 4 seeds;
+        measured with the former defaults ``predict_levels`` 2 and 30 coarse iterations, not re-measured since):
         the full-resolution warp-track-refit is what sets the accuracy, and it then runs once instead of twice.
     """
 
@@ -208,8 +209,9 @@ class TrackerConfig:
     def __post_init__(self) -> None:
         if self.predict_levels < 0:
             raise ValueError(f"predict_levels: {self.predict_levels} must be >= 0")
-        if self.predict_coarse_iterations < 1:
-            raise ValueError(f"predict_coarse_iterations: {self.predict_coarse_iterations} must be >= 1")
+        if not 1 <= self.predict_coarse_iterations <= 100 or int(self.predict_coarse_iterations) != \
+                self.predict_coarse_iterations:
+            raise ValueError(f"predict_coarse_iterations: {self.predict_coarse_iterations} is not an integer in 1..100")
         if self.predict_max_points < 4:
             raise ValueError(f"predict_max_points: {self.predict_max_points} must be >= 4")
         if self.mode not in TRACKER_MODES:

@@ -280,9 +280,12 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
     larger ``max_shift_px``), and ``H`` is refitted with MSAC (``threshold_px``) on
     the pairs ``(p, H(p + d))`` (a similarity when ``model="similarity"``). Points that move more than
     ``max_shift_px`` or lose track are dropped. ``max_iterations``: Lucas-Kanade iterations per pyramid level
-    (each point also stops when its step is below 0.01 px).
+    (each point also stops when its step is below 0.01 px), 1 to 100 (OpenCV clamps the count to 0..100, and 0
+    would leave every point at its warped position: a ``ValueError``).
     Returns a failed fit (``ok=False``) when too few points survive; the caller keeps the unrefined model.
     """
+    if not 1 <= max_iterations <= 100 or int(max_iterations) != max_iterations:
+        raise ValueError(f"max_iterations: {max_iterations} is not an integer in 1..100 (Lucas-Kanade iterations)")
     a = np.asarray(gray_a)
     b = np.asarray(gray_b)
     H = np.asarray(H_b_from_a, float)
