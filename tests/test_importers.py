@@ -170,6 +170,60 @@ def test_broad_gyro_lag_zero_writes_the_data_as_published(data_dir, tmp_path):
         import_broad(src, tmp_path / "c.mcap", gyro_lag_samples=-1)
 
 
+def _synthetic_broad(path: Path, n: int) -> dict[str, np.ndarray]:
+    """A BROAD-shaped trial whose every sample differs: gyro/accel rows numbered, roll k * 0.5 deg about x,
+    movement on for samples 7..19 and 30..n-1."""
+    k = np.arange(n, dtype=float)
+    half = np.radians(0.5 * k) / 2.0
+    quat = np.column_stack([np.cos(half), np.sin(half), np.zeros(n), np.zeros(n)])  # w x y z
+    mov = np.zeros(n, dtype=np.uint8)
+    mov[7:20] = 1
+    mov[30:] = 1
+    mat = {"imu_gyr": np.column_stack([k, k + 0.25, k + 0.5]) * 1e-3, "imu_acc": np.column_stack([k, -k, k + 9.8]),
+           "opt_quat": quat, "sampling_rate": BROAD_RATE_HZ, "movement": mov}
+    scipy.io.savemat(path, mat)
+    return mat
+
+
+SYNTH_ROLL_TOL_RAD = 1e-9
+
+
+def test_broad_shift_keeps_accelerometer_truth_and_mask_on_their_stamps(tmp_path):
+    """Message k: imu_gyr[k + lag] with imu_acc[k] at stamp k / rate; truth row k = opt_quat[k] (a one-sample
+    slip is 0.5 deg here); the movement mask on the published stamps; the last `lag` samples dropped."""
+    from tools.importers.broad import truth_roll_pitch
+    from tools.importers.common import intervals_from_mask
+
+    n = 40
+    mat = _synthetic_broad(tmp_path / "s.mat", n)
+    for lag in (0, 1, 2):
+        out = tmp_path / f"s{lag}.mcap"
+        summary = import_broad(tmp_path / "s.mat", out, gyro_lag_samples=lag)
+        recs = _read(out)
+        t, gyro, accel = _imu_arrays(recs)
+        m = n - lag
+        assert summary.counts[c.TOPIC_IMU] == len(t) == m
+        np.testing.assert_array_equal(t, np.rint(np.arange(m) * (1e9 / BROAD_RATE_HZ)).astype(np.int64))
+        np.testing.assert_array_equal(gyro, mat["imu_gyr"][lag:])
+        np.testing.assert_array_equal(accel, mat["imu_acc"][:m])
+        t_tr, roll, _ = _truth_arrays(recs)
+        idx = np.arange(0, m, BROAD_TRUTH_STEP)
+        np.testing.assert_array_equal(t_tr, t[idx])
+        np.testing.assert_allclose(roll, truth_roll_pitch(mat["opt_quat"][idx])[0], rtol=0, atol=SYNTH_ROLL_TOL_RAD)
+        np.testing.assert_allclose(np.abs(roll), np.radians(0.5 * idx), rtol=0, atol=SYNTH_ROLL_TOL_RAD)
+        intervals = eval_intervals_ns(read_metadata(out))
+        assert intervals == [tuple(iv) for iv in intervals_from_mask(t, mat["movement"][:m].astype(bool))]
+        assert intervals[0] == (int(t[7]), int(t[19])) and intervals[-1] == (int(t[30]), int(t[m - 1]))
+        assert json.loads(read_metadata(out)["fieldroll.import"]["gyro_lag_samples"]) == lag
+
+
+def test_broad_trial_too_short_for_the_shift_is_a_one_line_error(tmp_path):
+    _synthetic_broad(tmp_path / "s.mat", 2)
+    import_broad(tmp_path / "s.mat", tmp_path / "ok.mcap", gyro_lag_samples=1)  # one sample left: written
+    with pytest.raises(ValueError, match=r"s\.mat: field imu_gyr has 2 samples"):
+        import_broad(tmp_path / "s.mat", tmp_path / "b.mcap", gyro_lag_samples=2)
+
+
 # -- EuRoC ------------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def euroc_log(data_dir, tmp_path_factory):

@@ -19,10 +19,12 @@ BROAD's gyro lags its accelerometer and the motion capture: cross-correlating ``
 of ``opt_quat`` (:func:`gyro_lag_samples`, rms difference over the tracked samples, quarter-sample steps) puts
 the best match at gyro sample k + 1.25 for mocap time k in all three trials here (07, 16, 21; 4.4 ms at
 285.7 Hz); the accelerometer against the specific force of ``opt_pos``/``opt_quat`` matches best at
-k + 0.5 to 0.75 (less sharp: lever arm and differentiation noise). The importer therefore pairs each
+k + 0.5 to 0.75 (less sharp: lever arm and differentiation noise; a one-off measurement, no code here reads
+``opt_pos``), so relative to the accelerometer the gyro lags by 0.5-0.75 samples. The importer therefore pairs each
 accelerometer sample with the NEXT gyro sample (``gyro_lag_samples = 1``, :data:`BROAD_GYRO_LAG_SAMPLES`): the
 message at stamp ``k / rate`` carries ``imu_gyr[k + 1]`` and ``imu_acc[k]``; the last accelerometer sample
-(no later gyro sample) is dropped. Accelerometer, truth and movement mask keep the published stamps.
+(no later gyro sample) is dropped, and with it the last truth row and movement flag: accelerometer, truth and
+movement mask keep the published stamps.
 ``gyro_lag_samples = 0`` (``fieldroll import broad --gyro-lag-samples 0``) writes the data as published.
 Every consumer of the log (``fieldroll bench anchors``: VQF and the other anchors as well as ours) gets the
 same re-aligned samples.
@@ -34,7 +36,7 @@ What is written
 * ``/truth/inclinometer``: every ``ceil(rate / truth_max_hz)``-th sample (47.6 Hz by default), NaN where
   ``opt_quat`` is NaN;
 * metadata ``fieldroll.import`` with ``eval_intervals_ns``: the ``movement`` mask as time intervals, so a
-  benchmark can evaluate over the movement phases as BROAD does.
+  benchmark can evaluate over the movement phases as BROAD does, and ``gyro_lag_samples`` (the re-alignment).
 """
 
 from __future__ import annotations
@@ -155,8 +157,11 @@ def import_broad(src: str | os.PathLike[str], out: str | os.PathLike[str], *, fo
     out_p = check_output(out)
     d = load_trial(src)
     rate_hz = float(d["rate_hz"])
+    n_all = len(d["gyr"])
+    if n_all <= lag:
+        raise ValueError(f"{os.fspath(src)}: field imu_gyr has {n_all} samples, not more than gyro_lag_samples "
+                         f"= {lag} (nothing left to write)")
     if lag:
-        n_all = len(d["gyr"])
         d = dict(d, gyr=d["gyr"][lag:], acc=d["acc"][:n_all - lag], quat_wxyz=d["quat_wxyz"][:n_all - lag],
                  movement=d["movement"][:n_all - lag])
     n = len(d["gyr"])

@@ -16,7 +16,9 @@ FORMATS = ("broad", "euroc", "csv")
 EPILOG = """formats:
   broad  SRC = a BROAD trial .mat (imu_gyr, imu_acc, opt_quat [w,x,y,z] in ENU, movement mask);
          base_link = the IMU frame; truth = roll/pitch of opt_quat (NaN where untracked); the
-         movement mask is stored as metadata fieldroll.import/eval_intervals_ns.
+         movement mask is stored as metadata fieldroll.import/eval_intervals_ns. The gyro is
+         re-aligned: message k carries imu_gyr[k + N] with imu_acc[k] (--gyro-lag-samples N,
+         default 1: BROAD's gyro lags motion capture by ~1.25 samples; 0 = as published).
   euroc  SRC = the sequence folder holding mav0/ (imu0, cam0, ground truth from
          groundtruth_openvins/*.csv or mav0/state_groundtruth_estimate0, or --gt FILE);
          base_link: z = world up seen by the IMU at the first ground-truth sample, x = cam0's
