@@ -34,9 +34,9 @@ from the instantaneous one (``imu_inst``/``fused_inst``). Motion capture (BROAD,
 instantaneous orientation, so ``imu_inst`` is the like-for-like row there; the simulated inclinometer
 reads the vibration-free attitude, so ``imu``/``fused`` are the like-for-like rows there.
 
-``--nan`` adds the poisoning table: each estimator gets 20 s of a still, tilted IMU with ONE sample set to
-NaN at 10 s; the table says whether it raises, stays NaN for good, or recovers, and its tilt error 1 s and
-9 s after the NaN.
+The NaN poisoning table (skipped with ``--no-nan``): each estimator gets 20 s of a still, tilted IMU with ONE
+sample set to NaN at 10 s; the table says whether it raises, stays NaN for good, or recovers, and its tilt error
+1 s and 9 s after the NaN.
 """
 
 from __future__ import annotations
@@ -471,8 +471,9 @@ def lowpass_tilt(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, bias: np
 
 def diagnose_lp(rec: Recording) -> dict[str, Estimate]:
     """The :func:`lowpass_tilt` rows of a recording: ``diag_lp_vqf_bias`` (VQF's bias estimate, frame "end"),
-    ``diag_lp_our_bias`` / ``diag_lp_our_bias_start`` (our ``imu`` estimator's causal bias estimate,
-    interpolated to the samples, frame "end" / "start")."""
+    ``diag_lp_our_bias`` / ``diag_lp_our_bias_start`` (our ``imu`` estimator's bias estimate, causal at its
+    20 ms steps and interpolated linearly to the samples in between, i.e. up to one step ahead; frame "end" /
+    "start")."""
     from vqf import VQF
 
     from fusion.offline import ImuArrays, run_filter
@@ -737,7 +738,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "see lowpass_tilt)")
     p.add_argument("--broad-gyro-lag-samples", type=int, default=None, metavar="N",
                    help="BROAD import: pair accelerometer sample k with gyro sample k+N for every estimator "
-                        "(default: the importer's measured 1; 0 = the data as published)")
+                        "(default: the importer's 1, measured lag 1.25; 0 = the data as published)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--from-json", type=Path, default=None, metavar="FILE",
                    help="only print the tables of a saved `--json` result (no run)")
