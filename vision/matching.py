@@ -276,7 +276,8 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
     Image B is warped into A's frame with ``H_b_from_a`` (so that scale and rotation are undone), its
     gain and offset are matched to A over the common area, the points ``xy_a_px`` are tracked from A
     into the warped B (LK on the full-resolution level only by default, ``max_level=0``: the warp already
-    aligns to about a pixel; a predicted ``H`` that may be several pixels off needs ``max_level`` 2-3 and a
+    aligns to about a pixel; a predicted ``H`` that may be several pixels off needs ``max_level`` >= 1, each
+    level doubling the reach of about ``window_px // 2`` px, e.g. ~14 px with 1 level and the 15 px window, and a
     larger ``max_shift_px``), and ``H`` is refitted with MSAC (``threshold_px``) on
     the pairs ``(p, H(p + d))`` (a similarity when ``model="similarity"``). Points that move more than
     ``max_shift_px`` or lose track are dropped. ``max_iterations``: Lucas-Kanade iterations per pyramid level
