@@ -217,6 +217,14 @@ def test_broad_shift_keeps_accelerometer_truth_and_mask_on_their_stamps(tmp_path
         assert json.loads(read_metadata(out)["fieldroll.import"]["gyro_lag_samples"]) == lag
 
 
+def test_gyro_lag_needs_one_gyro_row_per_quaternion_row():
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (200, 1))
+    with pytest.raises(ValueError, match="imu_gyr: shape"):
+        gyro_lag_samples(np.zeros((199, 3)), q, BROAD_RATE_HZ)
+    with pytest.raises(ValueError, match="fewer than 100"):
+        gyro_lag_samples(np.zeros((200, 3)), np.where(np.arange(200)[:, None] % 2 == 0, q, np.nan), BROAD_RATE_HZ)
+
+
 def test_broad_trial_too_short_for_the_shift_is_a_one_line_error(tmp_path):
     _synthetic_broad(tmp_path / "s.mat", 2)
     import_broad(tmp_path / "s.mat", tmp_path / "ok.mcap", gyro_lag_samples=1)  # one sample left: written

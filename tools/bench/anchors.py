@@ -426,12 +426,13 @@ DIAG_LP_TAU_S = 3.0
 """Time constant of the diagnostic low-pass, s (VQF's default ``tauAcc``; cut-off sqrt(2) / (2 pi tau) Hz)."""
 
 
-def lowpass_tilt(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, bias: np.ndarray, *,
+def lowpass_tilt(t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray, bias_rad_s: np.ndarray, *,
                  tau_s: float = DIAG_LP_TAU_S, frame: str = "end") -> np.ndarray:
     """Up direction in the body (N, 3) from the accelerometer alone, low-passed in a gyro-integrated frame.
 
-    The frame starts at the accelerometer's tilt of sample 0 and is integrated with ``gyro - bias`` (body rad/s,
-    ``bias`` (N, 3) or (3,), e.g. an estimator's causal bias estimate), gyro sample k over [t_{k-1}, t_k].
+    The frame starts at the accelerometer's tilt of sample 0 and is integrated with ``gyro_rad_s - bias_rad_s``
+    (body frame, (N, 3); ``bias_rad_s`` (N, 3) or (3,), e.g. an estimator's causal bias estimate; ``accel_m_s2``
+    (N, 3) specific force), gyro sample k over [t_{k-1}, t_k].
     Accelerometer sample k is taken into that frame at the end of gyro sample k's interval (``frame="end"``,
     the order of a filter that integrates the gyro sample, then uses the accelerometer sample) or at its start
     (``"start"``), then a second-order Butterworth low-pass (cut-off ``sqrt(2) / (2 pi tau_s)`` Hz, started in
@@ -444,8 +445,9 @@ def lowpass_tilt(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, bias: np
 
     if frame not in ("end", "start"):
         raise ValueError(f"frame: {frame!r} is not 'end' or 'start'")
-    g = np.asarray(gyro, dtype=float) - np.broadcast_to(np.asarray(bias, dtype=float), np.shape(gyro))
-    a = np.asarray(accel, dtype=float)
+    g = np.asarray(gyro_rad_s, dtype=float) - np.broadcast_to(np.asarray(bias_rad_s, dtype=float),
+                                                              np.shape(gyro_rad_s))
+    a = np.asarray(accel_m_s2, dtype=float)
     n = len(g)
     dt = np.diff(np.asarray(t_ns, dtype=np.int64), prepend=int(t_ns[0])) * 1e-9
     roll0, pitch0 = roll_pitch_from_accel(a[0])

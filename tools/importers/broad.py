@@ -125,20 +125,23 @@ def body_rate_from_quat(quat_wxyz: np.ndarray, rate_hz: float) -> np.ndarray:
     return w
 
 
-def gyro_lag_samples(gyr: np.ndarray, quat_wxyz: np.ndarray, rate_hz: float, *, max_lag: float = 3.0,
-                     step: float = 0.25) -> tuple[float, np.ndarray, np.ndarray]:
+def gyro_lag_samples(gyro_rad_s: np.ndarray, quat_wxyz: np.ndarray, rate_hz: float, *,
+                     max_lag_samples: float = 3.0, step_samples: float = 0.25) -> tuple[float, np.ndarray, np.ndarray]:
     """The gyro's lag behind the motion capture, samples: the shift ``s`` minimising the rms difference between
-    the gyro (linearly interpolated at k + 1/2 + s) and the mocap body rate over [k, k+1]
-    (:func:`body_rate_from_quat`), on a grid of ``step`` within +-``max_lag``. Positive: the gyro sample that
-    describes mocap time t comes ``s`` samples later. Returns (best shift, shifts, rms differences rad/s)."""
-    g = np.asarray(gyr, dtype=float)
+    the gyro (``imu_gyr`` (N, 3) rad/s, linearly interpolated at k + 1/2 + s) and the mocap body rate over
+    [k, k+1] (:func:`body_rate_from_quat` of ``opt_quat`` (N, 4)), on a grid of ``step_samples`` within
+    +-``max_lag_samples``. Positive: the gyro sample that describes mocap time t comes ``s`` samples later.
+    Returns (best shift, shifts, rms differences rad/s)."""
+    g = np.asarray(gyro_rad_s, dtype=float)
+    if g.ndim != 2 or g.shape[1] != 3 or len(g) != len(quat_wxyz):
+        raise ValueError(f"imu_gyr: shape {g.shape}, expected ({len(quat_wxyz)}, 3) like opt_quat's rows")
     w = body_rate_from_quat(quat_wxyz, rate_hz)
     ok = np.all(np.isfinite(w), axis=1)
     if ok.sum() < 100:
         raise ValueError("opt_quat: fewer than 100 tracked sample pairs to measure the gyro lag on")
     k = np.arange(len(g), dtype=float)
     tc = k[:-1] + 0.5
-    shifts = np.arange(-max_lag, max_lag + 0.5 * step, step)
+    shifts = np.arange(-max_lag_samples, max_lag_samples + 0.5 * step_samples, step_samples)
     rms = np.empty(len(shifts))
     for i, s in enumerate(shifts):
         gi = np.column_stack([np.interp(tc + s, k, g[:, j]) for j in range(3)])
