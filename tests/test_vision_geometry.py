@@ -152,15 +152,26 @@ def test_ground_mask_follows_the_camera_when_several_are_used() -> None:
     K2[1, 2] += 60.0  # principal point 60 px lower: the horizon moves down by 60 px, less ground in view
     D = np.array([-0.2, 0.05, 0.0, 0.0, 0.0])
 
-    def reference(Kc: np.ndarray) -> np.ndarray:
+    def reference(Kc: np.ndarray, Dc: np.ndarray | None = None) -> np.ndarray:
         uu, vv = np.meshgrid(np.arange(640.0), np.arange(480.0))
-        rays = np.stack([uu, vv, np.ones_like(uu)], -1) @ np.linalg.inv(Kc).T @ R.T
+        if Dc is None:
+            rays = np.stack([uu, vv, np.ones_like(uu)], -1) @ np.linalg.inv(Kc).T
+        else:  # every pixel undistorted to its normalised ray
+            px = np.stack([uu.ravel(), vv.ravel()], 1).reshape(-1, 1, 2)
+            n = cv2.undistortPoints(px, Kc, Dc).reshape(480, 640, 2)
+            rays = np.concatenate([n, np.ones((480, 640, 1))], -1)
+        rays = rays @ R.T
         return rays[..., 2] + math.sin(math.radians(3)) * np.linalg.norm(rays, axis=-1) < 0
 
-    for Kc in (K, K2, K, K2):
+    ref_d = {0: reference(K, D), 1: reference(K2, D)}
+    # the distortion bends the horizon (0.56 % of the pixels differ, measured): 3x the interpolation tolerance, so a
+    # cache key without D would fail below
+    assert np.mean(ref_d[0] != reference(K)) > 3e-3
+    for i, Kc in enumerate((K, K2, K, K2)):
         m = ground_mask((640, 480), Kc, R) > 0
         assert np.mean(m != reference(Kc)) < 1e-3  # bilinear interpolation of the grid: boundary pixels only
-        ground_mask((640, 480), Kc, R, D=D)  # a distorted camera in between
+        md = ground_mask((640, 480), Kc, R, D=D) > 0  # a distorted camera in between
+        assert np.mean(md != ref_d[i % 2]) < 1e-3
     assert ground_fraction((640, 480), K2, R) < ground_fraction((640, 480), K, R) - 0.1
 
 
