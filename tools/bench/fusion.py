@@ -152,6 +152,7 @@ def accuracy(workdir: str, duration_s: float, cases: list[dict[str, Any]], *, ca
             row["goal_fused_max"] = row["fused_max_deg"] <= 1.3 * f_max + 0.1
         row["goal_smoothed_mean"] = row.get("smoothed_mean_deg", math.inf) <= 0.10
         row["goal_vision_mean"] = row.get("vision_mean_deg", math.inf) <= 0.30
+        row["consistency"] = consistency(out)
         if levelled:
             row.update(offline_levelled(p, cfg))
         if mode == "oracle":  # goals are judged on the plain and procedure rows only; this row is a comparison
@@ -159,6 +160,47 @@ def accuracy(workdir: str, duration_s: float, cases: list[dict[str, Any]], *, ca
                 row[k] = None
         rows.append(row)
     return rows
+
+
+CONSISTENCY_ESTIMATORS = ("imu", "fused", "smoothed")
+
+
+def consistency(replayed: str) -> dict[str, Any]:
+    """Consistency of the roll 1-sigma a replayed log claims, at the inclinometer points: per estimator of
+    :data:`CONSISTENCY_ESTIMATORS`, ``mean_nees`` = mean of (error / sigma)^2 (1 for a consistent sigma if the
+    errors were independent; they are not: one log's errors are dominated by a few slowly varying terms, an
+    accelerometer bias, the levelling, so a single log is one draw, not a chi-square sample), ``median_sigma_deg``,
+    ``frac_within_2sigma`` (0.954 for a Gaussian) and ``n``. Roll and its sigma (``/fieldroll/<e>/rpy`` x,
+    ``/fieldroll/<e>/sigma`` x) are linearly interpolated to each truth stamp, as ``fieldroll evaluate`` does."""
+    import numpy as np
+
+    from fusion.offline import interp_at
+    from logs import contract as lc
+    from logs.reader import LogReader
+    from tools.evaluate import UNKNOWN_SIGMA_MIN_RAD
+
+    topics = {lc.TOPIC_TRUTH} | {f"/fieldroll/{e}/{k}" for e in CONSISTENCY_ESTIMATORS for k in ("rpy", "sigma")}
+    rows: dict[str, list[tuple[int, float]]] = {t: [] for t in topics}
+    for r in LogReader(replayed).records(topics):
+        rows[r.topic].append((r.t_ns, float(r.value.x)))
+    truth = np.array(sorted(rows[lc.TOPIC_TRUTH]), dtype=float).reshape(-1, 2)
+    tt = truth[:, 0].astype(np.int64)
+    out: dict[str, Any] = {}
+    for e in CONSISTENCY_ESTIMATORS:
+        est = np.array(sorted(rows[f"/fieldroll/{e}/rpy"]), dtype=float).reshape(-1, 2)
+        sig = np.array(sorted(rows[f"/fieldroll/{e}/sigma"]), dtype=float).reshape(-1, 2)
+        if len(est) == 0 or len(sig) == 0 or len(tt) == 0:
+            continue
+        err = interp_at(est[:, 0].astype(np.int64), est[:, 1], tt) - truth[:, 1]
+        s = interp_at(sig[:, 0].astype(np.int64), sig[:, 1], tt)
+        ok = np.isfinite(err) & np.isfinite(s) & (s > 0.0) & (s < UNKNOWN_SIGMA_MIN_RAD)
+        if not np.any(ok):
+            continue
+        z2 = (err[ok] / s[ok]) ** 2
+        out[e] = {"n": int(ok.sum()), "mean_nees": float(z2.mean()),
+                  "median_sigma_deg": float(np.degrees(np.median(s[ok]))),
+                  "frac_within_2sigma": float(np.mean(z2 <= 4.0))}
+    return out
 
 
 def offline_levelled(path: str, cfg: Any) -> dict[str, Any]:
@@ -375,6 +417,11 @@ def run(args: argparse.Namespace) -> int:
                           for e in ("vision", "imu", "fused", "smoothed"))
               + f"  goals: fused mean {row.get('goal_fused_mean')} max {row.get('goal_fused_max')} smoothed "
               f"{row['goal_smoothed_mean']} vision {row['goal_vision_mean']}")
+        cons = row.get("consistency", {})
+        if cons:
+            print("    roll sigma consistency at the ruler points (mean (err/sigma)^2, median sigma deg, within 2sd) "
+                  + "  ".join(f"{e} {v['mean_nees']:.3f}/{v['median_sigma_deg']:.3f}/{v['frac_within_2sigma']:.2f}"
+                              for e, v in cons.items()))
         if "smoothed_levelled_mean_deg" in row:
             print(f"    chain re-levelled against the accelerometer (offline): vision "
                   f"{row['vision_levelled_mean_deg']:.3f}/{row['vision_levelled_max_deg']:.3f} smoothed "
