@@ -165,6 +165,17 @@ class VisionUpdate:
     latency_s: float = 0.1
     """Replay only: delay between capture and availability of a measurement, s (the tracker's
     processing time on the machine); the estimator itself uses whatever arrives."""
+    yaw_sigma_rad: float = math.radians(0.005)
+    """1-sigma of one frame's chain heading against its keyframe (``RollMeasurement.yaw_rad`` within one
+    keyframe), rad; 0 disables the heading-rate update. The chain's heading change between two frames of one
+    keyframe against the raw gyro's heading change over the same interval measures the gyro bias about the
+    vertical (b_z, otherwise unobserved while driving): the z-bias rotates the chain offsets with a wrong
+    heading and couples into roll through ``r tan(pitch)``. Successive pairs share a frame (their errors are
+    negatively correlated), so treating them as independent under-uses the information. 0.005 deg: measured on
+    held-out simulated logs (seeds 5 and 6, not used by the tests or ``bench fusion``), the heading change between
+    consecutive frames of one keyframe has an error std of 0.0055 / 0.0067 deg (0.004-0.005 deg per frame). The
+    pair's variance also has the gyro's white noise over the interval (``imu.gyro_noise_rad_s_rthz``, which
+    dominates at the default)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -13,7 +13,9 @@ Data flow of :class:`Estimator`
   before it in the state history (``timing.history_s`` long), adds the measurement to that step and re-runs
   every later step with its stored inputs and updates (the delayed horizon of PX4 EKF2, with the whole
   horizon re-propagated). Within a step the measurement is moved to the step's end with the step's Euler
-  roll rate.
+  roll rate. Two frames of the same keyframe also give a heading-rate measurement: the chain's heading change
+  against the raw gyro's over the same interval observes the vertical gyro bias (``vision.yaw_sigma_rad``;
+  otherwise unobserved while driving, and the relative heading ``yaw_rad`` drifts with it).
 * ``feed_odom(t_ns, speed_m_s)``: optional forward speed for centripetal compensation of the accelerometer.
 
 The accelerometer update (see :class:`fusion.config.AccelUpdate`) has two measurements: the window mean of the
@@ -307,21 +309,27 @@ class EstimatorState(NamedTuple):
 
 
 class _VisionPayload:
-    __slots__ = ("t_ns", "z_rad", "zp_rad", "var_rad2", "jump_var_rad2", "first", "reset", "nis", "fused")
+    __slots__ = ("t_ns", "z_rad", "zp_rad", "var_rad2", "jump_var_rad2", "first", "reset", "nis", "fused",
+                 "keyframe_id", "yaw_rad", "bias_rate", "bias_nis")
 
     def __init__(self, t_ns: int, z_rad: float, var_rad2: float, jump_var_rad2: float, first: bool,
-                 zp_rad: float = math.nan) -> None:
+                 zp_rad: float = math.nan, keyframe_id: int = 0, yaw_rad: float = math.nan) -> None:
         self.t_ns, self.z_rad, self.zp_rad, self.var_rad2 = t_ns, z_rad, zp_rad, var_rad2
         self.jump_var_rad2, self.first, self.reset = jump_var_rad2, first, False
         self.nis = math.nan
         self.fused = False
+        self.keyframe_id, self.yaw_rad = keyframe_id, yaw_rad
+        # heading-rate measurement against the previous frame of the same keyframe (see _heading_pair):
+        # (measured mean vertical-axis bias rate, rad/s; its variance, rad^2/s^2) or None
+        self.bias_rate: tuple[float, float] | None = None
+        self.bias_nis = math.nan
 
 
 class _Step:
     """One filter step's inputs and (after running) its posterior."""
 
     __slots__ = ("idx", "t_ns", "dt_s", "gyro", "extra_var", "accel", "zupt", "visions", "x", "P",
-                 "x_pred", "P_pred", "F", "flags", "rate_roll", "rate_pitch", "accel_gated_innov2")
+                 "x_pred", "P_pred", "F", "flags", "rate_roll", "rate_pitch", "accel_gated_innov2", "psi_raw")
 
     def __init__(self, idx: int, t_ns: int, dt_s: float, gyro: tuple[float, float, float]) -> None:
         self.idx, self.t_ns, self.dt_s, self.gyro = idx, t_ns, dt_s, gyro
@@ -334,6 +342,8 @@ class _Step:
         self.rate_roll = 0.0
         self.rate_pitch = 0.0
         self.accel_gated_innov2 = 0.0  # squared tilt innovation when the accelerometer update was gated out
+        # raw-gyro heading (no bias removed) at the step's start and end, and its epoch (see _heading_pair)
+        self.psi_raw: tuple[float, float, int] | None = None
 
 
 def initial_state(roll_rad: float, pitch_rad: float, cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -419,6 +429,8 @@ def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
             if count is not None:
                 count["accel_rejected_gate"] += 1
     for v in step.visions:
+        if v.bias_rate is not None:
+            xs, Ps = _heading_rate_update(xs, Ps, v, cfg)
         z = v.z_rad + step.rate_roll * (step.t_ns - v.t_ns) * 1e-9  # move to the step's end
         y, H = vision_roll(xs, z)
         S = Ps[ROLL, ROLL] + 2 * Ps[ROLL, C] + Ps[C, C] + v.var_rad2
@@ -457,6 +469,26 @@ def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
     step.flags = flags
     step.x, step.P = xs, Ps
     return xs, Ps
+
+
+def _heading_rate_update(x: np.ndarray, P: np.ndarray, v: _VisionPayload, cfg: EstimatorConfig,
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """The vision chain's heading change against the raw gyro's over the same interval (``v.bias_rate``, see
+    :meth:`Estimator._heading_pair`): ``z = (psi_gyro_raw - psi_vision) / dt`` is the mean of the bias's Euler
+    yaw rate, ``h(x) = (b_y sin roll + b_z cos roll) / cos pitch``; chi-square gated like the roll. Writes
+    ``v.bias_nis``; returns the (updated or unchanged) state."""
+    z, var = v.bias_rate  # type: ignore[misc]
+    sr, cr = math.sin(float(x[ROLL])), math.cos(float(x[ROLL]))
+    cp = max(math.cos(float(x[PITCH])), 1e-3)
+    H = np.zeros((1, N_STATE))
+    H[0, BY], H[0, BZ] = sr / cp, cr / cp
+    y = z - (H[0, BY] * float(x[BY]) + H[0, BZ] * float(x[BZ]))
+    S = float(H[0] @ P @ H[0]) + var
+    v.bias_nis = y * y / S if S > 0.0 else math.nan
+    if not v.bias_nis <= cfg.vision.gate_chi2:
+        return x, P
+    xn, Pn, nis = ekf.update(x, P, np.array([y]), H, np.array([[var]]))
+    return (xn, Pn) if math.isfinite(nis) else (x, P)
 
 
 class Estimator:
@@ -512,9 +544,11 @@ class Estimator:
         self._bw = _butterworth_coefficients(tau, cfg.accel.period_s)
         self._bw_fc_hz = math.sqrt(2.0) / (2.0 * math.pi * tau)
         self._count = dict.fromkeys(_COUNTER_NAMES, 0)
-        self.nis: dict[str, list[float]] = {"vision": []}
+        self.nis: dict[str, list[float]] = {"vision": [], "vision_heading": []}
         """Normalised innovation squared of every vision measurement at its (final) fusion, for consistency
-        checks (1 dof each)."""
+        checks (1 dof each); ``vision_heading``: of the heading-rate updates (:meth:`_heading_pair`)."""
+        self._yaw_sigma2 = cfg.vision.yaw_sigma_rad**2
+        self._heading_on = self.use_vision and cfg.vision.yaw_sigma_rad > 0.0
         self._pending_flags = 0
         self._hist_x: list[np.ndarray] = []
         self._hist_P: list[np.ndarray] = []
@@ -574,6 +608,10 @@ class Estimator:
         self._vision_rejections = 0
         self._yaw = 0.0
         self._yaw_var = 0.0
+        self._psi_raw = 0.0  # raw-gyro heading since the last (re)start, rad (only with the heading update)
+        self._psi_epoch = 0  # incremented at IMU gaps: raw headings of different epochs are not comparable
+        self._heading_ref: tuple[int, int, float, float, int] | None = None
+        """(keyframe id, capture t_ns, raw-gyro heading, chain heading, epoch) of the last attached frame."""
         # band model state with the vibration angles in its last row (see _output_kernel)
         self._band_s = np.zeros((self._band.n + 1 if self._band is not None else 1, 2))
 
@@ -682,7 +720,8 @@ class Estimator:
                 jump = max(jump, self.cfg.vision.offset_sigma0_rad**2)
             self._reanchor_pending = False
             cnt["keyframe_changes"] += 1
-        payload = _VisionPayload(int(m.t_ns), float(m.roll_rad), var, jump, first, float(m.pitch_rad))
+        payload = _VisionPayload(int(m.t_ns), float(m.roll_rad), var, jump, first, float(m.pitch_rad),
+                                 int(m.keyframe_id), float(m.yaw_rad))
         t_done = self._steps[-1].t_ns if self._steps else self._t_step_start_ns
         if m.t_ns > t_done:
             self._pending.append(payload)
@@ -700,6 +739,8 @@ class Estimator:
                 cnt["vision_rejected_stale"] += 1  # captured inside an IMU gap (see _finish_step)
                 self._pending_flags |= FLAG_VISION_REJECTED
                 return False
+            if self._heading_on:
+                self._heading_pair(payload, steps[k])
             steps[k].visions.append(payload)
             cnt["vision_delayed"] += 1
             self._rerun_from(k, payload)
@@ -1093,6 +1134,19 @@ class Estimator:
 
     def _finish_step(self, step: _Step, *, band: bool) -> EstimatorState | None:
         """Attach due vision measurements, run the step, store it, update the band model, emit."""
+        if self._heading_on and self._last_vision_t_ns is not None:  # (from the first frame on: no cost without)
+            xp = self._x
+            assert xp is not None
+            if step.flags & FLAG_GAP:  # the rotation across a gap is unknown
+                self._psi_epoch += 1
+                self._psi_raw = 0.0
+            else:
+                psi0 = self._psi_raw
+                r, pch = float(xp[ROLL]), float(xp[PITCH])
+                g = step.gyro
+                self._psi_raw = psi0 + step.dt_s * (g[1] * math.sin(r) + g[2] * math.cos(r)) / max(math.cos(pch),
+                                                                                                   1e-3)
+                step.psi_raw = (psi0, self._psi_raw, self._psi_epoch)
         if self._pending:
             keep = []
             # a gap step spans the whole missing interval: the attitude at a capture time inside it is not
@@ -1104,6 +1158,8 @@ class Estimator:
                 if v.t_ns > step.t_ns:
                     keep.append(v)
                 elif v.t_ns >= t_min:
+                    if self._heading_on:
+                        self._heading_pair(v, step)
                     step.visions.append(v)
                 else:
                     self._count["vision_rejected_stale"] += 1
@@ -1154,6 +1210,27 @@ class Estimator:
         self._last_state = st
         return st
 
+    def _heading_pair(self, v: _VisionPayload, step: _Step) -> None:
+        """Set ``v.bias_rate`` when the previous attached frame belongs to the same keyframe (and IMU epoch): the
+        raw gyro's heading change ``dpsi_g`` (Euler yaw rate of the un-corrected mean rates, integrated per step
+        at the prior attitude, linearly interpolated to the capture times) minus the chain's ``dpsi_v``, over
+        ``dt``, is the bias's mean Euler yaw rate; variance ``(2 yaw_sigma^2 + gyro_noise^2 dt) / dt^2`` (the two
+        frames' registration errors against their common keyframe and the gyro white noise)."""
+        ps = step.psi_raw
+        if ps is None or not math.isfinite(v.yaw_rad):
+            self._heading_ref = None
+            return
+        t0_ns = step.t_ns - step.dt_s * NS_PER_S
+        frac = min(max((v.t_ns - t0_ns) / (step.dt_s * NS_PER_S), 0.0), 1.0)
+        psi = ps[0] + frac * (ps[1] - ps[0])
+        ref = self._heading_ref
+        self._heading_ref = (v.keyframe_id, v.t_ns, psi, v.yaw_rad, ps[2])
+        if ref is None or ref[0] != v.keyframe_id or ref[4] != ps[2] or v.t_ns <= ref[1]:
+            return
+        dt = (v.t_ns - ref[1]) * 1e-9
+        z = (psi - ref[2] - wrap_angle_rad(v.yaw_rad - ref[3])) / dt
+        v.bias_rate = (z, (2.0 * self._yaw_sigma2 + self._yaw_q * dt) / (dt * dt))
+
     def _after_first_run(self, step: _Step) -> bool:
         """Counters and the consecutive-rejection rule for vision on a step's first run; True when the
         step must be re-run because the chain offset is re-acquired (the chain jumped, the attitude did not)."""
@@ -1161,6 +1238,8 @@ class Estimator:
         rerun = False
         for v in step.visions:
             self.nis["vision"].append(v.nis)
+            if v.bias_rate is not None:
+                self.nis["vision_heading"].append(v.bias_nis)
             if v.fused:
                 cnt["vision_fused"] += 1
                 self._vision_rejections = 0
@@ -1186,6 +1265,8 @@ class Estimator:
         self._x, self._P = x, P
         cnt = self._count
         self.nis["vision"].append(payload.nis)
+        if payload.bias_rate is not None:
+            self.nis["vision_heading"].append(payload.bias_nis)
         if payload.fused:
             cnt["vision_fused"] += 1
             self._vision_rejections = 0
