@@ -299,9 +299,13 @@ def test_nees_inside_chi2_bounds() -> None:
     assert lo <= np.mean(nees) <= hi, np.mean(nees)
 
 
-@pytest.mark.xfail(strict=False, reason="measured mean vision NIS 1.130 over 720 updates, above the 95 % upper "
-                                       "bound 1.1059 (1.1061 before the heading-rate update, 1.13 before "
-                                       "attitude_sigma0 1.34 deg): the vision variance model is slightly optimistic")
+@pytest.mark.xfail(strict=False, reason="measured mean vision NIS 1.129 over 720 updates, above the 95 % upper "
+                                       "bound 1.1059 (1.1061 before the heading-rate update). Not the vision "
+                                       "variance: with the accelerometer off it is 0.95, without vibration 1.05. "
+                                       "The accelerometer window's mean is the mid-window attitude (0.1 s late) "
+                                       "while the window path leaves rotations below 0.25 deg per step "
+                                       "uncompensated: its roll error is 0.21 deg against the 0.095 deg of "
+                                       "MATCHED_CFG (synthetic seeds 200-215)")
 def test_vision_nis_inside_chi2_bounds() -> None:
     """Mean NIS of all vision updates inside its two-sided 95 % chi-square bounds."""
     _, nis = _consistency_runs()
