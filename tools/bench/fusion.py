@@ -39,6 +39,16 @@ CASES: list[dict[str, Any]] = [
     {"seed": 4, "vibration": 1.0, "camera_hz": 2.0, "headland_turn": False},
 ]
 
+HELDOUT_CASES: list[dict[str, Any]] = [
+    {"seed": 5, "vibration": 1.0, "camera_hz": 5.0, "headland_turn": False},
+    {"seed": 6, "vibration": 1.2, "camera_hz": 3.0, "headland_turn": True},
+    {"seed": 7, "vibration": 0.7, "camera_hz": 10.0, "headland_turn": False},
+    {"seed": 8, "vibration": 1.3, "camera_hz": 4.0, "headland_turn": False},
+    {"seed": 9, "vibration": 0.9, "camera_hz": 6.0, "headland_turn": True},
+]
+"""``--heldout``: logs that no test and no default row uses (the vision heading sigma was measured on seeds 5 and
+6); the goals are those of :data:`CASES`, reported for how far the defaults generalise."""
+
 
 def sim_path(workdir: str, case: dict[str, Any], duration_s: float) -> str:
     return os.path.join(workdir, f"sim_seed{case['seed']}_vib{case['vibration']}_cam{case['camera_hz']}_"
@@ -378,6 +388,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--skip-accuracy", action="store_true", help="throughput only")
     p.add_argument("--no-oracle", action="store_true",
                    help="skip the oracle rows (the simulator's true accelerometer bias subtracted)")
+    p.add_argument("--heldout", action="store_true",
+                   help=f"also the {len(HELDOUT_CASES)} held-out logs (HELDOUT_CASES; no calibration and the "
+                        "two-position procedure), rows heldout_accuracy*")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -395,6 +408,10 @@ def run(args: argparse.Namespace) -> int:
             res["accuracy_accel_calibrated"] = accuracy(args.workdir, args.duration_s, CASES[: args.cases],
                                                         calibration="oracle")
         res["delay"] = delay_gain(args.workdir, args.duration_s)
+    if args.heldout:
+        res["heldout_accuracy"] = accuracy(args.workdir, args.duration_s, HELDOUT_CASES)
+        res["heldout_accuracy_two_position_calibration"] = accuracy(args.workdir, args.duration_s, HELDOUT_CASES,
+                                                                    calibration="procedure")
     if args.json:
         print_json(res)
         return 0
@@ -406,7 +423,8 @@ def run(args: argparse.Namespace) -> int:
               f"ahrs EKF {tp['ahrs_ekf_cpu_samples_s'] or 0:,.0f}, filterpy 2-state "
               f"{tp['filterpy_2state_cpu_samples_s']:,.0f}")
     rows = (res.get("accuracy", []) + res.get("accuracy_two_position_calibration", [])
-            + res.get("accuracy_accel_calibrated", []))
+            + res.get("accuracy_accel_calibrated", []) + res.get("heldout_accuracy", [])
+            + res.get("heldout_accuracy_two_position_calibration", []))
     for row in rows:
         c = row["case"]
         tag = {"none": "", "procedure": "[two-position calibration procedure] ",
