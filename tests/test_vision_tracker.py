@@ -117,8 +117,9 @@ def test_keyframe_mode_needs_intrinsics() -> None:
     for bad in (0, 101, 2.5):
         with pytest.raises(ValueError, match="predict_coarse_iterations"):
             TrackerConfig(predict_coarse_iterations=bad)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="predict_levels"):
-        TrackerConfig(predict_levels=-1)
+    for bad in (-1, 1.5):  # 1.5 would become 1 level in the first pass and 0 in the half-resolution one
+        with pytest.raises(ValueError, match="predict_levels"):
+            TrackerConfig(predict_levels=bad)  # type: ignore[arg-type]
 
 
 def test_predicted_tracking_keeps_the_keyframe(sim: tuple) -> None:

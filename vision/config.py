@@ -207,8 +207,8 @@ class TrackerConfig:
     predict_coarse_iterations: int = 10
 
     def __post_init__(self) -> None:
-        if self.predict_levels < 0:
-            raise ValueError(f"predict_levels: {self.predict_levels} must be >= 0")
+        if self.predict_levels < 0 or int(self.predict_levels) != self.predict_levels:
+            raise ValueError(f"predict_levels: {self.predict_levels} is not an integer >= 0")
         if not 1 <= self.predict_coarse_iterations <= 100 or int(self.predict_coarse_iterations) != \
                 self.predict_coarse_iterations:
             raise ValueError(f"predict_coarse_iterations: {self.predict_coarse_iterations} is not an integer in 1..100")
