@@ -31,8 +31,8 @@ same re-aligned samples.
 
 What is written
 ---------------
-* ``/imu/data_raw``: every sample, stamp ``k / sampling_rate`` (the trial has no clock; sample 0 at t = 0),
-  gyro re-aligned as above;
+* ``/imu/data_raw``: every sample but the last ``gyro_lag_samples``, stamp ``k / sampling_rate`` (the trial has
+  no clock; sample 0 at t = 0), gyro re-aligned as above;
 * ``/truth/inclinometer``: every ``ceil(rate / truth_max_hz)``-th sample (47.6 Hz by default), NaN where
   ``opt_quat`` is NaN;
 * metadata ``fieldroll.import`` with ``eval_intervals_ns``: the ``movement`` mask as time intervals, so a
