@@ -882,10 +882,15 @@ class Estimator:
             Q = self._acc_Q
             lp = self._lp_warm
             if Q is None and tx * tx + ty * ty + tz * tz < _ACC_ROT_MIN2:
-                w[0] += self._sax
-                w[1] += self._say
-                w[2] += self._saz
+                # in the window start's frame to first order: the step's samples, taken on average at mid-step,
+                # rotated by the angle turned since the window start (v + theta x v); moved to the window's end
+                # in _make_accel_payload. Without it the mean describes the mid-window attitude
                 px, py, pz = w[9], w[10], w[11]
+                fx, fy, fz = self._sax, self._say, self._saz
+                mx, my, mz = px + 0.5 * tx, py + 0.5 * ty, pz + 0.5 * tz
+                w[0] += fx + my * fz - mz * fy
+                w[1] += fy + mz * fx - mx * fz
+                w[2] += fz + mx * fy - my * fx
                 if lp:  # exact to first order: within the step (cross sums), then the window's angle so far
                     fx, fy, fz = self._sax + self._scx, self._say + self._scy, self._saz + self._scz
                     w[12] += fx + py * fz - pz * fy
@@ -897,6 +902,12 @@ class Estimator:
             else:
                 if Q is None:
                     Q = _EYE9
+                    # the small-rotation start's sum into this step's start frame (v - theta0 x v)
+                    px, py, pz = w[9], w[10], w[11]
+                    vx, vy, vz = w[0], w[1], w[2]
+                    w[0] = vx - py * vz + pz * vy
+                    w[1] = vy - pz * vx + px * vz
+                    w[2] = vz - px * vy + py * vx
                 fx, fy, fz = self._sax, self._say, self._saz
                 w[0] += Q[0] * fx + Q[1] * fy + Q[2] * fz
                 w[1] += Q[3] * fx + Q[4] * fy + Q[5] * fz
@@ -962,8 +973,11 @@ class Estimator:
         b = (float(x[BX]), float(x[BY]), float(x[BZ]))
         Q = self._acc_Q
         # plain floats (this runs at the accelerometer rate; small numpy arrays cost more than the arithmetic)
-        if Q is None:
-            fx, fy, fz = w[0] / T, w[1] / T, w[2] / T
+        if Q is None:  # from the window start's frame to its end: R^T v = v - theta x v
+            px, py, pz = w[9], w[10], w[11]
+            fx = (w[0] - py * w[2] + pz * w[1]) / T
+            fy = (w[1] - pz * w[0] + px * w[2]) / T
+            fz = (w[2] - px * w[1] + py * w[0]) / T
         else:  # back into the current body frame: Q^T
             fx = (Q[0] * w[0] + Q[3] * w[1] + Q[6] * w[2]) / T
             fy = (Q[1] * w[0] + Q[4] * w[1] + Q[7] * w[2]) / T

@@ -43,12 +43,15 @@ NIS_CONFIDENCE = 0.95  # two-sided
 SYNTH_CFG = EstimatorConfig(accel=AccelUpdate(sigma_rad=math.radians(1.0)))
 # consistency needs the filter's noise model to match the simulation's: synthetic gyro noise 0.002
 # rad/s/sqrt(Hz), bias uniform +-0.4 deg/s (sigma 0.23), accel white 0.05 m/s^2 per sample (0.3 deg; the mean of
-# 40 samples per 0.2 s window: 0.05 deg, doubled for what the centripetal compensation adds: pitch rate x speed),
-# vision 0.03 deg within a keyframe, jumps 0.05 deg
+# 40 samples per 0.2 s window: 0.05 deg, plus what the centripetal compensation adds: pitch rate x speed; the
+# window's measured error below), vision 0.03 deg within a keyframe, jumps 0.05 deg
 from fusion.config import ImuNoise  # noqa: E402
 
+MATCHED_ACCEL_SIGMA_RAD = math.radians(0.057)
+"""The window measurement's roll error on other seeds (200-215, 704 windows: rms 0.059 deg, 0.057 deg divided by
+each window's norm-deviation inflation), measured at the window end against the true instantaneous roll."""
 MATCHED_CFG = EstimatorConfig(imu=ImuNoise(gyro_noise_rad_s_rthz=0.002, gyro_bias_sigma0_rad_s=math.radians(0.25)),
-                              accel=AccelUpdate(sigma_rad=2 * math.radians(0.3) / math.sqrt(40)),
+                              accel=AccelUpdate(sigma_rad=MATCHED_ACCEL_SIGMA_RAD),
                               attitude_process_rad_s_rthz=0.0)  # imufusion untuned: 3.3 deg on trial 07 (data README)
 
 
@@ -299,13 +302,6 @@ def test_nees_inside_chi2_bounds() -> None:
     assert lo <= np.mean(nees) <= hi, np.mean(nees)
 
 
-@pytest.mark.xfail(strict=False, reason="measured mean vision NIS 1.129 over 720 updates, above the 95 % upper "
-                                       "bound 1.1059 (1.1061 before the heading-rate update). Not the vision "
-                                       "variance: with the accelerometer off it is 0.95, without vibration 1.05. "
-                                       "The accelerometer window's mean is the mid-window attitude (0.1 s late) "
-                                       "while the window path leaves rotations below 0.25 deg per step "
-                                       "uncompensated: its roll error is 0.21 deg against the 0.095 deg of "
-                                       "MATCHED_CFG (synthetic seeds 200-215)")
 def test_vision_nis_inside_chi2_bounds() -> None:
     """Mean NIS of all vision updates inside its two-sided 95 % chi-square bounds."""
     _, nis = _consistency_runs()
