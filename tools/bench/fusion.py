@@ -248,6 +248,82 @@ def offline_levelled(path: str, cfg: Any) -> dict[str, Any]:
     return out
 
 
+def window_errors(workdir: str, duration_s: float, cases: list[dict[str, Any]],
+                  skip_s: float = 5.0) -> dict[str, Any]:
+    """The accelerometer window path's measurement error: the roll of each fused window's compensated mean
+    specific force against the true instantaneous roll at the window's end, with the simulator's true
+    accelerometer bias subtracted (the random part, which ``AccelUpdate.sigma_rad`` models), the estimator
+    without vision, defaults otherwise; windows in the first ``skip_s`` are left out. Per log: the error's mean
+    and std, the filter's median sigma, mean (error / sigma)^2 and lag-1..5 correlations; over all logs, the
+    maximum-likelihood fit of the model sigma = base * (1 + k * | |f| - g |) (``sigma_rad``,
+    ``norm_weight_per_m_s2``) and the rms error against the model per quantile of the norm deviation."""
+    import numpy as np
+    from scipy.optimize import minimize
+
+    from fusion.conventions import GRAVITY_M_S2, roll_pitch_from_accel
+    from fusion.estimator import Estimator
+    from fusion.offline import interp_at
+    from logs.reader import read_records
+    from tools.replay import _mounts
+
+    class _Recording(Estimator):
+        """Records (t_ns, compensated window mean, sigma) of every window-path measurement."""
+
+        def __init__(self, *a: Any, **k: Any) -> None:
+            super().__init__(*a, **k)
+            self.windows: list[tuple[int, tuple[float, ...], float]] = []
+
+        def _make_accel_payload(self, step: Any, t_ns: int) -> None:
+            super()._make_accel_payload(step, t_ns)
+            if step.accel is not None and step.accel[2] is None:
+                self.windows.append((t_ns, tuple(float(v) for v in step.accel[0]), float(step.accel[1])))
+
+    rows, errs, devs = [], [], []
+    for case in cases:
+        p = ensure_sim(workdir, case, duration_s)
+        rc, _ = calibrated_config(case, duration_s)
+        recs = read_records(p, ["/imu/data_raw", "/odom", "/tf_static", "/truth/attitude_instantaneous"])
+        R, lever, _ = _mounts([x for r in recs if r.topic == "/tf_static" for x in r.value])
+        est = _Recording(rc.estimator, R_body_from_imu=R, p_imu_in_body_m=lever, use_vision=False)
+        for r in recs:  # arrival order, as recorded
+            if r.topic == "/odom":
+                est.feed_odom(r.t_ns, r.value.speed_m_s)
+            elif r.topic == "/imu/data_raw":
+                est.feed_imu(r.t_ns, r.value.gyro_rad_s, r.value.accel_m_s2)
+        inst = np.array([(r.t_ns, r.value.x) for r in recs if r.topic == "/truth/attitude_instantaneous"])
+        w = [x for x in est.windows if x[0] >= inst[0, 0] + skip_s * 1e9]
+        t = np.array([x[0] for x in w], dtype=np.int64)
+        f = np.array([x[1] for x in w])
+        sig = np.array([x[2] for x in w])
+        e = np.array([roll_pitch_from_accel(v)[0] for v in f]) - interp_at(inst[:, 0].astype(np.int64), inst[:, 1], t)
+        dev = np.abs(np.linalg.norm(f, axis=1) - GRAVITY_M_S2)
+        ec = e - e.mean()
+        rows.append({"case": case, "n": len(e), "mean_deg": math.degrees(float(e.mean())),
+                     "std_deg": math.degrees(float(e.std())), "median_sigma_deg": math.degrees(float(np.median(sig))),
+                     "mean_err_over_sigma2": float(np.mean((e / sig) ** 2)),
+                     "median_norm_dev_m_s2": float(np.median(dev)),
+                     "corr_lag1_5": [float(np.dot(ec[:-k], ec[k:]) / np.dot(ec, ec)) for k in range(1, 6)]})
+        errs.append(e)
+        devs.append(dev)
+    e, dev = np.concatenate(errs), np.concatenate(devs)
+
+    def nll(q: np.ndarray) -> float:
+        s = np.exp(q[0]) * (1.0 + np.exp(q[1]) * dev)
+        return float(np.sum(np.log(s) + 0.5 * (e / s) ** 2))
+
+    fit = minimize(nll, np.array([math.log(math.radians(2.0)), 0.0]), method="Nelder-Mead")
+    base, k = (float(v) for v in np.exp(fit.x))
+    edges = np.quantile(dev, [0.0, 0.25, 0.5, 0.75, 0.9, 1.0])
+    bins = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        m = (dev >= lo) & (dev <= hi)
+        bins.append({"norm_dev_m_s2": [float(lo), float(hi)],
+                     "rms_deg": math.degrees(float(np.sqrt(np.mean(e[m] ** 2)))),
+                     "model_deg": math.degrees(float(np.sqrt(np.mean((base * (1.0 + k * dev[m])) ** 2))))})
+    return {"logs": rows, "n": len(e), "std_deg": math.degrees(float(e.std())),
+            "fit_sigma_deg": math.degrees(base), "fit_norm_weight_per_m_s2": k, "by_norm_dev": bins}
+
+
 def delay_gain(workdir: str, duration_s: float, latency_s: float = 0.15) -> dict[str, Any]:
     """Fuse-at-capture vs ignore-the-delay on the headland-turn case (instantaneous roll vs exact)."""
     import dataclasses
@@ -391,6 +467,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--heldout", action="store_true",
                    help=f"also the {len(HELDOUT_CASES)} held-out logs (HELDOUT_CASES; no calibration and the "
                         "two-position procedure), rows heldout_accuracy*")
+    p.add_argument("--window-errors", action="store_true",
+                   help="only the accelerometer window path's error vs its sigma model, fitted on the held-out "
+                        "logs and checked on the default ones (true accelerometer bias subtracted)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -398,6 +477,20 @@ def run(args: argparse.Namespace) -> int:
     from tools.common import print_json
 
     os.makedirs(args.workdir, exist_ok=True)
+    if args.window_errors:
+        we = {"heldout": window_errors(args.workdir, args.duration_s, HELDOUT_CASES),
+              "default_cases": window_errors(args.workdir, args.duration_s, CASES[: args.cases])}
+        if args.json:
+            print_json({"window_errors": we})
+            return 0
+        for name, r in we.items():
+            print(f"{name}: {r['n']} windows, roll error std {r['std_deg']:.3f} deg; ML fit sigma "
+                  f"{r['fit_sigma_deg']:.3f} deg x (1 + {r['fit_norm_weight_per_m_s2']:.3f} | |f| - g |)")
+            for row in r["logs"]:
+                print(f"  seed {row['case']['seed']}: std {row['std_deg']:.3f} deg, median sigma "
+                      f"{row['median_sigma_deg']:.3f} deg, mean (e/sigma)^2 {row['mean_err_over_sigma2']:.3f}, "
+                      f"lag-1 corr {row['corr_lag1_5'][0]:+.2f}")
+        return 0
     res: dict[str, Any] = {"note": "timings are CPU time of this process; the machine may be shared"}
     res["throughput"] = [throughput(imu_hz=200.0), throughput(imu_hz=400.0)]
     if not args.skip_accuracy:
