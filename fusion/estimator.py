@@ -589,6 +589,8 @@ class Estimator:
         self._acc_Q: tuple[float, ...] | None = None  # window start <- current body rotation (row-major)
         self._bias = (0.0, 0.0, 0.0)  # gyro bias of the latest step, plain floats
         self._g_last = (0.0, 0.0, 0.0)
+        self._raw_last: tuple[float, ...] | None = None  # the last accepted sample as given (gyro, accel)
+        self._bridge_n = 0  # samples rejected since the last accepted one (see _bridge)
         self._acc_g_start = (0.0, 0.0, 0.0)
         self._init_theta = [0.0, 0.0, 0.0, 0.0]  # integral of p, q; sums of those integrals
         self._acc_t_ns = 0
@@ -628,7 +630,14 @@ class Estimator:
             else:
                 self._count["imu_nonfinite"] += 1
             self._pending_flags |= FLAG_INPUT_REJECTED
+            self._bridge_n += 1
             return None
+        if self._bridge_n:
+            out = self._bridge(t_ns, gyro_rad_s, accel_m_s2)
+            if out is not None:  # a step completed at a stand-in: at most one output per call (the latest)
+                st = self.feed_imu(t_ns, gyro_rad_s, accel_m_s2)
+                return st if st is not None else out
+        self._raw_last = (gx, gy, gz, ax, ay, az)
         ab = self._ab
         if ab is not None:
             ax, ay, az = ax - ab[0], ay - ab[1], az - ab[2]
@@ -685,6 +694,30 @@ class Estimator:
         if t_ns >= self._t_step_end_ns:
             return self._complete_step()
         return None
+
+    def _bridge(self, t_ns: int, gyro_rad_s: object, accel_m_s2: object) -> EstimatorState | None:
+        """Stand-ins for the samples rejected since the last accepted one: on the line between the two accepted
+        samples (as given, IMU frame) at equally spaced stamps, fed as samples. A rejected sample then neither
+        moves a step's end nor hands its interval to the next sample (a zero-order hold weighs that sample twice:
+        under vibration a measurable change of the window means). Not across a gap or a backwards stamp (those
+        rules apply to the accepted sample). Returns the output of a step that completed at a stand-in."""
+        n = self._bridge_n + 1
+        self._bridge_n = 0
+        last, raw = self._t_last_ns, self._raw_last
+        if last is None or raw is None or not 0 < t_ns - last <= self._gap_ns:
+            return None
+        g0x, g0y, g0z, a0x, a0y, a0z = raw
+        g1x, g1y, g1z = gyro_rad_s  # type: ignore[misc]
+        a1x, a1y, a1z = accel_m_s2  # type: ignore[misc]
+        out = None
+        for j in range(1, n):
+            k = j / n
+            st = self.feed_imu(last + ((t_ns - last) * j) // n,
+                               (g0x + k * (g1x - g0x), g0y + k * (g1y - g0y), g0z + k * (g1z - g0z)),
+                               (a0x + k * (a1x - a0x), a0y + k * (a1y - a0y), a0z + k * (a1z - a0z)))
+            if st is not None:
+                out = st
+        return out
 
     def feed_odom(self, t_ns: int, speed_m_s: float) -> None:
         """Forward speed of base_link (m/s) for centripetal/longitudinal compensation; non-finite ignored."""

@@ -171,6 +171,9 @@ def test_levelling_compensates_the_lever_arm() -> None:
     assert abs(errs["without"]) > LEVER_EFFECT_MIN_DEG  # the compensation matters on this motion
 
 
+BRIDGE_TOL_RAD = 1e-12  # rounding only
+
+
 def test_nan_inf_out_of_range_samples_rejected_and_counted() -> None:
     sc = synthetic_scenario(seed=4, duration_s=6.0)
     t, g, a = sc.imu.t_ns, sc.imu.gyro_rad_s.copy(), sc.imu.accel_m_s2.copy()
@@ -181,14 +184,26 @@ def test_nan_inf_out_of_range_samples_rejected_and_counted() -> None:
     a_bad[301] = [0, np.inf, 0]
     g_bad[777] = [100.0, 0, 0]  # 5700 deg/s: out of range
     a_bad[900] = [0, 0, 1e4]
-    clean, e1 = run_filter(ImuArrays(t[~bad], g[~bad], a[~bad]), sc.rolls, latency_s=0.0)
+    # a rejected sample is stood in for by the line between its accepted neighbours (Estimator._bridge): the
+    # same outputs as the stream with those samples interpolated, and closer to the original stream's than
+    # the stream without them (sample 300 ends a filter step: removing it would move the step's end)
+    g_lin, a_lin = g.copy(), a.copy()
+    for j in range(3):
+        g_lin[bad, j] = np.interp(t[bad], t[~bad], g[~bad, j])
+        a_lin[bad, j] = np.interp(t[bad], t[~bad], a[~bad, j])
+    clean, e1 = run_filter(ImuArrays(t, g_lin, a_lin), sc.rolls, latency_s=0.0)
     dirty, e2 = run_filter(ImuArrays(t, g_bad, a_bad), sc.rolls, latency_s=0.0)
     c = e2.counters
     assert c.imu_nonfinite == 2 and c.imu_out_of_range == 2
     assert any(s.flags & FLAG_INPUT_REJECTED for s in dirty)
     assert len(clean) == len(dirty)
-    for s1, s2 in zip(clean, dirty, strict=True):
-        assert s1.roll_rad == s2.roll_rad and math.isfinite(s2.roll_rad) and math.isfinite(s2.sigma_roll_rad)
+    for s1, s2 in zip(clean, dirty, strict=True):  # (np.interp rounds differently from the estimator's line)
+        assert abs(s1.roll_rad - s2.roll_rad) <= BRIDGE_TOL_RAD
+        assert math.isfinite(s2.roll_rad) and math.isfinite(s2.sigma_roll_rad)
+    orig, _ = run_filter(sc.imu, sc.rolls, latency_s=0.0)
+    removed, _ = run_filter(ImuArrays(t[~bad], g[~bad], a[~bad]), sc.rolls, latency_s=0.0)
+    roll = lambda out: np.array([s.roll_rad for s in out])  # noqa: E731
+    assert np.abs(roll(dirty) - roll(orig)).max() < np.abs(roll(removed) - roll(orig)).max()
 
 
 def test_backwards_and_duplicate_stamps_dropped() -> None:
