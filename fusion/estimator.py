@@ -1161,7 +1161,7 @@ class Estimator:
             step.flags |= FLAG_ACCEL_REJECTED
             return
         s_adapt = cfg.spread_weight * math.sqrt(self._lp_var) / GRAVITY_M_S2
-        k_norm = 1.0 + cfg.norm_weight_per_m_s2 * norm_dev
+        k_norm = 1.0 + cfg.lowpass_norm_weight_per_m_s2 * norm_dev
         # a vehicle's turn: a sustained rate about the vertical while it hardly rotates about the horizontal
         # axes (a tumbling handheld IMU: no forward speed to make centripetal acceleration from)
         turn_rate = max(abs(self._lp_rate_up) - math.sqrt(self._lp_rate_h2), 0.0)
