@@ -47,9 +47,10 @@ SYNTH_CFG = EstimatorConfig(accel=AccelUpdate(sigma_rad=math.radians(1.0)))
 # window's measured error below), vision 0.03 deg within a keyframe, jumps 0.05 deg
 from fusion.config import ImuNoise  # noqa: E402
 
-MATCHED_ACCEL_SIGMA_RAD = math.radians(0.057)
-"""The window measurement's roll error on other seeds (200-215, 704 windows: rms 0.059 deg, 0.057 deg divided by
-each window's norm-deviation inflation), measured at the window end against the true instantaneous roll."""
+MATCHED_ACCEL_SIGMA_RAD = math.radians(0.059)
+"""The window measurement's roll error on other seeds (200-215, 704 windows: rms 0.059 deg, also after dividing by
+each window's norm-deviation inflation, mean 1.003), measured at the window end against the true instantaneous
+roll."""
 MATCHED_CFG = EstimatorConfig(imu=ImuNoise(gyro_noise_rad_s_rthz=0.002, gyro_bias_sigma0_rad_s=math.radians(0.25)),
                               accel=AccelUpdate(sigma_rad=MATCHED_ACCEL_SIGMA_RAD),
                               attitude_process_rad_s_rthz=0.0)  # imufusion untuned: 3.3 deg on trial 07 (data README)
