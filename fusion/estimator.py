@@ -589,6 +589,8 @@ class Estimator:
         self._acc_Q: tuple[float, ...] | None = None  # window start <- current body rotation (row-major)
         self._bias = (0.0, 0.0, 0.0)  # gyro bias of the latest step, plain floats
         self._g_last = (0.0, 0.0, 0.0)
+        self._raw_last: tuple[float, ...] | None = None  # the last accepted sample as given (gyro, accel)
+        self._bridge_n = 0  # samples rejected since the last accepted one (see _bridge)
         self._acc_g_start = (0.0, 0.0, 0.0)
         self._init_theta = [0.0, 0.0, 0.0, 0.0]  # integral of p, q; sums of those integrals
         self._acc_t_ns = 0
@@ -628,7 +630,14 @@ class Estimator:
             else:
                 self._count["imu_nonfinite"] += 1
             self._pending_flags |= FLAG_INPUT_REJECTED
+            self._bridge_n += 1
             return None
+        if self._bridge_n:
+            out = self._bridge(t_ns, gyro_rad_s, accel_m_s2)
+            if out is not None:  # a step completed at a stand-in: at most one output per call (the latest)
+                st = self.feed_imu(t_ns, gyro_rad_s, accel_m_s2)
+                return st if st is not None else out
+        self._raw_last = (gx, gy, gz, ax, ay, az)
         ab = self._ab
         if ab is not None:
             ax, ay, az = ax - ab[0], ay - ab[1], az - ab[2]
@@ -685,6 +694,30 @@ class Estimator:
         if t_ns >= self._t_step_end_ns:
             return self._complete_step()
         return None
+
+    def _bridge(self, t_ns: int, gyro_rad_s: object, accel_m_s2: object) -> EstimatorState | None:
+        """Stand-ins for the samples rejected since the last accepted one: on the line between the two accepted
+        samples (as given, IMU frame) at equally spaced stamps, fed as samples. A rejected sample then neither
+        moves a step's end nor hands its interval to the next sample (a zero-order hold weighs that sample twice:
+        under vibration a measurable change of the window means). Not across a gap or a backwards stamp (those
+        rules apply to the accepted sample). Returns the output of a step that completed at a stand-in."""
+        n = self._bridge_n + 1
+        self._bridge_n = 0
+        last, raw = self._t_last_ns, self._raw_last
+        if last is None or raw is None or not 0 < t_ns - last <= self._gap_ns:
+            return None
+        g0x, g0y, g0z, a0x, a0y, a0z = raw
+        g1x, g1y, g1z = gyro_rad_s  # type: ignore[misc]
+        a1x, a1y, a1z = accel_m_s2  # type: ignore[misc]
+        out = None
+        for j in range(1, n):
+            k = j / n
+            st = self.feed_imu(last + ((t_ns - last) * j) // n,
+                               (g0x + k * (g1x - g0x), g0y + k * (g1y - g0y), g0z + k * (g1z - g0z)),
+                               (a0x + k * (a1x - a0x), a0y + k * (a1y - a0y), a0z + k * (a1z - a0z)))
+            if st is not None:
+                out = st
+        return out
 
     def feed_odom(self, t_ns: int, speed_m_s: float) -> None:
         """Forward speed of base_link (m/s) for centripetal/longitudinal compensation; non-finite ignored."""
@@ -882,10 +915,15 @@ class Estimator:
             Q = self._acc_Q
             lp = self._lp_warm
             if Q is None and tx * tx + ty * ty + tz * tz < _ACC_ROT_MIN2:
-                w[0] += self._sax
-                w[1] += self._say
-                w[2] += self._saz
+                # in the window start's frame to first order: the step's samples, taken on average at mid-step,
+                # rotated by the angle turned since the window start (v + theta x v); moved to the window's end
+                # in _make_accel_payload. Without it the mean describes the mid-window attitude
                 px, py, pz = w[9], w[10], w[11]
+                fx, fy, fz = self._sax, self._say, self._saz
+                mx, my, mz = px + 0.5 * tx, py + 0.5 * ty, pz + 0.5 * tz
+                w[0] += fx + my * fz - mz * fy
+                w[1] += fy + mz * fx - mx * fz
+                w[2] += fz + mx * fy - my * fx
                 if lp:  # exact to first order: within the step (cross sums), then the window's angle so far
                     fx, fy, fz = self._sax + self._scx, self._say + self._scy, self._saz + self._scz
                     w[12] += fx + py * fz - pz * fy
@@ -897,6 +935,12 @@ class Estimator:
             else:
                 if Q is None:
                     Q = _EYE9
+                    # the small-rotation start's sum into this step's start frame (v - theta0 x v)
+                    px, py, pz = w[9], w[10], w[11]
+                    vx, vy, vz = w[0], w[1], w[2]
+                    w[0] = vx - py * vz + pz * vy
+                    w[1] = vy - pz * vx + px * vz
+                    w[2] = vz - px * vy + py * vx
                 fx, fy, fz = self._sax, self._say, self._saz
                 w[0] += Q[0] * fx + Q[1] * fy + Q[2] * fz
                 w[1] += Q[3] * fx + Q[4] * fy + Q[5] * fz
@@ -962,8 +1006,11 @@ class Estimator:
         b = (float(x[BX]), float(x[BY]), float(x[BZ]))
         Q = self._acc_Q
         # plain floats (this runs at the accelerometer rate; small numpy arrays cost more than the arithmetic)
-        if Q is None:
-            fx, fy, fz = w[0] / T, w[1] / T, w[2] / T
+        if Q is None:  # from the window start's frame to its end: R^T v = v - theta x v
+            px, py, pz = w[9], w[10], w[11]
+            fx = (w[0] - py * w[2] + pz * w[1]) / T
+            fy = (w[1] - pz * w[0] + px * w[2]) / T
+            fz = (w[2] - px * w[1] + py * w[0]) / T
         else:  # back into the current body frame: Q^T
             fx = (Q[0] * w[0] + Q[3] * w[1] + Q[6] * w[2]) / T
             fy = (Q[1] * w[0] + Q[4] * w[1] + Q[7] * w[2]) / T
@@ -1114,7 +1161,7 @@ class Estimator:
             step.flags |= FLAG_ACCEL_REJECTED
             return
         s_adapt = cfg.spread_weight * math.sqrt(self._lp_var) / GRAVITY_M_S2
-        k_norm = 1.0 + cfg.norm_weight_per_m_s2 * norm_dev
+        k_norm = 1.0 + cfg.lowpass_norm_weight_per_m_s2 * norm_dev
         # a vehicle's turn: a sustained rate about the vertical while it hardly rotates about the horizontal
         # axes (a tumbling handheld IMU: no forward speed to make centripetal acceleration from)
         turn_rate = max(abs(self._lp_rate_up) - math.sqrt(self._lp_rate_h2), 0.0)

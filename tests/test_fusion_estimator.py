@@ -43,12 +43,16 @@ NIS_CONFIDENCE = 0.95  # two-sided
 SYNTH_CFG = EstimatorConfig(accel=AccelUpdate(sigma_rad=math.radians(1.0)))
 # consistency needs the filter's noise model to match the simulation's: synthetic gyro noise 0.002
 # rad/s/sqrt(Hz), bias uniform +-0.4 deg/s (sigma 0.23), accel white 0.05 m/s^2 per sample (0.3 deg; the mean of
-# 40 samples per 0.2 s window: 0.05 deg, doubled for what the centripetal compensation adds: pitch rate x speed),
-# vision 0.03 deg within a keyframe, jumps 0.05 deg
+# 40 samples per 0.2 s window: 0.05 deg, plus what the centripetal compensation adds: pitch rate x speed; the
+# window's measured error below), vision 0.03 deg within a keyframe, jumps 0.05 deg
 from fusion.config import ImuNoise  # noqa: E402
 
+MATCHED_ACCEL_SIGMA_RAD = math.radians(0.059)
+"""The window measurement's roll error on other seeds (200-215, 704 windows: rms 0.059 deg, also after dividing by
+each window's norm-deviation inflation, mean 1.003), measured at the window end against the true instantaneous
+roll."""
 MATCHED_CFG = EstimatorConfig(imu=ImuNoise(gyro_noise_rad_s_rthz=0.002, gyro_bias_sigma0_rad_s=math.radians(0.25)),
-                              accel=AccelUpdate(sigma_rad=2 * math.radians(0.3) / math.sqrt(40)),
+                              accel=AccelUpdate(sigma_rad=MATCHED_ACCEL_SIGMA_RAD),
                               attitude_process_rad_s_rthz=0.0)  # imufusion untuned: 3.3 deg on trial 07 (data README)
 
 
@@ -168,6 +172,9 @@ def test_levelling_compensates_the_lever_arm() -> None:
     assert abs(errs["without"]) > LEVER_EFFECT_MIN_DEG  # the compensation matters on this motion
 
 
+BRIDGE_TOL_RAD = 1e-12  # rounding only
+
+
 def test_nan_inf_out_of_range_samples_rejected_and_counted() -> None:
     sc = synthetic_scenario(seed=4, duration_s=6.0)
     t, g, a = sc.imu.t_ns, sc.imu.gyro_rad_s.copy(), sc.imu.accel_m_s2.copy()
@@ -178,14 +185,26 @@ def test_nan_inf_out_of_range_samples_rejected_and_counted() -> None:
     a_bad[301] = [0, np.inf, 0]
     g_bad[777] = [100.0, 0, 0]  # 5700 deg/s: out of range
     a_bad[900] = [0, 0, 1e4]
-    clean, e1 = run_filter(ImuArrays(t[~bad], g[~bad], a[~bad]), sc.rolls, latency_s=0.0)
+    # a rejected sample is stood in for by the line between its accepted neighbours (Estimator._bridge): the
+    # same outputs as the stream with those samples interpolated, and closer to the original stream's than
+    # the stream without them (sample 300 ends a filter step: removing it would move the step's end)
+    g_lin, a_lin = g.copy(), a.copy()
+    for j in range(3):
+        g_lin[bad, j] = np.interp(t[bad], t[~bad], g[~bad, j])
+        a_lin[bad, j] = np.interp(t[bad], t[~bad], a[~bad, j])
+    clean, e1 = run_filter(ImuArrays(t, g_lin, a_lin), sc.rolls, latency_s=0.0)
     dirty, e2 = run_filter(ImuArrays(t, g_bad, a_bad), sc.rolls, latency_s=0.0)
     c = e2.counters
     assert c.imu_nonfinite == 2 and c.imu_out_of_range == 2
     assert any(s.flags & FLAG_INPUT_REJECTED for s in dirty)
     assert len(clean) == len(dirty)
-    for s1, s2 in zip(clean, dirty, strict=True):
-        assert s1.roll_rad == s2.roll_rad and math.isfinite(s2.roll_rad) and math.isfinite(s2.sigma_roll_rad)
+    for s1, s2 in zip(clean, dirty, strict=True):  # (np.interp rounds differently from the estimator's line)
+        assert abs(s1.roll_rad - s2.roll_rad) <= BRIDGE_TOL_RAD
+        assert math.isfinite(s2.roll_rad) and math.isfinite(s2.sigma_roll_rad)
+    orig, _ = run_filter(sc.imu, sc.rolls, latency_s=0.0)
+    removed, _ = run_filter(ImuArrays(t[~bad], g[~bad], a[~bad]), sc.rolls, latency_s=0.0)
+    roll = lambda out: np.array([s.roll_rad for s in out])  # noqa: E731
+    assert np.abs(roll(dirty) - roll(orig)).max() < np.abs(roll(removed) - roll(orig)).max()
 
 
 def test_backwards_and_duplicate_stamps_dropped() -> None:
@@ -299,13 +318,6 @@ def test_nees_inside_chi2_bounds() -> None:
     assert lo <= np.mean(nees) <= hi, np.mean(nees)
 
 
-@pytest.mark.xfail(strict=False, reason="measured mean vision NIS 1.129 over 720 updates, above the 95 % upper "
-                                       "bound 1.1059 (1.1061 before the heading-rate update). Not the vision "
-                                       "variance: with the accelerometer off it is 0.95, without vibration 1.05. "
-                                       "The accelerometer window's mean is the mid-window attitude (0.1 s late) "
-                                       "while the window path leaves rotations below 0.25 deg per step "
-                                       "uncompensated: its roll error is 0.21 deg against the 0.095 deg of "
-                                       "MATCHED_CFG (synthetic seeds 200-215)")
 def test_vision_nis_inside_chi2_bounds() -> None:
     """Mean NIS of all vision updates inside its two-sided 95 % chi-square bounds."""
     _, nis = _consistency_runs()
