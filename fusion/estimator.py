@@ -24,7 +24,9 @@ bias-coupled Jacobian (a handheld or drone IMU), used automatically while the wi
 
 Rules for bad input (each counted in :class:`Counters` and flagged in the step's ``flags``)
 -----------------------------------------------------------------------------------------------
-* NaN/Inf or out-of-range IMU samples are dropped before they touch the state (``input rejected``).
+* NaN/Inf or out-of-range IMU samples are dropped before they touch the state (``input rejected``); the next
+  accepted sample (not across a gap or a backwards stamp) first feeds stand-ins on the line from the last used
+  sample (``Estimator._bridge``).
 * A stamp that does not increase is dropped (``imu_backwards``); ``timing.backwards_reset_count``
   consecutive ones are a clock reset and re-initialise the filter.
 * A stamp step above ``timing.max_gap_s`` is a gap: the missing interval is not integrated (the rate is
@@ -561,6 +563,7 @@ class Estimator:
         self._odom: tuple[int, float] | None = None
         self._odom_prev: tuple[int, float] | None = None
         self._last_state: EstimatorState | None = None
+        self._raw_in: tuple[float, ...] = (0.0,) * 6  # the sample being fed, as given (see _raw_last; kept by _reset)
         self._reset()
 
     # ------------------------------------------------------------------------------------------------------
@@ -589,7 +592,7 @@ class Estimator:
         self._acc_Q: tuple[float, ...] | None = None  # window start <- current body rotation (row-major)
         self._bias = (0.0, 0.0, 0.0)  # gyro bias of the latest step, plain floats
         self._g_last = (0.0, 0.0, 0.0)
-        self._raw_last: tuple[float, ...] | None = None  # the last accepted sample as given (gyro, accel)
+        self._raw_last: tuple[float, ...] | None = None  # the sample at _t_last_ns as given (gyro, accel)
         self._bridge_n = 0  # samples rejected since the last accepted one (see _bridge)
         self._acc_g_start = (0.0, 0.0, 0.0)
         self._init_theta = [0.0, 0.0, 0.0, 0.0]  # integral of p, q; sums of those integrals
@@ -637,7 +640,7 @@ class Estimator:
             if out is not None:  # a step completed at a stand-in: at most one output per call (the latest)
                 st = self.feed_imu(t_ns, gyro_rad_s, accel_m_s2)
                 return st if st is not None else out
-        self._raw_last = (gx, gy, gz, ax, ay, az)
+        raw = (gx, gy, gz, ax, ay, az)
         ab = self._ab
         if ab is not None:
             ax, ay, az = ax - ab[0], ay - ab[1], az - ab[2]
@@ -649,13 +652,16 @@ class Estimator:
                           R[6] * ax + R[7] * ay + R[8] * az)
         last = self._t_last_ns
         if last is None or self._initialising:
+            self._raw_in = raw  # (_raw_last only where a sample becomes _t_last_ns: not a dropped backwards one)
             return self._feed_init(int(t_ns), float(gx), float(gy), float(gz), float(ax), float(ay), float(az))
         dtn = t_ns - last
         if dtn <= 0 or dtn > self._gap_ns:
+            self._raw_in = raw
             return self._feed_irregular(int(t_ns), dtn, float(gx), float(gy), float(gz), float(ax), float(ay),
                                         float(az))
         self._backwards_run = 0
         self._t_last_ns = t_ns
+        self._raw_last = raw
         self._g_last = (gx, gy, gz)
         dt = dtn * 1e-9
         # rotation vector of the step to second order (Bortz: + 1/2 sum of (angle so far) x (this increment));
@@ -809,6 +815,7 @@ class Estimator:
         th[2] += th[0]
         th[3] += th[1]
         self._t_last_ns = t_ns
+        self._raw_last = self._raw_in
         self._g_last = (gx, gy, gz)
         s = self._init_sum
         s[0] += ax
@@ -871,6 +878,7 @@ class Estimator:
         step.extra_var = (self.cfg.timing.gap_rate_sigma_rad_s * gap_s) ** 2
         step.flags |= FLAG_GAP
         self._t_last_ns = t_ns
+        self._raw_last = self._raw_in
         self._acc_window = [0.0] * 18
         self._acc_Q = None
         self._acc_t_ns = t_ns

@@ -207,6 +207,30 @@ def test_nan_inf_out_of_range_samples_rejected_and_counted() -> None:
     assert np.abs(roll(dirty) - roll(orig)).max() < np.abs(roll(removed) - roll(orig)).max()
 
 
+def test_bridge_starts_at_the_sample_in_use() -> None:
+    """The stand-in line starts at the sample the filter last used: not at a dropped backwards sample (its value is
+    not part of the stream), and also right after a re-initialisation (the first sample after a long gap)."""
+    sc = synthetic_scenario(seed=4, duration_s=6.0)
+    t, g, a = sc.imu.t_ns, sc.imu.gyro_rad_s, sc.imu.accel_m_s2
+    i, j = 600, 1000  # sample i rejected after a backwards one; sample j + 1 rejected after a reset at j
+    g_lin, a_lin = g.copy(), a.copy()
+    for k in (i, j + 1):
+        g_lin[k], a_lin[k] = 0.5 * (g[k - 1] + g[k + 1]), 0.5 * (a[k - 1] + a[k + 1])
+    t_jump = t.copy()
+    t_jump[j:] += 6 * 10**9  # > timing.reset_gap_s: re-initialise at sample j
+    ref, e_ref = run_filter(ImuArrays(t_jump, g_lin, a_lin), sc.rolls, latency_s=0.0, use_vision=False)
+    idx = [*range(i), i - 50, *range(i, len(t))]  # a backwards stamp before sample i ...
+    g_bad, a_bad = g[idx], a[idx]
+    g_bad[i] = [1.0, -1.0, 1.0]  # ... with a value far from its neighbours (dropped)
+    g_bad[i + 1] = np.nan  # sample i
+    g_bad[j + 2] = np.nan  # sample j + 1
+    out, est = run_filter(ImuArrays(t_jump[idx], g_bad, a_bad), sc.rolls, latency_s=0.0, use_vision=False)
+    assert est.counters.imu_backwards == 1 and est.counters.imu_nonfinite == 2 and est.counters.resets == 1
+    assert e_ref.counters.resets == 1 and len(out) == len(ref)
+    for s1, s2 in zip(ref, out, strict=True):
+        assert abs(s1.roll_rad - s2.roll_rad) <= BRIDGE_TOL_RAD and abs(s1.pitch_rad - s2.pitch_rad) <= BRIDGE_TOL_RAD
+
+
 def test_backwards_and_duplicate_stamps_dropped() -> None:
     sc = synthetic_scenario(seed=5, duration_s=5.0)
     t, g, a = sc.imu.t_ns, sc.imu.gyro_rad_s, sc.imu.accel_m_s2
