@@ -537,6 +537,12 @@ class Estimator:
         mode = cfg.accel.lowpass_mode
         if mode not in ("auto", "always", "never"):
             raise ValueError(f"estimator.accel.lowpass_mode: {mode!r} is not one of auto, always, never")
+        for key, val in (("accel.sigma_rad", cfg.accel.sigma_rad),
+                         ("accel.norm_weight_per_m_s2", cfg.accel.norm_weight_per_m_s2),
+                         ("accel.lowpass_norm_weight_per_m_s2", cfg.accel.lowpass_norm_weight_per_m_s2),
+                         ("vision.yaw_sigma_rad", cfg.vision.yaw_sigma_rad)):
+            if not (math.isfinite(val) and val >= 0.0):  # (a negative weight can make a sigma 0 or negative)
+                raise ValueError(f"estimator.{key}: {val!r} is not a finite number >= 0")
         self._lp_on = cfg.accel.lowpass_tau_s > 0.0 and mode != "never"
         self._lp_always = mode == "always" and self._lp_on
         self._lp_fill = max(math.ceil(cfg.accel.lowpass_tau_s / max(cfg.accel.period_s, 1e-9)), 1)

@@ -39,7 +39,7 @@ LP_JACOBIAN_RTOL = 1e-3  # analytic bias sensitivity of the low-passes vs centra
 LP_STATIC_TILT_TOL_DEG = 0.05  # low-pass measurement of a noise-free IMU turning at 200 deg/s (measured 0.023), deg
 NIS_CONFIDENCE = 0.95  # two-sided
 # the synthetic IMU has white accelerometer noise and no translational vibration: the accelerometer weight that
-# matches it (see AccelUpdate.sigma_rad; the default 3 deg is for the tractor simulator's vibration)
+# matches it (see AccelUpdate.sigma_rad; the default 1.86 deg is for the tractor simulator's vibration)
 SYNTH_CFG = EstimatorConfig(accel=AccelUpdate(sigma_rad=math.radians(1.0)))
 # consistency needs the filter's noise model to match the simulation's: synthetic gyro noise 0.002
 # rad/s/sqrt(Hz), bias uniform +-0.4 deg/s (sigma 0.23), accel white 0.05 m/s^2 per sample (0.3 deg; the mean of
@@ -488,6 +488,19 @@ def test_lowpass_auto_mode_keeps_the_window_path_on_a_vehicle_log() -> None:
     assert [s.roll_inst_rad for s in outs["auto"]] == [s.roll_inst_rad for s in outs["never"]]
     with pytest.raises(ValueError, match="lowpass_mode"):
         Estimator(EstimatorConfig(accel=AccelUpdate(lowpass_mode="sometimes")))
+
+
+@pytest.mark.parametrize(("section", "key", "value"), [
+    ("accel", "sigma_rad", -0.01), ("accel", "norm_weight_per_m_s2", -0.5),
+    ("accel", "lowpass_norm_weight_per_m_s2", math.nan), ("vision", "yaw_sigma_rad", -1e-4),
+    ("vision", "yaw_sigma_rad", math.inf)])
+def test_negative_or_nonfinite_sigmas_and_weights_rejected(section: str, key: str, value: float) -> None:
+    """A negative or non-finite measurement sigma / down-weighting slope is a configuration error naming the key
+    (a negative yaw sigma used to switch the heading update off silently, a negative weight to zero a sigma)."""
+    cfg = EstimatorConfig()
+    cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **{key: value})})
+    with pytest.raises(ValueError, match=rf"estimator\.{section}\.{key}"):
+        Estimator(cfg)
 
 
 def _broad_inclination_rmse_deg(name: str, roll_attr: str):  # type: ignore[no-untyped-def]
