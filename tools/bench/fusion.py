@@ -13,6 +13,10 @@ carry ``vision_levelled_*``/``smoothed_levelled_*``: the offline estimators with
 against the accelerometer over the whole log (:func:`fusion.offline.levelled_offline`; not yet in the replay
 output).
 
+``--heldout`` adds the same rows on :data:`HELDOUT_CASES`; ``--window-errors`` (alone) measures the accelerometer
+window path's error against its sigma model (fitted on the held-out logs, checked on the default ones). Every row
+carries ``consistency``: the claimed roll sigma against the errors at the ruler points (:func:`consistency`).
+
 Delay: the fused filter with vision delivered ``latency`` after capture and fused at capture time, against the
 same measurements fused as if taken on arrival (error of the instantaneous roll against the exact one).
 
@@ -46,8 +50,10 @@ HELDOUT_CASES: list[dict[str, Any]] = [
     {"seed": 8, "vibration": 1.3, "camera_hz": 4.0, "headland_turn": False},
     {"seed": 9, "vibration": 0.9, "camera_hz": 6.0, "headland_turn": True},
 ]
-"""``--heldout``: logs that no test and no default row uses (the vision heading sigma was measured on seeds 5 and
-6); the goals are those of :data:`CASES`, reported for how far the defaults generalise."""
+"""``--heldout``: logs that no test and no default row uses; the goals are those of :data:`CASES`. Not held out
+from every default: the vision heading sigma (``VisionUpdate.yaw_sigma_rad``) was measured on seeds 5 and 6, and the
+accelerometer window sigma model (``AccelUpdate.sigma_rad``, ``norm_weight_per_m_s2``) was fitted on all five
+(``--window-errors``): for that model the :data:`CASES` rows are the held-out check, not these."""
 
 
 def sim_path(workdir: str, case: dict[str, Any], duration_s: float) -> str:
@@ -466,7 +472,8 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="skip the oracle rows (the simulator's true accelerometer bias subtracted)")
     p.add_argument("--heldout", action="store_true",
                    help=f"also the {len(HELDOUT_CASES)} held-out logs (HELDOUT_CASES; no calibration and the "
-                        "two-position procedure), rows heldout_accuracy*")
+                        "two-position procedure), rows heldout_accuracy*; the accelerometer window sigma was "
+                        "fitted on them")
     p.add_argument("--window-errors", action="store_true",
                    help="only the accelerometer window path's error vs its sigma model, fitted on the held-out "
                         "logs and checked on the default ones (true accelerometer bias subtracted)")
