@@ -69,14 +69,16 @@ class AccelUpdate:
     period_s: float = 0.2
     """Averaging window and update period, s (the mean over the window suppresses vibration)."""
     sigma_rad: float = math.radians(1.86)
-    """Window path: base 1-sigma of roll/pitch from the window's mean specific force, rad (vibration left in
-    the mean, lever arm, unmodelled acceleration). 1.86 deg with ``norm_weight_per_m_s2`` 0.22: the maximum-
-    likelihood fit of this model to the window errors on the held-out simulated tractor logs (``bench fusion``
-    HELDOUT_CASES seeds 5-9, true accelerometer bias subtracted, against the instantaneous roll at the window's
-    end: 1305 windows, std 2.08 deg; rms 1.87 deg at the lowest norm-deviation quartile, 2.36 deg at the highest
-    decile). Successive windows' errors are anti-correlated there (lag-1 -0.74 to -0.97: the chassis vibration
-    near the window rate's Nyquist frequency), so the filter's long-term weight of them is conservative. A quiet
-    IMU on a smooth vehicle can use ~1 deg (was 3 deg with weight 4: median sigma 7-10 deg on those logs)."""
+    """Window path: base 1-sigma of roll/pitch from the window's mean specific force, rad (vibration left in the mean,
+    lever arm, unmodelled acceleration). 1.86 deg with ``norm_weight_per_m_s2`` 0.22: the maximum-likelihood fit of
+    this model to the window errors on the held-out simulated tractor logs (``bench fusion`` HELDOUT_CASES seeds
+    5-9, true accelerometer bias subtracted, against the instantaneous roll at the window's end: 1305 windows, std
+    2.08 deg; rms 1.87 deg at the lowest norm-deviation quartile, 2.36 deg at the highest decile; fitted at the
+    previous defaults: the gates select the windows, so the fit depends a little on the sigma it replaces; re-fitted
+    at these defaults 1.87 deg and 0.21 on 1336 windows, std 2.08 deg). Successive windows' errors are
+    anti-correlated there (lag-1 -0.74 to -0.97: the chassis vibration near the window rate's Nyquist frequency), so
+    the filter's long-term weight of them is conservative. A quiet IMU on a smooth vehicle can use ~1 deg (was 3 deg
+    with weight 4: median sigma 7-10 deg on those logs)."""
     spread_weight: float = 0.0
     """Optional adaptive part: ``spread_weight * spread / g`` rad added in quadrature, the spread being the std
     of the step means of f within the window (window path) or the rms linear acceleration (low-pass path). Off
@@ -162,7 +164,8 @@ class VisionUpdate:
     """Initial 1-sigma of the chain offset (vision roll - body roll), rad: the chain starts from an
     accelerometer-levelled guess."""
     gate_chi2: float = 10.8
-    """Chi-square gate on the 1-dof innovation (10.8 = 99.9 %)."""
+    """Chi-square gate on the 1-dof innovation (10.8 = 99.9 %), of the roll and of the heading-rate update
+    (``yaw_sigma_rad``) each."""
     use_pitch: bool = False
     """Also fuse the chain's pitch (own offset state, same variance and keyframe model as roll). Off by
     default: on the simulated logs it cut the fused tilt RMSE (0.57 -> 0.40 deg, seed 0) but in the headland
@@ -174,16 +177,16 @@ class VisionUpdate:
     """Replay only: delay between capture and availability of a measurement, s (the tracker's
     processing time on the machine); the estimator itself uses whatever arrives."""
     yaw_sigma_rad: float = math.radians(0.005)
-    """1-sigma of one frame's chain heading against its keyframe (``RollMeasurement.yaw_rad`` within one
-    keyframe), rad; 0 disables the heading-rate update. The chain's heading change between two frames of one
-    keyframe against the raw gyro's heading change over the same interval measures the gyro bias about the
-    vertical (b_z, otherwise unobserved while driving): the z-bias rotates the chain offsets with a wrong
-    heading and couples into roll through ``r tan(pitch)``. Successive pairs share a frame (their errors are
-    negatively correlated), so treating them as independent under-uses the information. 0.005 deg: measured on
-    held-out simulated logs (seeds 5 and 6, not used by the tests or ``bench fusion``), the heading change between
-    consecutive frames of one keyframe has an error std of 0.0055 / 0.0067 deg (0.004-0.005 deg per frame). The
-    pair's variance also has the gyro's white noise over the interval (``imu.gyro_noise_rad_s_rthz``, which
-    dominates at the default)."""
+    """1-sigma of one frame's chain heading against its keyframe (``RollMeasurement.yaw_rad`` within one keyframe),
+    rad; 0 disables the heading-rate update (negative or non-finite: a configuration error). The chain's heading
+    change between two frames of one keyframe against the raw gyro's heading change over the same interval measures
+    the gyro bias about the vertical (b_z, otherwise unobserved while driving): the z-bias rotates the chain offsets
+    with a wrong heading and couples into roll through ``r tan(pitch)``. Successive pairs share a frame (their
+    errors are negatively correlated), so treating them as independent under-uses the information. 0.005 deg:
+    measured on held-out simulated logs (seeds 5 and 6, not used by the tests or the default ``bench fusion`` rows),
+    the heading change between consecutive frames of one keyframe has an error std of 0.0055 / 0.0067 deg
+    (0.004-0.005 deg per frame). The pair's variance also has the gyro's white noise over the interval
+    (``imu.gyro_noise_rad_s_rthz``, which dominates at the default)."""
 
 
 @dataclass(frozen=True, slots=True)
