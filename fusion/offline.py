@@ -33,6 +33,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from fusion import ekf
 from fusion.config import EstimatorConfig
@@ -231,16 +232,7 @@ class ChainLevel:
         return 2.0 * self.residual_rms_rad / math.sqrt(max(self.n_windows, 1))
 
     def R_corr(self) -> np.ndarray:
-        return _R_from_rotvec(np.array([self.tilt_x_rad, self.tilt_y_rad, 0.0]))
-
-
-def _R_from_rotvec(v: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotation matrix of a rotation vector (rad)."""
-    th = float(np.linalg.norm(v))
-    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + math.sin(th) / th * K + (1.0 - math.cos(th)) / (th * th) * (K @ K)
+        return Rotation.from_rotvec([self.tilt_x_rad, self.tilt_y_rad, 0.0]).as_matrix()
 
 
 def accel_gravity_windows(imu: ImuArrays, *, R_body_from_imu: np.ndarray | None = None,
@@ -328,7 +320,7 @@ def chain_level(rolls: Sequence[RollMeasurement], t_ns: np.ndarray, gdir_body: n
         return None
     c = np.zeros(2)
     for _ in range(2):
-        Rc = _R_from_rotvec(np.array([c[0], c[1], 0.0]))
+        Rc = Rotation.from_rotvec([c[0], c[1], 0.0]).as_matrix()
         Rn = np.einsum("ij,njk->nik", Rc, Rs)
         pred = Rn[:, 2, :]  # (R^T e_z) = third row of R
         # R_c^T e_z = e_z - c x e_z = (-c_y, c_x, 1) to first order, so d g / d c_x = R^T e_y, d g / d c_y = -R^T e_x
@@ -338,7 +330,7 @@ def chain_level(rolls: Sequence[RollMeasurement], t_ns: np.ndarray, gdir_body: n
         b = (g - pred).reshape(-1)
         dc, *_ = np.linalg.lstsq(A, b, rcond=None)
         c = c + dc
-    Rc = _R_from_rotvec(np.array([c[0], c[1], 0.0]))
+    Rc = Rotation.from_rotvec([c[0], c[1], 0.0]).as_matrix()
     Rn = np.einsum("ij,njk->nik", Rc, Rs)
     res = np.linalg.norm(g - Rn[:, 2, :], axis=1)
     return ChainLevel(float(c[0]), float(c[1]), int(len(Rs)), float(np.sqrt(np.mean(res * res))))

@@ -88,14 +88,6 @@ class AccelCalibration:
                                   math.degrees(-self.accel_bias_m_s2[0] / 9.80665)]}
 
 
-def _exp_so3(v: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(v))
-    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + math.sin(th) / th * K + (1.0 - math.cos(th)) / (th * th) * (K @ K)
-
-
 def find_stands(t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray,
                 cfg: CalibrationConfig) -> list[tuple[int, int]]:
     """Sample index ranges ``[i0, i1)`` of the still runs lasting at least ``cfg.min_still_s`` (trimmed)."""
@@ -137,6 +129,8 @@ def two_position_calibration(t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s
     see the module docstring). ``axis_imu``: base_link z in the IMU frame (the turn axis; ``R_base_from_imu^T
     e_z``, IMU z when mounted level). Raises ``ValueError`` (one line) when the log has no two stands or too small a
     turn between them."""
+    from scipy.spatial.transform import Rotation
+
     cfg = cfg or CalibrationConfig()
     t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
     w = np.asarray(gyro_rad_s, dtype=float).reshape(-1, 3)
@@ -157,10 +151,10 @@ def two_position_calibration(t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s
     dts = np.diff(t[s1 - 1: e0 + 1]) * 1e-9
     rates = 0.5 * (w[s1 - 1: e0] + w[s1: e0 + 1]) - b_g
     R_gyro = np.eye(3)
-    for dt_k, r in zip(dts, rates, strict=True):
-        R_gyro = R_gyro @ _exp_so3(r * dt_k)
+    for R_k in Rotation.from_rotvec(rates * dts[:, None]).as_matrix():
+        R_gyro = R_gyro @ R_k
     psi = float(np.sum((rates @ ax) * dts))
-    R = _exp_so3(psi * ax)
+    R = Rotation.from_rotvec(psi * ax).as_matrix()
     R_rel = R.T @ R_gyro
     mismatch = math.acos(max(-1.0, min(1.0, 0.5 * (float(np.trace(R_rel)) - 1.0))))
     if mismatch > cfg.max_axis_mismatch_rad:
@@ -177,7 +171,7 @@ def two_position_calibration(t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s
     f1, f2 = a[s0:s1].mean(axis=0), a[e0:e1].mean(axis=0)
 
     def solve(psi_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        Mp_ = np.linalg.pinv(np.eye(3) - _exp_so3(psi_rad * axis).T, rcond=1e-6)
+        Mp_ = np.linalg.pinv(np.eye(3) - Rotation.from_rotvec(psi_rad * axis).as_matrix().T, rcond=1e-6)
         g1p = Mp_ @ (f1 - f2)
         return P @ f1 - g1p, g1p, Mp_
 
