@@ -9,6 +9,7 @@ from pathlib import Path
 from logs import contract as lc
 from logs.writer import LogWriter
 from tools.bench.fusion import consistency
+from tools.evaluate import evaluate_log
 
 NEES_TOL = 1e-9
 
@@ -27,7 +28,7 @@ def test_consistency_of_known_errors(tmp_path: Path) -> None:
             # smoothed: error alternating +-0.001 rad, sigma 0.002 rad -> 0.25; an 'unknown' sigma is skipped
             w.write_vector3("/fieldroll/smoothed/rpy", t, (0.01 * i + (0.001 if i % 2 else -0.001), 0.0, 0.0))
             w.write_vector3("/fieldroll/smoothed/sigma", t, (1.0e3 if i == 0 else 0.002, 0.002, 1.0e3))
-    res = consistency(p)
+    res = consistency(evaluate_log(p, points=True))
     assert "imu" not in res  # no output of that estimator in the log
     assert res["fused"]["n"] == n
     assert abs(res["fused"]["mean_nees"] - 9.0) < NEES_TOL

@@ -71,15 +71,17 @@ def _read(path: str, remap: dict[str, str] | None, truth_topic: str) -> dict[str
 
     sigma_topics = {f"/fieldroll/{e}/sigma" for e in ESTIMATORS}
     topics = {truth_topic, TOPIC_TRUTH_INSTANTANEOUS} | {f"/fieldroll/{e}/rpy" for e in ESTIMATORS}
-    rows: dict[str, list[tuple[int, float, float]]] = {t: [] for t in topics}
+    rows: dict[str, list[tuple[int, float, float]]] = {t: [] for t in topics | sigma_topics}
     unknown: dict[str, dict[int, tuple[bool, bool]]] = {t: {} for t in sigma_topics}
     for r in LogReader(path, remap=remap).records(topics | sigma_topics):
         v = r.value
         if r.type_name != c.TYPE_VECTOR3_STAMPED:
             continue
         if r.topic in sigma_topics:
-            if v.x > UNKNOWN_SIGMA_MIN_RAD or v.y > UNKNOWN_SIGMA_MIN_RAD:
-                unknown[r.topic][r.t_ns] = (v.x > UNKNOWN_SIGMA_MIN_RAD, v.y > UNKNOWN_SIGMA_MIN_RAD)
+            ux, uy = v.x > UNKNOWN_SIGMA_MIN_RAD, v.y > UNKNOWN_SIGMA_MIN_RAD
+            if ux or uy:
+                unknown[r.topic][r.t_ns] = (ux, uy)
+            rows[r.topic].append((r.t_ns, math.nan if ux else v.x, math.nan if uy else v.y))
             continue
         rows[r.topic].append((r.t_ns, v.x, v.y))
     for e in ESTIMATORS:  # a component written with an 'unknown' sigma is not an estimate
@@ -102,7 +104,8 @@ def evaluate_log(path: str, *, truth_topic: str = c.TOPIC_TRUTH, remap: dict[str
                  points: bool = False) -> dict[str, Any]:
     """Evaluate a replayed log; returns the JSON object of ``fieldroll evaluate --json``.
 
-    With ``points=True`` an extra key ``points`` holds per-truth-point rows (t_ns, truth and estimates, rad).
+    With ``points=True`` an extra key ``points`` holds per-truth-point rows (t_ns, truth and estimates, rad;
+    ``<e>_sigma_roll_rad``: the estimator's claimed roll 1-sigma there, NaN where it is written as unknown).
     """
     from logs.errors import LogFormatError
 
@@ -127,6 +130,8 @@ def evaluate_log(path: str, *, truth_topic: str = c.TOPIC_TRUTH, remap: dict[str
             "rmse_deg": math.nan, "mean_deg": math.nan, "max_deg": math.nan}
         result["estimators"][e] = st
         rows[f"{e}_roll_rad"] = r_i.tolist()
+        ts, sr, _ = data[f"/fieldroll/{e}/sigma"]
+        rows[f"{e}_sigma_roll_rad"] = _interp(ts, sr, tt).tolist()
     ti, ri, pi = data[TOPIC_TRUTH_INSTANTANEOUS]
     if len(ti):
         r_i = _interp(ti, ri, tt)

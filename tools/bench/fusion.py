@@ -150,7 +150,7 @@ def accuracy(workdir: str, duration_s: float, cases: list[dict[str, Any]], *, ca
         else:
             cfg, bias = ReplayConfig(), None
         summ = replay(p, out, cfg, force=True)
-        ev = evaluate_log(out)
+        ev = evaluate_log(out, points=True)
         fl = ev.get("floor", {})
         est = ev["estimators"]
         row: dict[str, Any] = {"case": case, "log": p, "calibration": mode, "calibration_note": CALIBRATIONS[mode],
@@ -168,7 +168,7 @@ def accuracy(workdir: str, duration_s: float, cases: list[dict[str, Any]], *, ca
             row["goal_fused_max"] = row["fused_max_deg"] <= 1.3 * f_max + 0.1
         row["goal_smoothed_mean"] = row.get("smoothed_mean_deg", math.inf) <= 0.10
         row["goal_vision_mean"] = row.get("vision_mean_deg", math.inf) <= 0.30
-        row["consistency"] = consistency(out)
+        row["consistency"] = consistency(ev)
         if levelled:
             row.update(offline_levelled(p, cfg))
         if mode == "oracle":  # goals are judged on the plain and procedure rows only; this row is a comparison
@@ -181,35 +181,24 @@ def accuracy(workdir: str, duration_s: float, cases: list[dict[str, Any]], *, ca
 CONSISTENCY_ESTIMATORS = ("imu", "fused", "smoothed")
 
 
-def consistency(replayed: str) -> dict[str, Any]:
-    """Consistency of the roll 1-sigma a replayed log claims, at the inclinometer points: per estimator of
-    :data:`CONSISTENCY_ESTIMATORS`, ``mean_nees`` = mean of (error / sigma)^2 (1 for a consistent sigma if the
-    errors were independent; they are not: one log's errors are dominated by a few slowly varying terms, an
-    accelerometer bias, the levelling, so a single log is one draw, not a chi-square sample), ``median_sigma_deg``,
-    ``frac_within_2sigma`` (0.954 for a Gaussian) and ``n``. Roll and its sigma (``/fieldroll/<e>/rpy`` x,
-    ``/fieldroll/<e>/sigma`` x) are linearly interpolated to each truth stamp, as ``fieldroll evaluate`` does."""
+def consistency(ev: dict[str, Any]) -> dict[str, Any]:
+    """Consistency of the roll 1-sigma a replayed log claims, at the inclinometer points, from its
+    ``tools.evaluate.evaluate_log(path, points=True)`` result (estimates and sigmas interpolated to each truth stamp
+    as ``fieldroll evaluate`` does): per estimator of :data:`CONSISTENCY_ESTIMATORS`, ``mean_nees`` = mean of
+    (error / sigma)^2 (1 for a consistent sigma if the errors were independent; they are not: one log's errors are
+    dominated by a few slowly varying terms, an accelerometer bias, the levelling, so a single log is one draw, not
+    a chi-square sample), ``median_sigma_deg``, ``frac_within_2sigma`` (0.954 for a Gaussian) and ``n``."""
     import numpy as np
 
-    from fusion.offline import interp_at
-    from logs import contract as lc
-    from logs.reader import LogReader
-    from tools.evaluate import UNKNOWN_SIGMA_MIN_RAD
-
-    topics = {lc.TOPIC_TRUTH} | {f"/fieldroll/{e}/{k}" for e in CONSISTENCY_ESTIMATORS for k in ("rpy", "sigma")}
-    rows: dict[str, list[tuple[int, float]]] = {t: [] for t in topics}
-    for r in LogReader(replayed).records(topics):
-        rows[r.topic].append((r.t_ns, float(r.value.x)))
-    truth = np.array(sorted(rows[lc.TOPIC_TRUTH]), dtype=float).reshape(-1, 2)
-    tt = truth[:, 0].astype(np.int64)
+    pts = ev["points"]
+    truth = np.asarray(pts["truth_roll_rad"], dtype=float)
     out: dict[str, Any] = {}
     for e in CONSISTENCY_ESTIMATORS:
-        est = np.array(sorted(rows[f"/fieldroll/{e}/rpy"]), dtype=float).reshape(-1, 2)
-        sig = np.array(sorted(rows[f"/fieldroll/{e}/sigma"]), dtype=float).reshape(-1, 2)
-        if len(est) == 0 or len(sig) == 0 or len(tt) == 0:
+        if f"{e}_roll_rad" not in pts:
             continue
-        err = interp_at(est[:, 0].astype(np.int64), est[:, 1], tt) - truth[:, 1]
-        s = interp_at(sig[:, 0].astype(np.int64), sig[:, 1], tt)
-        ok = np.isfinite(err) & np.isfinite(s) & (s > 0.0) & (s < UNKNOWN_SIGMA_MIN_RAD)
+        err = np.asarray(pts[f"{e}_roll_rad"], dtype=float) - truth
+        s = np.asarray(pts[f"{e}_sigma_roll_rad"], dtype=float)
+        ok = np.isfinite(err) & np.isfinite(s) & (s > 0.0)
         if not np.any(ok):
             continue
         z2 = (err[ok] / s[ok]) ** 2
