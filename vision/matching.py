@@ -253,16 +253,6 @@ def estimate_transform(xy_a_px: np.ndarray, xy_b_px: np.ndarray, *, model: str =
     raise ValueError(f"model: {model!r} is not one of homography, similarity")
 
 
-def _mean_std(v: np.ndarray) -> tuple[float, float]:
-    """(mean, population std) of a 1-D array: the same float64 operations as ``v.mean()``, ``v.std()`` (equal
-    results) without numpy's reduction wrappers, and the mean computed once."""
-    vf = v.astype(np.float64)
-    n = vf.size
-    m = float(np.add.reduce(vf)) / n
-    d = vf - m
-    return m, math.sqrt(float(np.add.reduce(d * d)) / n)
-
-
 ROI_BORDER_PX = 4
 """Pyramid-level pixels kept beyond a tracking window around the points (pyramid and derivative borders)."""
 
@@ -316,8 +306,8 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
     va, vb = sa_[sel], sb_[sel]
     if va.size < 100:
         return _fail(len(xy_a_px), "refinement: no overlap")
-    ma, sa = _mean_std(va)
-    mb, sb = _mean_std(vb)
+    ma, sa = float(va.mean()), float(va.std())
+    mb, sb = float(vb.mean()), float(vb.std())
     if sb < 1e-3 or sa < 1e-3:
         return _fail(len(xy_a_px), "refinement: flat image")
     gain = sa / sb
