@@ -419,6 +419,16 @@ def test_cli_import_json_and_refuses_to_overwrite(data_dir, tmp_path, capsys):
     assert main(["import", "csv", str(src), "-o", str(out), "--force", "--mount-rpy-deg", "0", "0", "90"]) == 0
 
 
+@pytest.mark.parametrize("fmt, option", [("csv", ["--gyro-lag-samples", "0"]), ("broad", ["--gt", "gt.csv"]),
+                                         ("csv", ["--no-images"]), ("euroc", ["--mount-rpy-deg", "0", "0", "90"])])
+def test_cli_import_rejects_an_option_of_another_format(tmp_path, capsys, fmt, option):
+    out = tmp_path / "never.mcap"
+    assert main(["import", fmt, str(tmp_path / "missing"), "-o", str(out), *option]) == 1
+    err = capsys.readouterr().err.strip()
+    assert option[0] in err and f"not {fmt}" in err and "\n" not in err
+    assert not out.exists()
+
+
 # -- ROS 2 bags need no import ------------------------------------------------------------------------------
 def test_remap_reads_real_ros2_imu_bags_as_contract_samples(data_dir):
     files = sorted((data_dir / "mcap_samples" / "converted_real_imu").glob("*/*.mcap"))

@@ -28,6 +28,7 @@ EPILOG = """formats:
          time t_s|t_ms|t_us|t_ns; gyro *_rad_s|*_deg_s; accel (specific force) *_m_s2|*_g;
          optional roll/pitch *_deg|*_rad (blank cell = no reading). 'name [unit]' also works.
          The IMU axes are base_link unless --mount-rpy-deg R P Y (R_base_from_imu, Z-Y-X) says otherwise.
+An option of another format (e.g. --gt with csv) is an error, not ignored.
 ROS 2 MCAP bags need no import: use `fieldroll replay BAG.mcap --remap OLD:=NEW`."""
 
 
@@ -45,14 +46,30 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gyro-lag-samples", type=int, default=None, metavar="N",
                    help="broad: pair accelerometer sample k with gyro sample k+N (default 1, the measured lag; "
                         "0 = as published)")
-    p.add_argument("--mount-rpy-deg", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("R", "P", "Y"),
+    p.add_argument("--mount-rpy-deg", type=float, nargs=3, default=None, metavar=("R", "P", "Y"),
                    help="csv: IMU mounting R_base_from_imu as Z-Y-X Euler angles, deg (default 0 0 0)")
+
+
+# Options that only one format reads: given with another format they would be silently ignored.
+FORMAT_OPTIONS = {"gt": ("--gt", "euroc"), "no_images": ("--no-images", "euroc"),
+                  "gyro_lag_samples": ("--gyro-lag-samples", "broad"), "mount_rpy_deg": ("--mount-rpy-deg", "csv")}
+
+
+def check_format_options(args: argparse.Namespace) -> None:
+    """Raise a one-line :class:`~tools.cli.CliError` when an option of another format was given."""
+    from tools.cli import CliError
+
+    for dest, (flag, fmt) in FORMAT_OPTIONS.items():
+        value = getattr(args, dest)
+        if fmt != args.format and value is not None and value is not False:  # 0 is a given value
+            raise CliError(f"{flag} applies to format {fmt} only, not {args.format}")
 
 
 def run(args: argparse.Namespace) -> int:
     from tools.common import print_json
     from tools.importers.common import ImportSummary
 
+    check_format_options(args)
     summary: ImportSummary
     if args.format == "broad":
         from tools.importers.broad import BROAD_GYRO_LAG_SAMPLES, import_broad
@@ -68,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         from tools.importers.csv_imu import import_csv
 
-        summary = import_csv(args.src, args.output, force=args.force, mount_rpy_deg=tuple(args.mount_rpy_deg),
+        mount = (0.0, 0.0, 0.0) if args.mount_rpy_deg is None else tuple(args.mount_rpy_deg)
+        summary = import_csv(args.src, args.output, force=args.force, mount_rpy_deg=mount,
                              truth_max_hz=args.truth_max_hz)
     if args.json:
         print_json(summary.to_dict())
