@@ -17,6 +17,7 @@ from vision.tracker import RollTracker
 ROLL_TOL_DEG = 0.05  # the issue's goal for the roll change between frame and keyframe
 DELTA_MEDIAN_TOL_DEG = 0.02
 CFG = SimConfig(duration_s=12.0, seed=3, vibration=1.0)
+SHORTCUT_FRAMES = 14  # 2.8 s at 5 Hz: the keyframe changes as its ground leaves the view
 
 
 @pytest.fixture(scope="module")
@@ -117,6 +118,9 @@ def test_keyframe_mode_needs_intrinsics() -> None:
     for bad in (0, 101, 2.5):
         with pytest.raises(ValueError, match="predict_coarse_iterations"):
             TrackerConfig(predict_coarse_iterations=bad)  # type: ignore[arg-type]
+    for bad_eps in (0.0, -0.1, math.nan):
+        with pytest.raises(ValueError, match="predict_coarse_eps_px"):
+            TrackerConfig(predict_coarse_eps_px=bad_eps)
     for bad in (-1, 1.5):  # 1.5 would become 1 level in the first pass and 0 in the half-resolution one
         with pytest.raises(ValueError, match="predict_levels"):
             TrackerConfig(predict_levels=bad)  # type: ignore[arg-type]
@@ -216,3 +220,44 @@ def test_reanchor_is_flagged_for_the_estimator(sim: tuple) -> None:
     assert m.extra["reanchored"] == 1.0 and m.keyframe_id == 1 and m.keyframe_t_ns == frames[1][0]
     m2 = tr.feed(*frames[3], attitude_hint=(0.01, 0.02))
     assert m2.ok and "reanchored" not in m2.extra
+
+
+def test_keyframe_without_enough_usable_points_is_skipped_with_the_same_result(monkeypatch: pytest.MonkeyPatch) -> None:
+    """When the keyframe's corners that the prediction keeps in view (at a usable scale) are already fewer than
+    ``min_inliers_keep``, its registration would be weak whatever the tracking gives; the tracker registers the
+    candidate straight away. Same measurements as registering the old keyframe first, with fewer registrations."""
+    import vision.tracker as vt
+
+    cfg = SimConfig(duration_s=12.0, seed=1, vibration=1.0)
+    traj, tex = Trajectory(cfg), texture_for(cfg)
+    frames = []
+    for i in range(SHORTCUT_FRAMES):
+        t_s = 1.0 + 0.2 * i
+        R_wc, p_wc = traj.camera_pose(t_s)
+        bgr = render_ground_view(tex, cfg.K(), R_wc, p_wc, cfg.width_px, cfg.height_px)
+        frames.append((int(cfg.start_ns + round(t_s * NS_PER_S)), cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)))
+    R_bo, _ = camera_mount(cfg)
+    kin0 = traj.sample([1.0])
+    real = vt.register_predicted
+    runs: dict[bool, tuple[list[tuple[float, ...]], int]] = {}
+    for shortcut in (True, False):
+        calls = [0]
+
+        def counted(*a: object, calls: list[int] = calls, **k: object) -> object:
+            calls[0] += 1
+            return real(*a, **k)  # type: ignore[arg-type]
+
+        monkeypatch.setattr(vt, "register_predicted", counted)
+        if not shortcut:  # no precomputed points: the tracker registers against the old keyframe first, as before
+            monkeypatch.setattr(vt, "usable_points", lambda *a, **k: None)
+        tr = RollTracker(TrackerConfig(), K=cfg.K(), D=None, image_size=(640, 480), R_base_from_optical=R_bo,
+                         initial_roll_rad=float(kin0.roll_inst_rad[0]), initial_pitch_rad=float(kin0.pitch_inst_rad[0]))
+        out = []
+        for t_ns, g in frames:
+            m = tr.feed(t_ns, g)
+            out.append((float(m.ok), m.roll_rad, m.pitch_rad, m.yaw_rad, m.var_rad2, float(m.keyframe_id),
+                        float(m.inliers)))
+        runs[shortcut] = (out, calls[0])
+    assert runs[True][0] == runs[False][0]
+    assert max(o[5] for o in runs[True][0]) >= 1  # the keyframe changed
+    assert runs[True][1] < runs[False][1]  # and at least once the doomed registration was skipped

@@ -231,7 +231,8 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
                        attitude_a_rad: tuple[float, float] = (0.0, 0.0), max_normal_error_rad: float = math.pi,
                        max_points: int = 300, max_level: int = 2, max_shift_px: float = 12.0,
                        refine_passes: int = 1, max_point_scale: float = 2.0, coarse_half: bool = False,
-                       half_a: np.ndarray | None = None, coarse_iterations: int = 30) -> Registration:
+                       half_a: np.ndarray | None = None, coarse_iterations: int = 30, coarse_eps_px: float = 0.01,
+                       usable: tuple[int, np.ndarray] | None = None) -> Registration:
     """Register B to A starting from a predicted homography, without detecting or matching features in B.
 
     The points ``xy_a_px`` (N, 2) of A (e.g. :func:`track_points`) that the prediction maps inside B (at
@@ -243,7 +244,7 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
     (as :func:`register_features`' refinement), which removes the error left by the coarse alignment.
     Points where the predicted mapping scales the image by more than ``max_point_scale`` (linear, either
     way; 0 = no limit) are not tracked: warping B back there is a strong downsampling whose aliasing
-    biases the track.
+    biases the track. ``usable``: :func:`usable_points` of ``xy_a_px`` for this prediction, when the caller has it.
     ``coarse_half`` (with ``max_level >= 1`` and ``refine_passes >= 1``): the first, coarse pass runs on the
     half-resolution images (``cv2.pyrDown``; ``half_a`` = that of A when the caller caches it) with one pyramid
     level less, i.e. it stops at the full image's first pyramid level instead of iterating on the full
@@ -251,6 +252,9 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
     coarse pass) it removes.
     ``coarse_iterations``: Lucas-Kanade iterations per pyramid level of that first pass (the refine passes keep 30):
     when ``refine_passes >= 1`` the first pass only seeds the full-resolution pass, which starts from its fit.
+    ``coarse_eps_px``: that first pass stops a point's iterations when its step is below this, px (of the half
+    image with ``coarse_half``; with ``refine_passes >= 1``: the refine passes, and a first pass without them, keep
+    0.01 px).
     The images are the *preprocessed* grays (:func:`prepare`), undistorted: ``H`` maps pixel coordinates
     of undistorted images (the tracker undistorts its frames first).
 
@@ -268,40 +272,35 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
     if Hp.shape != (3, 3) or not np.all(np.isfinite(Hp)):
         return Registration(False, "prediction: no finite homography", **base,  # type: ignore[arg-type]
                             time_s=time.perf_counter() - t0)
-    pts = _inside(np.asarray(xy_a_px, np.float64).reshape(-1, 2), Hp, size_b, margin_px=cfg.refine_window_px)
-    if len(pts) < cfg.min_inliers:
-        return Registration(False, f"prediction: too few keyframe points in view ({len(pts)})", **base,  # type: ignore[arg-type]
+    n_view, pts = usable if usable is not None else usable_points(xy_a_px, Hp, size_b, margin_px=cfg.refine_window_px,
+                                                                      max_point_scale=max_point_scale)
+    if n_view < cfg.min_inliers:
+        return Registration(False, f"prediction: too few keyframe points in view ({n_view})", **base,  # type: ignore[arg-type]
                             time_s=time.perf_counter() - t0)
-    if max_point_scale > 0 and len(pts):
-        # local area scale of the mapping at each point, det J = det H / w^3: where B magnifies A strongly
-        # (the near field long after the keyframe), warping B back means heavy downsampling, whose aliasing
-        # biases the tracking; such points are left out
-        wz = np.column_stack((pts, np.ones(len(pts)))) @ (Hp[2] / Hp[2, 2] if abs(Hp[2, 2]) > 1e-12 else Hp[2])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            sc = np.sqrt(np.abs(np.linalg.det(Hp / (Hp[2, 2] if abs(Hp[2, 2]) > 1e-12 else 1.0))) / np.abs(wz) ** 3)
-        pts = pts[(sc <= max_point_scale) & (sc >= 1.0 / max_point_scale)]
-        if len(pts) < cfg.min_inliers:
-            return Registration(False, f"prediction: too few keyframe points at a usable scale ({len(pts)})",
-                                **base, time_s=time.perf_counter() - t0)  # type: ignore[arg-type]
+    if len(pts) < cfg.min_inliers:
+        return Registration(False, f"prediction: too few keyframe points at a usable scale ({len(pts)})",
+                            **base, time_s=time.perf_counter() - t0)  # type: ignore[arg-type]
     if len(pts) > max_points:
         pts = pts[np.linspace(0, len(pts) - 1, max_points).astype(int)]
+    eps_c = coarse_eps_px if refine_passes >= 1 else 0.01  # stopping step of the first pass, px
     if coarse_half and max_level >= 1 and refine_passes >= 1:
         import cv2
 
         S = np.diag([0.5, 0.5, 1.0])  # full -> half pixel coordinates (cv2.pyrDown: half pixel i = full pixel 2i)
         S_inv = np.diag([2.0, 2.0, 1.0])
         ha = cv2.pyrDown(gray_a) if half_a is None else half_a
-        ref = refine_homography_lk(ha, cv2.pyrDown(gray_b), S @ Hp @ S_inv, 0.5 * pts, window_px=cfg.refine_window_px,
-                                   threshold_px=0.5 * cfg.refine_threshold_px, max_shift_px=0.5 * max_shift_px,
-                                   seed=cfg.seed, min_inliers=cfg.min_inliers, model=cfg.model,
-                                   max_level=max_level - 1, max_iterations=coarse_iterations)
+        ref = refine_homography_lk(ha, cv2.pyrDown(gray_b), S @ Hp @ S_inv, 0.5 * pts,
+                                   window_px=cfg.refine_window_px, threshold_px=0.5 * cfg.refine_threshold_px,
+                                   max_shift_px=0.5 * max_shift_px, seed=cfg.seed, min_inliers=cfg.min_inliers,
+                                   model=cfg.model, max_level=max_level - 1, max_iterations=coarse_iterations,
+                                   eps_px=eps_c)
         if ref.ok:
             ref = RobustFit(True, "", S_inv @ ref.H_b_from_a @ S, ref.inlier_mask, ref.inliers, 2.0 * ref.rms_px)
     else:
         ref = refine_homography_lk(gray_a, gray_b, Hp, pts, window_px=cfg.refine_window_px,
                                    threshold_px=cfg.refine_threshold_px, max_shift_px=max_shift_px, seed=cfg.seed,
                                    min_inliers=cfg.min_inliers, model=cfg.model, max_level=max_level,
-                                   max_iterations=coarse_iterations)
+                                   max_iterations=coarse_iterations, eps_px=eps_c)
     if not ref.ok:
         return Registration(False, f"prediction: {ref.reason}", **base, matches=len(pts),  # type: ignore[arg-type]
                             inliers=ref.inliers, time_s=time.perf_counter() - t0)
@@ -325,6 +324,27 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
                    refined=ref.inliers, xa_inl=pts, xb_inl=np.zeros((0, 2), np.float32), box_a=box_a, K=K,
                    model=cfg.model, R_body_from_cam=R_body_from_cam, attitude_a_rad=attitude_a_rad,
                    max_normal_error_rad=max_normal_error_rad)
+
+
+def usable_points(xy_a_px: np.ndarray, H_pred_b_from_a: np.ndarray, size_b: tuple[int, int], *, margin_px: float,
+                  max_point_scale: float = 2.0) -> tuple[int, np.ndarray]:
+    """The points of A that :func:`register_predicted` tracks under the prediction ``H_pred_b_from_a``: those whose
+    image lies inside B at least ``margin_px`` from its border, without the ones where the mapping scales the image
+    by more than ``max_point_scale`` (linear, either way; 0 = no limit). Returns (number in view, the usable points
+    (M, 2) float32). A caller can tell from M alone whether a registration can reach an inlier count (inliers <= M).
+    """
+    Hp = np.asarray(H_pred_b_from_a, float)
+    pts = _inside(np.asarray(xy_a_px, np.float64).reshape(-1, 2), Hp, size_b, margin_px=margin_px)
+    n_view = len(pts)
+    if max_point_scale > 0 and n_view:
+        # local area scale of the mapping at each point, det J = det H / w^3: where B magnifies A strongly
+        # (the near field long after the keyframe), warping B back means heavy downsampling, whose aliasing
+        # biases the tracking; such points are left out
+        wz = np.column_stack((pts, np.ones(n_view))) @ (Hp[2] / Hp[2, 2] if abs(Hp[2, 2]) > 1e-12 else Hp[2])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sc = np.sqrt(np.abs(np.linalg.det(Hp / (Hp[2, 2] if abs(Hp[2, 2]) > 1e-12 else 1.0))) / np.abs(wz) ** 3)
+        pts = pts[(sc <= max_point_scale) & (sc >= 1.0 / max_point_scale)]
+    return n_view, pts
 
 
 def track_points(gray: np.ndarray, *, mask: np.ndarray | None = None, max_points: int = 300,

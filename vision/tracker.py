@@ -42,7 +42,15 @@ from vision.config import TrackerConfig, VarianceModel
 from vision.features import Features
 from vision.geometry import orthonormalize
 from vision.images import ground_fraction, ground_mask, to_gray, undistort_image
-from vision.register import Registration, detect_features, prepare, register_features, register_predicted, track_points
+from vision.register import (
+    Registration,
+    detect_features,
+    prepare,
+    register_features,
+    register_predicted,
+    track_points,
+    usable_points,
+)
 
 MIN_GROUND_FRACTION = 0.05
 """A sky mask leaving less than this fraction of the image is a failed frame ("no ground in view")."""
@@ -265,10 +273,20 @@ class RollTracker:
             H_pred = self._H_step @ self._H_last
         cand = self._candidate
         can_promote = cand is not None and cand.t_ns != self._kf.t_ns
+        usable = None
+        if H_pred is not None and self._kf.track_xy_px is not None:
+            usable = usable_points(self._kf.track_xy_px, H_pred, self._size, margin_px=cfg.register.refine_window_px)
         # with a candidate to promote, a weak predicted registration is not retried globally against the old
-        # keyframe: the candidate (the last good frame) is registered instead, as it would be after a weak result
-        r, predicted = self._register(self._kf, g, H_pred, detected, accept_weak=can_promote)
-        weak = (not r.ok) or self._weak(r, t_ns, self._kf)
+        # keyframe: the candidate (the last good frame) is registered instead, as it would be after a weak result.
+        # When the keyframe has fewer usable points in view than min_inliers_keep, its predicted result would be
+        # weak whatever the tracking gives (inliers <= points): the candidate is tried first, and the old keyframe
+        # only when that fails
+        doomed = can_promote and usable is not None and len(usable[1]) < cfg.min_inliers_keep
+        r: Registration | None = None
+        predicted = False
+        if not doomed:
+            r, predicted = self._register(self._kf, g, H_pred, detected, accept_weak=can_promote, usable=usable)
+        weak = r is None or (not r.ok) or self._weak(r, t_ns, self._kf)
         promoted = False
         if weak and cand is not None and can_promote:
             # the last good frame becomes the keyframe (its link to the old keyframe was strong), and this
@@ -279,6 +297,8 @@ class RollTracker:
                 self._kf = ckf
                 self._next_id += 1
                 r, predicted, promoted = r2, p2, True
+        if r is None:  # a doomed keyframe whose candidate failed too: its (weak) result, as without the shortcut
+            r, predicted = self._register(self._kf, g, H_pred, detected, accept_weak=True, usable=usable)
         kf = self._kf
         age_s = (t_ns - kf.t_ns) / NS_PER_S
         if not r.ok:
@@ -339,10 +359,12 @@ class RollTracker:
         return m
 
     def _register(self, kf: _Keyframe, g: np.ndarray, H_pred: np.ndarray | None,
-                  detected: Callable[[], Features], accept_weak: bool = False) -> tuple[Registration, bool]:
+                  detected: Callable[[], Features], accept_weak: bool = False,
+                  usable: tuple[int, np.ndarray] | None = None) -> tuple[Registration, bool]:
         """Register ``g`` against ``kf``: the predicted (local) path first when a prediction exists, the
         global descriptor path (features detected in ``g``) when that fails, or when it is weak (fewer than
-        ``min_inliers_keep`` inliers) unless ``accept_weak``. Returns (result, predicted)."""
+        ``min_inliers_keep`` inliers) unless ``accept_weak``. ``usable``: :func:`vision.register.usable_points` of
+        ``kf``'s corners under ``H_pred``, when already computed. Returns (result, predicted)."""
         cfg = self.config
         kw = {"K": self._K, "R_body_from_cam": self._Rbo, "attitude_a_rad": kf.roll_pitch_rad,
               "max_normal_error_rad": cfg.normal_check_rad}
@@ -354,6 +376,7 @@ class RollTracker:
                                     max_points=cfg.predict_max_points, max_level=cfg.predict_levels,
                                     max_shift_px=cfg.predict_max_shift_px, coarse_half=cfg.predict_coarse_half,
                                     half_a=kf.half, coarse_iterations=cfg.predict_coarse_iterations,
+                                    coarse_eps_px=cfg.predict_coarse_eps_px, usable=usable,
                                     **kw)  # type: ignore[arg-type]
             if rp.ok and (accept_weak or rp.inliers >= cfg.min_inliers_keep):
                 return rp, True
