@@ -165,12 +165,11 @@ PRED_ERR_DEG = 0.5  # prediction error of the predicted path (constant-velocity 
 PRED_ERR_PX = 3.0
 
 
-@pytest.mark.parametrize(("coarse_half", "coarse_iterations", "coarse_eps_px"),
-                         [(False, 30, 0.01), (True, 30, 0.01), (False, 10, 0.01), (False, 10, 0.1)])
+@pytest.mark.parametrize(("coarse_half", "coarse_iterations"), [(False, 30), (True, 30), (False, 10)])
 @pytest.mark.parametrize("angle_deg", [2.0, -2.0])
 def test_predicted_registration_recovers_the_rotation_without_detecting_b(maize: np.ndarray, angle_deg: float,
-                                                                          coarse_half: bool, coarse_iterations: int,
-                                                                          coarse_eps_px: float) -> None:
+                                                                          coarse_half: bool,
+                                                                          coarse_iterations: int) -> None:
     from vision.register import register_predicted, track_points, usable_points
 
     rng = np.random.default_rng(SEED)
@@ -185,7 +184,7 @@ def test_predicted_registration_recovers_the_rotation_without_detecting_b(maize:
     assert len(pts) >= 150
     Hp = np.vstack([Mp, [0, 0, 1]])
     r = register_predicted(pts, maize, b, Hp, (w, h), (w, h), coarse_half=coarse_half,
-                           coarse_iterations=coarse_iterations, coarse_eps_px=coarse_eps_px)
+                           coarse_iterations=coarse_iterations)
     assert r.ok, r.reason
     assert r.features_b == 0 and r.refined_points == r.inliers >= 100
     assert math.degrees(r.rotation_rad) == pytest.approx(angle_deg, abs=ROT_TOL_DEG)
@@ -193,13 +192,13 @@ def test_predicted_registration_recovers_the_rotation_without_detecting_b(maize:
     n_view, usable = usable_points(pts, Hp, (w, h), margin_px=RegisterConfig().refine_window_px)
     assert n_view >= len(usable) >= r.matches >= r.inliers
     r2 = register_predicted(pts, maize, b, Hp, (w, h), (w, h), coarse_half=coarse_half,
-                            coarse_iterations=coarse_iterations, coarse_eps_px=coarse_eps_px, usable=(n_view, usable))
+                            coarse_iterations=coarse_iterations, usable=(n_view, usable))
     assert r2.inliers == r.inliers
     np.testing.assert_array_equal(r2.H_b_from_a, r.H_b_from_a)
     # a prediction far off (beyond what the pyramid can pull in) is a failed result, not a wrong angle
     Mbad = cv2.getRotationMatrix2D(c, angle_deg + 25.0, 1.0)
     bad = register_predicted(pts, maize, b, np.vstack([Mbad, [0, 0, 1]]), (w, h), (w, h), coarse_half=coarse_half,
-                             coarse_iterations=coarse_iterations, coarse_eps_px=coarse_eps_px)
+                             coarse_iterations=coarse_iterations)
     assert not bad.ok and bad.reason.startswith("prediction")
 
 
@@ -227,16 +226,6 @@ def test_refinement_rejects_an_iteration_count_opencv_would_clamp(maize: np.ndar
     pts = track_points(maize, max_points=50)
     with pytest.raises(ValueError, match="max_iterations"):
         refine_homography_lk(maize, maize, np.eye(3), pts, max_iterations=iterations)  # type: ignore[arg-type]
-
-
-@pytest.mark.parametrize("eps_px", [0.0, -0.1, math.nan, math.inf])
-def test_refinement_rejects_a_stopping_step_that_is_not_positive(maize: np.ndarray, eps_px: float) -> None:
-    from vision.matching import refine_homography_lk
-    from vision.register import track_points
-
-    pts = track_points(maize, max_points=50)
-    with pytest.raises(ValueError, match="eps_px"):
-        refine_homography_lk(maize, maize, np.eye(3), pts, eps_px=eps_px)
 
 
 def test_refinement_runs_with_lens_distortion(maize: np.ndarray) -> None:

@@ -118,9 +118,6 @@ def test_keyframe_mode_needs_intrinsics() -> None:
     for bad in (0, 101, 2.5):
         with pytest.raises(ValueError, match="predict_coarse_iterations"):
             TrackerConfig(predict_coarse_iterations=bad)  # type: ignore[arg-type]
-    for bad_eps in (0.0, -0.1, math.nan):
-        with pytest.raises(ValueError, match="predict_coarse_eps_px"):
-            TrackerConfig(predict_coarse_eps_px=bad_eps)
     for bad in (-1, 1.5):  # 1.5 would become 1 level in the first pass and 0 in the half-resolution one
         with pytest.raises(ValueError, match="predict_levels"):
             TrackerConfig(predict_levels=bad)  # type: ignore[arg-type]

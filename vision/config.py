@@ -178,16 +178,6 @@ class TrackerConfig:
         the frame-vs-keyframe roll error median / p95 / max at 0.00317 / 0.01051 / 0.0242 deg (30: 0.00327 / 0.01051 /
         0.0262; the same 30 with the MSAC seeds 1 and 2: 0.00312-0.00321 / 0.01065-0.01073 / 0.0206-0.0216), NIS mean
         0.758 (0.765), and cut the tracker's CPU time per frame by ~5 %.
-    predict_coarse_eps_px : Lucas-Kanade stopping step of the predicted path's first (coarse) pass, px
-        (``vision.register.register_predicted``'s ``coarse_eps_px``; default 0.1, it was 0.01; the full-resolution
-        pass keeps 0.01): a point stops iterating when its step is below this. The first pass only seeds the
-        full-resolution pass. On ``fieldroll bench registration --sections sim --sim-modes keyframe --sim-seeds 0 1
-        2 3 4 5 6 7`` 0.1 left the frame-vs-keyframe roll error median / p95 / max at 0.00318 / 0.01059 / 0.0224 deg
-        (0.01: 0.00309 / 0.0106 / 0.0230; the MSAC-seed noise band of the median is 0.00312-0.00321), NIS mean
-        0.774 (0.768), mean |drift| over 60 s 0.025 (0.022) deg, and cut the first pass's Lucas-Kanade CPU time
-        by ~18 % (~3 % of the tracker's). Tracking only a subset of the points in the first pass (100 of ~156)
-        saved more but was measured worse (max 0.0272 deg, drift 0.030 deg) and is not offered: the
-        full-resolution pass starts from the first pass's fit, and its accuracy depends on it.
     predict_coarse_half : the predicted path's first (coarse) pass runs on half-resolution images and stops
         one pyramid level above the full resolution (``vision.register.register_predicted``'s ``coarse_half``),
         so only the second pass iterates on the full resolution. Default False: it cut the tracker's CPU time
@@ -215,7 +205,6 @@ class TrackerConfig:
     predict_max_shift_px: float = 12.0
     predict_coarse_half: bool = False
     predict_coarse_iterations: int = 10
-    predict_coarse_eps_px: float = 0.01
 
     def __post_init__(self) -> None:
         if self.predict_levels < 0 or int(self.predict_levels) != self.predict_levels:
@@ -225,8 +214,6 @@ class TrackerConfig:
             raise ValueError(f"predict_coarse_iterations: {self.predict_coarse_iterations} is not an integer in 1..100")
         if self.predict_max_points < 4:
             raise ValueError(f"predict_max_points: {self.predict_max_points} must be >= 4")
-        if not (math.isfinite(self.predict_coarse_eps_px) and self.predict_coarse_eps_px > 0.0):
-            raise ValueError(f"predict_coarse_eps_px: {self.predict_coarse_eps_px} must be a finite number > 0 (px)")
         if self.mode not in TRACKER_MODES:
             raise ValueError(f"mode: {self.mode!r} is not one of {', '.join(TRACKER_MODES)}")
         if not 0.0 <= self.min_overlap <= 1.0:

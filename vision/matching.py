@@ -260,7 +260,7 @@ ROI_BORDER_PX = 4
 def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.ndarray, xy_a_px: np.ndarray, *,
                          window_px: int = 15, threshold_px: float = 1.0, max_shift_px: float = 3.0,
                          seed: int = 0, min_inliers: int = 8, model: str = "homography",
-                         max_level: int = 0, max_iterations: int = 30, eps_px: float = 0.01) -> RobustFit:
+                         max_level: int = 0, max_iterations: int = 30) -> RobustFit:
     """Photometric refinement of a homography: sub-pixel correspondences by Lucas-Kanade, then a refit.
 
     Image B is warped into A's frame with ``H_b_from_a`` (so that scale and rotation are undone), its
@@ -271,14 +271,12 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
     larger ``max_shift_px``), and ``H`` is refitted with MSAC (``threshold_px``) on
     the pairs ``(p, H(p + d))`` (a similarity when ``model="similarity"``). Points that move more than
     ``max_shift_px`` or lose track are dropped. ``max_iterations``: Lucas-Kanade iterations per pyramid level
-    (each point also stops when its step is below ``eps_px``, default 0.01 px), 1 to 100 (OpenCV clamps the count
-    to 0..100, and 0 would leave every point at its warped position: a ``ValueError``).
+    (each point also stops when its step is below 0.01 px), 1 to 100 (OpenCV clamps the count to 0..100, and 0
+    would leave every point at its warped position: a ``ValueError``).
     Returns a failed fit (``ok=False``) when too few points survive; the caller keeps the unrefined model.
     """
     if not 1 <= max_iterations <= 100 or int(max_iterations) != max_iterations:
         raise ValueError(f"max_iterations: {max_iterations} is not an integer in 1..100 (Lucas-Kanade iterations)")
-    if not (math.isfinite(eps_px) and eps_px > 0.0):
-        raise ValueError(f"eps_px: {eps_px} must be a finite number > 0 (Lucas-Kanade stopping step, px)")
     a = np.asarray(gray_a)
     b = np.asarray(gray_b)
     H = np.asarray(H_b_from_a, float)
@@ -319,7 +317,7 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
     q0 = p0 - origin  # exact: integer shifts of float32 pixel coordinates
     q1, st, _ = cv2.calcOpticalFlowPyrLK(
         a[ry0:ry1, rx0:rx1], comp, q0, q0.copy(), winSize=(window_px, window_px), maxLevel=int(max_level),
-        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, int(max_iterations), float(eps_px)),
+        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, int(max_iterations), 0.01),
         flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     if q1 is None:
         return _fail(len(xy_a_px), "refinement: tracking failed")

@@ -231,7 +231,7 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
                        attitude_a_rad: tuple[float, float] = (0.0, 0.0), max_normal_error_rad: float = math.pi,
                        max_points: int = 300, max_level: int = 2, max_shift_px: float = 12.0,
                        refine_passes: int = 1, max_point_scale: float = 2.0, coarse_half: bool = False,
-                       half_a: np.ndarray | None = None, coarse_iterations: int = 30, coarse_eps_px: float = 0.01,
+                       half_a: np.ndarray | None = None, coarse_iterations: int = 30,
                        usable: tuple[int, np.ndarray] | None = None) -> Registration:
     """Register B to A starting from a predicted homography, without detecting or matching features in B.
 
@@ -252,9 +252,6 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
     coarse pass) it removes.
     ``coarse_iterations``: Lucas-Kanade iterations per pyramid level of that first pass (the refine passes keep 30):
     when ``refine_passes >= 1`` the first pass only seeds the full-resolution pass, which starts from its fit.
-    ``coarse_eps_px``: that first pass stops a point's iterations when its step is below this, px (of the half
-    image with ``coarse_half``; with ``refine_passes >= 1``: the refine passes, and a first pass without them, keep
-    0.01 px).
     The images are the *preprocessed* grays (:func:`prepare`), undistorted: ``H`` maps pixel coordinates
     of undistorted images (the tracker undistorts its frames first).
 
@@ -282,7 +279,6 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
                             **base, time_s=time.perf_counter() - t0)  # type: ignore[arg-type]
     if len(pts) > max_points:
         pts = pts[np.linspace(0, len(pts) - 1, max_points).astype(int)]
-    eps_c = coarse_eps_px if refine_passes >= 1 else 0.01  # stopping step of the first pass, px
     if coarse_half and max_level >= 1 and refine_passes >= 1:
         import cv2
 
@@ -292,15 +288,14 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
         ref = refine_homography_lk(ha, cv2.pyrDown(gray_b), S @ Hp @ S_inv, 0.5 * pts,
                                    window_px=cfg.refine_window_px, threshold_px=0.5 * cfg.refine_threshold_px,
                                    max_shift_px=0.5 * max_shift_px, seed=cfg.seed, min_inliers=cfg.min_inliers,
-                                   model=cfg.model, max_level=max_level - 1, max_iterations=coarse_iterations,
-                                   eps_px=eps_c)
+                                   model=cfg.model, max_level=max_level - 1, max_iterations=coarse_iterations)
         if ref.ok:
             ref = RobustFit(True, "", S_inv @ ref.H_b_from_a @ S, ref.inlier_mask, ref.inliers, 2.0 * ref.rms_px)
     else:
         ref = refine_homography_lk(gray_a, gray_b, Hp, pts, window_px=cfg.refine_window_px,
                                    threshold_px=cfg.refine_threshold_px, max_shift_px=max_shift_px, seed=cfg.seed,
                                    min_inliers=cfg.min_inliers, model=cfg.model, max_level=max_level,
-                                   max_iterations=coarse_iterations, eps_px=eps_c)
+                                   max_iterations=coarse_iterations)
     if not ref.ok:
         return Registration(False, f"prediction: {ref.reason}", **base, matches=len(pts),  # type: ignore[arg-type]
                             inliers=ref.inliers, time_s=time.perf_counter() - t0)

@@ -274,8 +274,7 @@ def speed(detector: str, runs: int, seed: int) -> dict[str, Any]:
         rp = register_predicted(pts, ga, gb, H_pred, (640, 480), (640, 480), config=cfg,
                                 max_points=tcfg.predict_max_points, max_level=tcfg.predict_levels,
                                 max_shift_px=tcfg.predict_max_shift_px, coarse_half=tcfg.predict_coarse_half,
-                                coarse_iterations=tcfg.predict_coarse_iterations,
-                                coarse_eps_px=tcfg.predict_coarse_eps_px)
+                                coarse_iterations=tcfg.predict_coarse_iterations)
         t4, c4 = time.perf_counter(), time.thread_time()
         pwall.append(1e3 * (t4 - t3))
         pcpu.append(1e3 * (c4 - c3))
