@@ -592,7 +592,7 @@ class Estimator:
         self._sax = self._say = self._saz = 0.0
         self._scx = self._scy = self._scz = 0.0
         self._sdt = 0.0
-        self._acc_window = [0.0] * 18
+        self._acc_window = [0.0] * 25
         # f*dt (3), g*dt (3), dt, max|g|, |f_step|^2*dt, rotation while Q is None (3); for the low-pass path the
         # sums with the rotation within steps and within the small-rotation start (see _complete_step) (3 + 3)
         self._acc_Q: tuple[float, ...] | None = None  # window start <- current body rotation (row-major)
@@ -608,6 +608,7 @@ class Estimator:
         self._lp_rej_frac = 0.0  # low-passed fraction of windows the window path rejects
         self._lp_mode = False  # the low-pass is the measurement
         self._lp_warm = self._lp_always  # the low-pass runs (always; auto: once the window path rejects some)
+        self._lp_seed_ok = False  # the low-pass may start from the state's gravity (auto warm-up, no gap since)
         self._backwards_run = 0
         self._accel_gated_run = 0
         self._next_extra_var = 0.0
@@ -885,10 +886,11 @@ class Estimator:
         step.flags |= FLAG_GAP
         self._t_last_ns = t_ns
         self._raw_last = self._raw_in
-        self._acc_window = [0.0] * 18
+        self._acc_window = [0.0] * 25
         self._acc_Q = None
         self._acc_t_ns = t_ns
         self._lp_reset()  # the rotation across the gap is unknown: the low-passed gravity is lost
+        self._lp_seed_ok = False
         self._g_last = (gx, gy, gz)
         self._acc_g_start = self._g_last
         if self._band_s is not None:
@@ -940,9 +942,15 @@ class Estimator:
                 w[2] += fz + mx * fy - my * fx
                 if lp:  # exact to first order: within the step (cross sums), then the window's angle so far
                     fx, fy, fz = self._sax + self._scx, self._say + self._scy, self._saz + self._scz
-                    w[12] += fx + py * fz - pz * fy
-                    w[13] += fy + pz * fx - px * fz
-                    w[14] += fz + px * fy - py * fx
+                    vx, vy, vz = fx + py * fz - pz * fy, fy + pz * fx - px * fz, fz + px * fy - py * fx
+                    w[12] += vx
+                    w[13] += vy
+                    w[14] += vz
+                    u = w[6] + 0.5 * dt  # the step's mid-time in the window (Bartlett weights, see _lp_bartlett)
+                    w[18] += u * vx
+                    w[19] += u * vy
+                    w[20] += u * vz
+                    w[24] += u * dt
                 w[9] = px + tx
                 w[10] = py + ty
                 w[11] = pz + tz
@@ -961,9 +969,17 @@ class Estimator:
                 w[2] += Q[6] * fx + Q[7] * fy + Q[8] * fz
                 if lp:  # in the frame of the first rotating step's start (the small rotations before: w[9:12])
                     fx, fy, fz = fx + self._scx, fy + self._scy, fz + self._scz
-                    w[15] += Q[0] * fx + Q[1] * fy + Q[2] * fz
-                    w[16] += Q[3] * fx + Q[4] * fy + Q[5] * fz
-                    w[17] += Q[6] * fx + Q[7] * fy + Q[8] * fz
+                    vx = Q[0] * fx + Q[1] * fy + Q[2] * fz
+                    vy = Q[3] * fx + Q[4] * fy + Q[5] * fz
+                    vz = Q[6] * fx + Q[7] * fy + Q[8] * fz
+                    w[15] += vx
+                    w[16] += vy
+                    w[17] += vz
+                    u = w[6] + 0.5 * dt
+                    w[21] += u * vx
+                    w[22] += u * vy
+                    w[23] += u * vz
+                    w[24] += u * dt
                 self._acc_Q = _compose_exp(Q, tx, ty, tz)
             w[3] += self._sgx
             w[4] += self._sgy
@@ -1009,6 +1025,8 @@ class Estimator:
         self._lp_use2 = False  # the second-order output is the measurement (large linear accelerations)
         self._lp_a = 1.0  # the first-order low-pass weight of the last window
         self._lp_b = (0.0, 0.0, 0.0)  # the gyro bias estimate when the low-passed vector was last formed
+        self._lp_tri: tuple[tuple[float, float, float], float] | None = None  # see _lp_bartlett
+        self._lp_seed: tuple[float, float, float] | None = None  # start from this gravity (see _make_accel_payload)
 
     def _make_accel_payload(self, step: _Step, t_ns: int) -> None:
         w = self._acc_window
@@ -1029,7 +1047,7 @@ class Estimator:
             fx = (Q[0] * w[0] + Q[3] * w[1] + Q[6] * w[2]) / T
             fy = (Q[1] * w[0] + Q[4] * w[1] + Q[7] * w[2]) / T
             fz = (Q[2] * w[0] + Q[5] * w[1] + Q[8] * w[2]) / T
-        f_lp = self._lp_window_mean(w, Q, T) if self._lp_warm else None
+        f_lp = self._lp_bartlett(w, Q, T) if self._lp_warm else None
         f0 = (fx, fy, fz)
         ox, oy, oz = w[3] / T - b[0], w[4] / T - b[1], w[5] / T - b[2]
         # lever arm: the mean angular acceleration over the window is exactly the difference of the rates at
@@ -1052,7 +1070,7 @@ class Estimator:
         win_norm_dev = abs(math.sqrt(fx * fx + fy * fy + fz * fz) - GRAVITY_M_S2)
         if f_lp is not None:  # the same compensations
             f = (f_lp[0] + fx - f0[0], f_lp[1] + fy - f0[1], f_lp[2] + fz - f0[2])
-        self._acc_window = [0.0] * 18
+        self._acc_window = [0.0] * 25
         self._acc_Q = None
         self._acc_t_ns = t_ns
         self._acc_g_start = self._g_last
@@ -1067,6 +1085,16 @@ class Estimator:
         elif not speed_known and abs(oz) > cfg.turn_gate_rad_s:
             win_reject = "accel_rejected_turn"
         if f_lp is not None:
+            if self._lp is None and self._lp_seed_ok:
+                # auto warm-up (no gap, no reset since the window path measured): the memory starts from the
+                # state's gravity, in this window's end frame (the state is one step earlier: rotated by the step)
+                roll, pitch = float(x[ROLL]), float(x[PITCH])
+                cp = math.cos(pitch)
+                vx, vy, vz = -math.sin(pitch) * GRAVITY_M_S2, cp * math.sin(roll) * GRAVITY_M_S2, \
+                    cp * math.cos(roll) * GRAVITY_M_S2
+                g = step.gyro
+                tx, ty, tz = (g[0] - b[0]) * step.dt_s, (g[1] - b[1]) * step.dt_s, (g[2] - b[2]) * step.dt_s
+                self._lp_seed = (vx - ty * vz + tz * vy, vy - tz * vx + tx * vz, vz - tx * vy + ty * vx)
             self._lp_update(f, self._lp_window_rotation(w, Q), T, b, ox, oy, oz)
         use_lp = self._lp_always
         if self._lp_on and not use_lp:
@@ -1079,9 +1107,11 @@ class Estimator:
                 cfg.lowpass_exit_fraction if self._lp_mode else cfg.lowpass_enter_fraction)
             if not self._lp_warm and rf > _LP_WARM_FRACTION:
                 self._lp_warm = True
+                self._lp_seed_ok = True
             elif self._lp_warm and not self._lp_mode and rf < _LP_COLD_FRACTION:
                 self._lp_warm = False
                 self._lp = None
+                self._lp_tri = None
             use_lp = self._lp_mode
         if use_lp and self._lp_n >= self._lp_fill:
             self._lp_measurement(step, speed_known)
@@ -1102,19 +1132,46 @@ class Estimator:
         step.accel = (np.array([fx, fy, fz]), sigma, None)
 
     @staticmethod
-    def _lp_window_mean(w: list[float], Q: tuple[float, ...] | None, T: float) -> tuple[float, float, float]:
-        """The window mean for the low-pass path, in the body frame of the window's end, with the rotation within
-        steps and within the window's small-rotation start (first order) taken into account."""
+    def _lp_window_sum(w: list[float], Q: tuple[float, ...] | None, i: int, j: int) -> tuple[float, float, float]:
+        """A window sum of the low-pass path (``w[i:i+3]`` small-rotation start, ``w[j:j+3]`` rotating part) in the
+        body frame of the window's end, with the rotation within steps and within the window's small-rotation
+        start (first order) taken into account."""
         px, py, pz = w[9], w[10], w[11]
-        sx, sy, sz = w[12], w[13], w[14]
+        sx, sy, sz = w[i], w[i + 1], w[i + 2]
         if Q is None:  # R^T v = v - theta x v
-            return ((sx - py * sz + pz * sy) / T, (sy - pz * sx + px * sz) / T, (sz - px * sy + py * sx) / T)
+            return (sx - py * sz + pz * sy, sy - pz * sx + px * sz, sz - px * sy + py * sx)
         # the small-rotation part into the first rotating step's start frame (exp(-theta0) v), then Q^T
-        vx = sx - py * sz + pz * sy + w[15]
-        vy = sy - pz * sx + px * sz + w[16]
-        vz = sz - px * sy + py * sx + w[17]
-        return ((Q[0] * vx + Q[3] * vy + Q[6] * vz) / T, (Q[1] * vx + Q[4] * vy + Q[7] * vz) / T,
-                (Q[2] * vx + Q[5] * vy + Q[8] * vz) / T)
+        vx = sx - py * sz + pz * sy + w[j]
+        vy = sy - pz * sx + px * sz + w[j + 1]
+        vz = sz - px * sy + py * sx + w[j + 2]
+        return (Q[0] * vx + Q[3] * vy + Q[6] * vz, Q[1] * vx + Q[4] * vy + Q[7] * vz,
+                Q[2] * vx + Q[5] * vy + Q[8] * vz)
+
+    def _lp_bartlett(self, w: list[float], Q: tuple[float, ...] | None, T: float) -> tuple[float, float, float]:
+        """The low-pass path's input for this window: the specific force under a triangular (Bartlett) window
+        rising over the previous window and falling over this one, in the body frame of this window's end.
+
+        The low-pass runs at the window rate (``accel.period_s``): a plain window mean (a boxcar) followed by that
+        sampling folds linear accelerations near multiples of the window rate (5, 10 Hz) into the low-pass's
+        pass band with the boxcar's gain there, sinc(1 +- f_c T) ~ f_c T (1.5 % for tau 3 s); a hand-held
+        IMU shaken at tens of m/s^2 then leaks tenths of a m/s^2 into the low-passed gravity. The triangle (two
+        boxcars convolved) squares that gain. Weights are per filter step (its mid-time in the window); the
+        rising half is kept in the window's end frame (``_lp_tri``) and rotated on with the next window."""
+        # plain sum S and the sum U weighted by (mid-time in the window) / T, both in the window's end frame
+        S = self._lp_window_sum(w, Q, 12, 15)
+        U = self._lp_window_sum(w, Q, 18, 21)
+        U = (U[0] / T, U[1] / T, U[2] / T)
+        wu = w[24] / T  # sum of the rising weights times dt, s
+        prev = self._lp_tri
+        self._lp_tri = (U, wu)
+        if prev is None:  # (re)start: the plain window mean
+            return (S[0] / T, S[1] / T, S[2] / T)
+        (ux, uy, uz), wp = prev
+        R = self._lp_window_rotation(w, Q)  # start <- end: the previous rising half into this end frame
+        k = 1.0 / (wp + T - wu)
+        return ((R[0] * ux + R[3] * uy + R[6] * uz + S[0] - U[0]) * k,
+                (R[1] * ux + R[4] * uy + R[7] * uz + S[1] - U[1]) * k,
+                (R[2] * ux + R[5] * uy + R[8] * uz + S[2] - U[2]) * k)
 
     @staticmethod
     def _lp_window_rotation(w: list[float], Q: tuple[float, ...] | None) -> tuple[float, ...]:
@@ -1133,7 +1190,18 @@ class Estimator:
         cfg = self.cfg.accel
         lp = self._lp
         n = self._lp_n + 1
-        if lp is None:
+        if lp is None and self._lp_seed is not None:
+            # warm-up: the memory holds the state's gravity (what a low-pass that had run all along would hold)
+            lp = self._lp_start(self._lp_seed)
+            self._lp_seed = None
+            self._lp_seed_ok = False
+            a_lp = 1.0 - math.exp(-T / cfg.lowpass_tau_s)
+            n = self._lp_fill
+            L1, D1, v0 = _lp_stage(lp[0][0], lp[0][1], f, _ZERO9, _EYE9, a_lp, T, (0.0, 0.0, 0.0))
+            lp = [(L1, D1), *_butterworth_step(lp[1:], f, _EYE9, T, (0.0, 0.0, 0.0), self._bw)]
+            dx, dy, dz = f[0] - v0[0], f[1] - v0[1], f[2] - v0[2]
+            var_lin = a_lp * (dx * dx + dy * dy + dz * dz)
+        elif lp is None:
             # (re)start from this window's measured specific force: starting from the state's own gravity would
             # feed the prediction back as a measurement (after a gap, the state is what is uncertain)
             lp = self._lp_start(f)

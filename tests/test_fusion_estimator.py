@@ -590,3 +590,25 @@ def test_low_pass_does_not_mistake_its_own_prediction_for_a_measurement_after_a_
     err_deg = math.degrees(last.roll_inst_rad) - 12.0
     assert abs(err_deg) < GAP_RECOVERY_TOL_DEG, err_deg
     assert abs(err_deg) < 3.0 * math.degrees(last.sigma_roll_inst_rad)
+
+
+LP_ALIAS_TOL_DEG = 0.2  # max tilt of a level IMU shaken near the window rate, deg (measured 0.011; plain mean 0.94)
+LP_ALIAS_ACCEL_M_S2 = 20.0  # horizontal shaking amplitude (a hand-held IMU: BROAD 16 reaches tens of m/s^2)
+LP_ALIAS_HZ = 4.95  # near the 5 Hz window rate: a plain window mean folds it to 0.05 Hz, inside the low-pass band
+
+
+def test_lowpass_input_does_not_alias_shaking_near_the_window_rate() -> None:
+    """A level, non-rotating IMU shaken horizontally at 4.95 Hz: the low-pass path's tilt must stay level.
+    With a plain 0.2 s window mean as its input the shaking aliases to 0.05 Hz with gain ~1 % (0.2 m/s^2,
+    about 1 deg of tilt); the triangular input squares that gain."""
+    rate_hz, dur_s = 200.0, 40.0
+    n = int(rate_hz * dur_s)
+    t_ns = (np.arange(n) * 1e9 / rate_hz).astype(np.int64)
+    acc = np.zeros((n, 3))
+    acc[:, 2] = 9.80665
+    acc[:, 0] = LP_ALIAS_ACCEL_M_S2 * np.sin(2 * math.pi * LP_ALIAS_HZ * t_ns * 1e-9 + 0.3)
+    cfg = EstimatorConfig(accel=AccelUpdate.lowpass())
+    states, _ = run_filter(ImuArrays(t_ns, np.zeros((n, 3)), acc), (), cfg=cfg, use_vision=False)
+    late = [s for s in states if s.t_ns > 10e9]
+    err_deg = max(math.degrees(math.hypot(s.roll_rad, s.pitch_rad)) for s in late)
+    assert err_deg < LP_ALIAS_TOL_DEG, err_deg
