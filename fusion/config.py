@@ -48,20 +48,24 @@ class AccelUpdate:
     reject a window that is accelerating (norm) or turning fast without odometry.
 
     *Low-pass path* (a handheld or drone IMU, whose linear accelerations are large but zero-mean over seconds):
-    the window means enter low-passes kept in a gyro-propagated, almost inertial frame (rotated with the
-    bias-corrected gyro into the current body frame at every window). Gravity is constant in that frame, the
-    linear acceleration of a body that stays in a region has a bounded velocity integral and averages out. The
-    measurement is the tilt of the low-passed vector; its bias sensitivity (the memory was rotated with the
-    estimated gyro bias) is part of the measurement Jacobian and the memory follows bias corrections, so the
-    bias stays observable without the low-pass's lag. Successive low-passed vectors are correlated: the variance
-    is multiplied by the number of windows per effectively independent output. Down-weighting is soft (norm
-    deviation, a vehicle-like sustained turn without odometry); an update down-weighted beyond
-    ``lowpass_max_sigma_rad`` is flagged rejected.
+    the windows' specific force (under a triangular window over two windows, which keeps shaking near multiples
+    of the window rate out of the pass band) enters low-passes kept in a gyro-propagated, almost inertial frame
+    (rotated with the bias-corrected gyro into the current body frame at every window). Gravity is constant in
+    that frame, the linear acceleration of a body that stays in a region has a bounded velocity integral and
+    averages out. The measurement is the tilt of the low-passed vector; its bias sensitivity (the memory was
+    rotated with the estimated gyro bias) is part of the measurement Jacobian and the memory follows bias
+    corrections, so the bias stays observable without the low-pass's lag. Successive low-passed vectors are
+    correlated: the variance is multiplied by the number of windows per effectively independent output.
+    Down-weighting is soft (norm deviation, a vehicle-like sustained turn without odometry); an update
+    down-weighted beyond ``lowpass_max_sigma_rad`` is flagged rejected.
 
     ``lowpass_mode`` chooses: ``auto`` (default) uses the low-pass while the window path's gates reject more
     than ``lowpass_enter_fraction`` of the windows (low-passed over ``lowpass_mode_tau_s``; back below
     ``lowpass_exit_fraction``): on the simulated tractor logs the window path keeps its figures, on the BROAD
-    handheld trials the low-pass takes over within seconds of motion. ``always`` / ``never`` force one path.
+    handheld trials the low-pass takes over within seconds of motion. When it starts running (``auto``, no gap
+    since), its memory starts from the state's gravity at the last still window and the windows since are fed,
+    as if it had run all along: a low-pass started after a motion's onset misses its first accelerations, and
+    the linear acceleration only averages out over the whole motion. ``always`` / ``never`` force one path.
     """
 
     enabled: bool = True

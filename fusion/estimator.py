@@ -93,6 +93,9 @@ _LP_WARM_FRACTION = 0.03
 the window path (low-passed), ..."""
 _LP_COLD_FRACTION = 0.01
 """... and stops below this one while not in use (it costs ~10 % of the estimator's time)."""
+_LP_HISTORY_TAUS = 5.0
+"""``auto``: the windows kept for the low-pass's warm-up, in time constants (the Butterworth forgets its start as
+exp(-t / tau): 0.7 % after five)."""
 _LP_SWITCH_BACK = 2.0 / 3.0
 """The second-order output stays the measurement until the rms linear acceleration falls below this fraction
 of ``accel.lowpass_switch_m_s2`` (hysteresis)."""
@@ -178,6 +181,25 @@ def _butterworth_step(stages: list[tuple[tuple[float, float, float], tuple[float
     D1 = tuple(-a1 * dy + d2 for dy, d2 in zip(E1, E2, strict=True))
     D2 = tuple(-a2 * dy for dy in E1)
     return [(s1, D1), (s2, D2), (y, E1)]
+
+
+def _window_rotation(px: float, py: float, pz: float, Q: tuple[float, ...] | None) -> tuple[float, ...]:
+    """An accelerometer window's rotation (start <- end): the small-rotation start exp([p]x) times ``Q`` (the
+    rotating part, row-major; None: none)."""
+    E = _compose_exp(_EYE9, px, py, pz) if px or py or pz else _EYE9
+    if Q is None:
+        return E
+    return tuple(E[3 * i] * Q[j] + E[3 * i + 1] * Q[3 + j] + E[3 * i + 2] * Q[6 + j]
+                 for i in range(3) for j in range(3))
+
+
+def _gravity_rotated(roll_rad: float, pitch_rad: float, tx: float, ty: float, tz: float) -> tuple[float, float, float]:
+    """Gravity (specific force at rest, m/s^2) of an attitude, in the body frame after a further small rotation
+    ``(tx, ty, tz)`` rad (first order: ``v - theta x v``)."""
+    cp = math.cos(pitch_rad)
+    vx, vy, vz = (-math.sin(pitch_rad) * GRAVITY_M_S2, cp * math.sin(roll_rad) * GRAVITY_M_S2,
+                  cp * math.cos(roll_rad) * GRAVITY_M_S2)
+    return (vx - ty * vz + tz * vy, vy - tz * vx + tx * vz, vz - tx * vy + ty * vx)
 
 
 _wrap_angle = ekf.compiled(wrap_angle_rad, namespace=globals(), name="_wrap_angle")
@@ -546,6 +568,7 @@ class Estimator:
         self._lp_on = cfg.accel.lowpass_tau_s > 0.0 and mode != "never"
         self._lp_always = mode == "always" and self._lp_on
         self._lp_fill = max(math.ceil(cfg.accel.lowpass_tau_s / max(cfg.accel.period_s, 1e-9)), 1)
+        self._lp_hist_len = max(math.ceil(_LP_HISTORY_TAUS * self._lp_fill), 1)
         """Windows of data the low-pass needs after a (re)start before it is a measurement (one time constant)."""
         self._lp_mode_a = 1.0 - math.exp(-cfg.accel.period_s / max(cfg.accel.lowpass_mode_tau_s, 1e-9))
         tau = cfg.accel.lowpass_tau_s if self._lp_on else 1.0
@@ -1026,7 +1049,13 @@ class Estimator:
         self._lp_a = 1.0  # the first-order low-pass weight of the last window
         self._lp_b = (0.0, 0.0, 0.0)  # the gyro bias estimate when the low-passed vector was last formed
         self._lp_tri: tuple[tuple[float, float, float], float] | None = None  # see _lp_bartlett
-        self._lp_seed: tuple[float, float, float] | None = None  # start from this gravity (see _make_accel_payload)
+        self._lp_seed: tuple[tuple[float, float, float], bool] | None = None
+        """Start from this gravity (in this window's end frame: True) (see _make_accel_payload)."""
+        self._lp_replay: list[tuple[tuple[float, float, float], tuple[float, ...]]] = []  # windows fed after it
+        self._lp_hist: deque[tuple] = deque(maxlen=self._lp_hist_len)  # type: ignore[type-arg]
+        """While the low-pass is not running (auto): per window since the last still one, its mean specific force
+        (end frame), its rotation's parts (``w[9:12]``, ``Q``: :func:`_window_rotation`), the state's roll and
+        pitch one step before its end and that step's rotation (:func:`_gravity_rotated`)."""
 
     def _make_accel_payload(self, step: _Step, t_ns: int) -> None:
         w = self._acc_window
@@ -1085,17 +1114,33 @@ class Estimator:
         elif not speed_known and abs(oz) > cfg.turn_gate_rad_s:
             win_reject = "accel_rejected_turn"
         if f_lp is not None:
+            R_win = self._lp_window_rotation(w, Q)
             if self._lp is None and self._lp_seed_ok:
                 # auto warm-up (no gap, no reset since the window path measured): the memory starts from the
-                # state's gravity, in this window's end frame (the state is one step earlier: rotated by the step)
-                roll, pitch = float(x[ROLL]), float(x[PITCH])
-                cp = math.cos(pitch)
-                vx, vy, vz = -math.sin(pitch) * GRAVITY_M_S2, cp * math.sin(roll) * GRAVITY_M_S2, \
-                    cp * math.cos(roll) * GRAVITY_M_S2
-                g = step.gyro
-                tx, ty, tz = (g[0] - b[0]) * step.dt_s, (g[1] - b[1]) * step.dt_s, (g[2] - b[2]) * step.dt_s
-                self._lp_seed = (vx - ty * vz + tz * vy, vy - tz * vx + tx * vz, vz - tx * vy + ty * vx)
-            self._lp_update(f, self._lp_window_rotation(w, Q), T, b, ox, oy, oz)
+                # state's gravity at the last still window, with the windows since (_lp_hist) fed as if it had
+                # run; without a still window in the history, from the oldest one's (or this one's)
+                hist = self._lp_hist
+                # (the seed in the previous window's end frame; without history, in this one's)
+                if hist:
+                    h0 = hist[0]
+                    self._lp_seed = (_gravity_rotated(h0[5], h0[6], h0[7], h0[8], h0[9]), False)
+                else:
+                    g = step.gyro
+                    self._lp_seed = (_gravity_rotated(float(x[ROLL]), float(x[PITCH]), (g[0] - b[0]) * step.dt_s,
+                                                      (g[1] - b[1]) * step.dt_s, (g[2] - b[2]) * step.dt_s), True)
+                self._lp_replay = [(h[0], _window_rotation(h[1], h[2], h[3], h[4])) for h in list(hist)[1:]]
+                hist.clear()
+            self._lp_update(f, R_win, T, b, ox, oy, oz)
+        elif self._lp_on and not self._lp_always:
+            # not running: the windows since the last still one (the mean linear acceleration from rest on is
+            # what a low-pass started later would miss: it only cancels over the whole motion, dv / T)
+            still = w[7] <= zr.gyro_max_rad_s and win_norm_dev <= zr.accel_dev_max_m_s2
+            if still:
+                self._lp_hist.clear()
+            # (raw numbers only: their rotation and gravity are formed at a warm-up; this runs at every window)
+            g = step.gyro
+            self._lp_hist.append(((fx, fy, fz), w[9], w[10], w[11], Q, float(x[ROLL]), float(x[PITCH]),
+                                  (g[0] - b[0]) * step.dt_s, (g[1] - b[1]) * step.dt_s, (g[2] - b[2]) * step.dt_s))
         use_lp = self._lp_always
         if self._lp_on and not use_lp:
             # auto: the low-pass while the window path rejects a large fraction of the windows; it runs (warm)
@@ -1176,11 +1221,7 @@ class Estimator:
     @staticmethod
     def _lp_window_rotation(w: list[float], Q: tuple[float, ...] | None) -> tuple[float, ...]:
         """The window's rotation (start <- end): the small-rotation start exp(theta0) times Q."""
-        E = _compose_exp(_EYE9, w[9], w[10], w[11]) if w[9] or w[10] or w[11] else _EYE9
-        if Q is None:
-            return E
-        return tuple(E[3 * i] * Q[j] + E[3 * i + 1] * Q[3 + j] + E[3 * i + 2] * Q[6 + j]
-                     for i in range(3) for j in range(3))
+        return _window_rotation(w[9], w[10], w[11], Q)
 
     def _lp_update(self, f: tuple[float, float, float], R: tuple[float, ...], T: float,
                    b: tuple[float, float, float], ox: float, oy: float, oz: float) -> None:
@@ -1192,13 +1233,22 @@ class Estimator:
         n = self._lp_n + 1
         if lp is None and self._lp_seed is not None:
             # warm-up: the memory holds the state's gravity (what a low-pass that had run all along would hold)
-            lp = self._lp_start(self._lp_seed)
+            # and the windows since it (their bias sensitivity is left out: a few windows, bias hardly changed)
+            seed, here = self._lp_seed
+            lp = self._lp_start(seed)
+            if here:
+                R = _EYE9
             self._lp_seed = None
             self._lp_seed_ok = False
             a_lp = 1.0 - math.exp(-T / cfg.lowpass_tau_s)
             n = self._lp_fill
-            L1, D1, v0 = _lp_stage(lp[0][0], lp[0][1], f, _ZERO9, _EYE9, a_lp, T, (0.0, 0.0, 0.0))
-            lp = [(L1, D1), *_butterworth_step(lp[1:], f, _EYE9, T, (0.0, 0.0, 0.0), self._bw)]
+            z3 = (0.0, 0.0, 0.0)
+            for hf, hR in self._lp_replay:
+                L1, D1, _ = _lp_stage(lp[0][0], lp[0][1], hf, _ZERO9, hR, a_lp, T, z3)
+                lp = [(L1, D1), *_butterworth_step(lp[1:], hf, hR, T, z3, self._bw)]
+            self._lp_replay = []
+            L1, D1, v0 = _lp_stage(lp[0][0], lp[0][1], f, _ZERO9, R, a_lp, T, (0.0, 0.0, 0.0))
+            lp = [(L1, D1), *_butterworth_step(lp[1:], f, R, T, (0.0, 0.0, 0.0), self._bw)]
             dx, dy, dz = f[0] - v0[0], f[1] - v0[1], f[2] - v0[2]
             var_lin = a_lp * (dx * dx + dy * dy + dz * dz)
         elif lp is None:

@@ -612,3 +612,27 @@ def test_lowpass_input_does_not_alias_shaking_near_the_window_rate() -> None:
     late = [s for s in states if s.t_ns > 10e9]
     err_deg = max(math.degrees(math.hypot(s.roll_rad, s.pitch_rad)) for s in late)
     assert err_deg < LP_ALIAS_TOL_DEG, err_deg
+
+
+LP_ONSET_TOL_DEG = 5.0  # max tilt in the first 7 s of shaking after rest, deg (measured 2.9; started at onset: 17.7)
+
+
+def test_lowpass_warm_up_starts_from_rest() -> None:
+    """A level, non-rotating IMU at rest for 5 s, then shaken horizontally (12 m/s^2 at 1.1 Hz along x, 8 m/s^2
+    at 0.7 Hz along y): the automatic mode's low-pass starts a second into the motion. Started from that
+    window, it holds the motion's first accelerations (tens of degrees of tilt) for a time constant; started
+    from the rest gravity with the windows since fed, its error is the low-pass's ripple."""
+    rate_hz, rest_s, dur_s = 200.0, 5.0, 20.0
+    n = int(rate_hz * dur_s)
+    t_ns = (np.arange(n) * 1e9 / rate_hz).astype(np.int64)
+    t = t_ns * 1e-9
+    acc = np.zeros((n, 3))
+    acc[:, 2] = 9.80665
+    moving = t > rest_s
+    acc[moving, 0] += 12.0 * np.sin(2 * math.pi * 1.1 * (t[moving] - rest_s))
+    acc[moving, 1] += 8.0 * np.sin(2 * math.pi * 0.7 * (t[moving] - rest_s))
+    states, est = run_filter(ImuArrays(t_ns, np.zeros((n, 3)), acc), (), cfg=EstimatorConfig(), use_vision=False)
+    assert est.counters.accel_rejected_norm > 0  # the window path did reject: the low-pass took over
+    err_deg = max(math.degrees(math.hypot(s.roll_inst_rad, s.pitch_inst_rad))
+                  for s in states if rest_s * 1e9 < s.t_ns <= (rest_s + 7.0) * 1e9)
+    assert err_deg < LP_ONSET_TOL_DEG, err_deg
