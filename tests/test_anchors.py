@@ -17,6 +17,7 @@ from tools.bench.anchors import (
     NAN_AT_S,
     Estimate,
     Recording,
+    error_bins,
     error_stats,
     goals,
     nan_behaviour,
@@ -235,3 +236,21 @@ def test_vqf_is_the_accelerometer_lowpass_with_its_bias_on_broad_07(data_dir, tm
     up_lp = lowpass_tilt(rec.t_ns, g, a, out["bias"])[VQF_EQUIV_SKIP_SAMPLES:]
     ang = np.degrees(np.arccos(np.clip(np.sum(up_vqf * up_lp, axis=1), -1.0, 1.0)))
     assert ang.max() < VQF_EQUIV_TOL_DEG
+
+
+def test_error_bins_rmse_and_shares():
+    """Known tilt errors in two 1 s bins: each bin's RMSE, and shares that add up to the mean squared error."""
+    t = np.arange(0, 2_000_000_000, 100_000_000, dtype=np.int64)  # 20 points, 10 per bin
+    zeros = np.zeros(len(t))
+    rec = Recording("x", "broad", "", t, np.zeros((len(t), 3)), np.zeros((len(t), 3)), np.eye(3), t, zeros, zeros,
+                    "instantaneous")
+    err_deg = np.where(t < 1_000_000_000, 1.0, 2.0)
+    up = up_from_roll_pitch(np.radians(err_deg), zeros)
+    bins = error_bins(rec, {"imu_inst": Estimate(t, up)}, 1.0, warmup_s=0.0)
+    assert [b["t0_s"] for b in bins] == [0.0, 1.0] and [b["n"] for b in bins] == [10, 10]
+    assert bins[0]["imu_inst"] == pytest.approx(1.0, abs=1e-9) and bins[1]["imu_inst"] == pytest.approx(2.0, abs=1e-9)
+    assert "vqf" not in bins[0]  # rows without an estimate are left out
+    total = sum(b["imu_inst_share"] for b in bins)
+    assert total == pytest.approx(float(np.mean(err_deg**2)), abs=1e-9)
+    with pytest.raises(ValueError):
+        error_bins(rec, {}, 0.0)

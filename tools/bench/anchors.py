@@ -399,6 +399,46 @@ def evaluate(rec: Recording, estimates: dict[str, Estimate], warmup_s: float = D
             for name, e in estimates.items()}
 
 
+ERROR_BIN_ROWS = ("vqf", "imu_inst")
+"""The rows of ``--error-bins`` (VQF against ours, the goal's pair)."""
+
+
+def error_bins(rec: Recording, estimates: dict[str, Estimate], bin_s: float, names: tuple[str, ...] = ERROR_BIN_ROWS,
+               warmup_s: float = DEFAULT_WARMUP_S) -> list[dict[str, Any]]:
+    """Tilt RMSE over time: the evaluation points in consecutive ``bin_s`` s bins from the first IMU sample, per
+    bin ``t0_s`` (bin start, s from the first sample), ``n`` and each row's ``<name>`` RMSE (deg) and
+    ``<name>_share`` (its sum of squared errors in the bin over all points: the shares add up to the row's mean
+    squared error, so the difference of two rows' shares says where one loses to the other). Rows missing from
+    ``estimates`` are left out; bins without points too."""
+    if bin_s <= 0.0:
+        raise ValueError(f"bin_s: {bin_s!r} is not > 0")
+    m = rec.eval_mask(warmup_s)
+    tq = rec.truth_t_ns[m]
+    t_s = (tq - rec.t_ns[0]) * 1e-9
+    k = np.floor(t_s / bin_s).astype(np.int64)
+    sq: dict[str, np.ndarray] = {}
+    for name in names:
+        if name not in estimates:
+            continue
+        up = sample_at(estimates[name], tq)
+        gt = up_from_roll_pitch(rec.truth_roll_rad[m], rec.truth_pitch_rad[m])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = np.sum(up * gt, axis=1) / np.linalg.norm(up, axis=1)
+        sq[name] = np.degrees(np.arccos(np.clip(c, -1.0, 1.0))) ** 2  # NaN where the row has no estimate
+    out = []
+    n_all = len(tq)
+    for b in np.unique(k):
+        sel = k == b
+        row: dict[str, Any] = {"t0_s": float(b * bin_s), "n": int(sel.sum())}
+        for name, e2 in sq.items():
+            v = e2[sel]
+            ok = np.isfinite(v)
+            row[name] = float(np.sqrt(v[ok].mean())) if ok.any() else None
+            row[f"{name}_share"] = float(v[ok].sum() / n_all) if ok.any() else None
+        out.append(row)
+    return out
+
+
 def run_anchors(rec: Recording, names: tuple[str, ...] = ANCHOR_NAMES) -> tuple[dict[str, Estimate],
                                                                                  dict[str, float], dict[str, str]]:
     """Every anchor on the recording's body-frame samples; (estimates, wall seconds, errors by name)."""
@@ -620,7 +660,8 @@ def prepare_logs(data: Path, work: Path, *, sim_seeds: tuple[int, ...], sim_dura
 def bench(data: Path, work: Path, *, sim_seeds: tuple[int, ...] = DEFAULT_SIM_SEEDS,
           sim_duration_s: float = DEFAULT_SIM_DURATION_S, warmup_s: float = DEFAULT_WARMUP_S,
           only: set[str] | None = None, with_nan: bool = True, progress: bool = False,
-          broad_gyro_lag_samples: int | None = None, diagnose_lp_rows: bool = False) -> dict[str, Any]:
+          broad_gyro_lag_samples: int | None = None, diagnose_lp_rows: bool = False,
+          error_bin_s: float = 0.0) -> dict[str, Any]:
     from tools.common import progress as progress_bar
 
     t_start = time.perf_counter()
@@ -669,6 +710,8 @@ def bench(data: Path, work: Path, *, sim_seeds: tuple[int, ...] = DEFAULT_SIM_SE
             "estimators": {k: v.to_dict() for k, v in stats.items()},
             "wall_s": wall, "errors": errors, "notes": notes,
         })
+        if error_bin_s > 0.0 and kind in ("broad", "euroc"):
+            results[-1]["error_bins"] = error_bins(rec, est, error_bin_s, warmup_s=warmup_s)
     if pooled:
         stats = {}
         for en, parts in pooled.items():
@@ -738,6 +781,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--diagnose-lp", action="store_true",
                    help="BROAD: add the diag_lp_* rows (accelerometer low-pass alone with VQF's / our gyro bias; "
                         "see lowpass_tilt)")
+    p.add_argument("--error-bins", type=float, default=0.0, metavar="S",
+                   help="BROAD/EuRoC: tilt RMSE of VQF and imu_inst in consecutive S-second bins, with each bin's "
+                        "share of the mean squared error (where one loses to the other; default 0: off)")
     p.add_argument("--broad-gyro-lag-samples", type=int, default=None, metavar="N",
                    help="BROAD import: pair accelerometer sample k with gyro sample k+N for every estimator "
                         "(default: the importer's 1, measured lag 1.25; 0 = the data as published)")
@@ -770,6 +816,13 @@ def format_text(res: dict[str, Any]) -> str:
             lines.append(f"  {en:12s} failed: {err}")
         for note in r["notes"]:
             lines.append(f"  note: {note}")
+        if r.get("error_bins"):
+            rows = [k for k in ERROR_BIN_ROWS if k in r["error_bins"][0]]
+            lines.append(f"  tilt RMSE over time (deg; share = the bin's part of the mean squared error, deg^2): "
+                         f"{'  '.join(rows)}")
+            for b in r["error_bins"]:
+                cells = "  ".join(f"{_fmt(b[k]):>5s} ({_fmt(b[k + '_share'], 4)})" for k in rows)
+                lines.append(f"    {b['t0_s']:6.1f} s  n {b['n']:5d}  {cells}")
     lines.append("")
     lines.append("goals:")
     for rec, v in res["goals"]["imu_tilt_rmse_le_vqf"].items():
@@ -813,11 +866,13 @@ def run(args: argparse.Namespace) -> int:
         with tempfile.TemporaryDirectory(prefix="fieldroll-anchors-") as tmp:
             res = bench(args.data, Path(tmp), sim_seeds=tuple(args.sim_seeds), sim_duration_s=args.sim_duration_s,
                         warmup_s=args.warmup_s, only=only, with_nan=not args.no_nan, progress=not args.json,
-                        broad_gyro_lag_samples=args.broad_gyro_lag_samples, diagnose_lp_rows=args.diagnose_lp)
+                        broad_gyro_lag_samples=args.broad_gyro_lag_samples, diagnose_lp_rows=args.diagnose_lp,
+                        error_bin_s=args.error_bins)
     else:
         res = bench(args.data, args.work, sim_seeds=tuple(args.sim_seeds), sim_duration_s=args.sim_duration_s,
                     warmup_s=args.warmup_s, only=only, with_nan=not args.no_nan, progress=not args.json,
-                    broad_gyro_lag_samples=args.broad_gyro_lag_samples, diagnose_lp_rows=args.diagnose_lp)
+                    broad_gyro_lag_samples=args.broad_gyro_lag_samples, diagnose_lp_rows=args.diagnose_lp,
+                    error_bin_s=args.error_bins)
     if args.json:
         print_json(res)
     else:
