@@ -568,8 +568,8 @@ class Estimator:
         self._lp_on = cfg.accel.lowpass_tau_s > 0.0 and mode != "never"
         self._lp_always = mode == "always" and self._lp_on
         self._lp_fill = max(math.ceil(cfg.accel.lowpass_tau_s / max(cfg.accel.period_s, 1e-9)), 1)
-        self._lp_hist_len = max(math.ceil(_LP_HISTORY_TAUS * self._lp_fill), 1)
         """Windows of data the low-pass needs after a (re)start before it is a measurement (one time constant)."""
+        self._lp_hist_len = max(math.ceil(_LP_HISTORY_TAUS * self._lp_fill), 1)
         self._lp_mode_a = 1.0 - math.exp(-cfg.accel.period_s / max(cfg.accel.lowpass_mode_tau_s, 1e-9))
         tau = cfg.accel.lowpass_tau_s if self._lp_on else 1.0
         self._bw = _butterworth_coefficients(tau, cfg.accel.period_s)
@@ -617,7 +617,8 @@ class Estimator:
         self._sdt = 0.0
         self._acc_window = [0.0] * 25
         # f*dt (3), g*dt (3), dt, max|g|, |f_step|^2*dt, rotation while Q is None (3); for the low-pass path the
-        # sums with the rotation within steps and within the small-rotation start (see _complete_step) (3 + 3)
+        # sums with the rotation within steps and within the small-rotation start (see _complete_step) (3 + 3),
+        # the same weighted by each step's mid-time in the window (3 + 3) and the sum of those times dt (1)
         self._acc_Q: tuple[float, ...] | None = None  # window start <- current body rotation (row-major)
         self._bias = (0.0, 0.0, 0.0)  # gyro bias of the latest step, plain floats
         self._g_last = (0.0, 0.0, 0.0)
@@ -1076,7 +1077,10 @@ class Estimator:
             fx = (Q[0] * w[0] + Q[3] * w[1] + Q[6] * w[2]) / T
             fy = (Q[1] * w[0] + Q[4] * w[1] + Q[7] * w[2]) / T
             fz = (Q[2] * w[0] + Q[5] * w[1] + Q[8] * w[2]) / T
-        f_lp = self._lp_bartlett(w, Q, T) if self._lp_warm else None
+        R_win = f_lp = None
+        if self._lp_warm:
+            R_win = self._lp_window_rotation(w, Q)
+            f_lp = self._lp_bartlett(w, Q, T, R_win)
         f0 = (fx, fy, fz)
         ox, oy, oz = w[3] / T - b[0], w[4] / T - b[1], w[5] / T - b[2]
         # lever arm: the mean angular acceleration over the window is exactly the difference of the rates at
@@ -1114,7 +1118,7 @@ class Estimator:
         elif not speed_known and abs(oz) > cfg.turn_gate_rad_s:
             win_reject = "accel_rejected_turn"
         if f_lp is not None:
-            R_win = self._lp_window_rotation(w, Q)
+            assert R_win is not None
             if self._lp is None and self._lp_seed_ok:
                 # auto warm-up (no gap, no reset since the window path measured): the memory starts from the
                 # state's gravity at the last still window, with the windows since (_lp_hist) fed as if it had
@@ -1192,7 +1196,8 @@ class Estimator:
         return (Q[0] * vx + Q[3] * vy + Q[6] * vz, Q[1] * vx + Q[4] * vy + Q[7] * vz,
                 Q[2] * vx + Q[5] * vy + Q[8] * vz)
 
-    def _lp_bartlett(self, w: list[float], Q: tuple[float, ...] | None, T: float) -> tuple[float, float, float]:
+    def _lp_bartlett(self, w: list[float], Q: tuple[float, ...] | None, T: float, R: tuple[float, ...],
+                     ) -> tuple[float, float, float]:
         """The low-pass path's input for this window: the specific force under a triangular (Bartlett) window
         rising over the previous window and falling over this one, in the body frame of this window's end.
 
@@ -1201,7 +1206,8 @@ class Estimator:
         pass band with the boxcar's gain there, sinc(1 +- f_c T) ~ f_c T (1.5 % for tau 3 s); a hand-held
         IMU shaken at tens of m/s^2 then leaks tenths of a m/s^2 into the low-passed gravity. The triangle (two
         boxcars convolved) squares that gain. Weights are per filter step (its mid-time in the window); the
-        rising half is kept in the window's end frame (``_lp_tri``) and rotated on with the next window."""
+        rising half is kept in the window's end frame (``_lp_tri``) and rotated on with the next window by its
+        rotation ``R`` (start <- end, :meth:`_lp_window_rotation`)."""
         # plain sum S and the sum U weighted by (mid-time in the window) / T, both in the window's end frame
         S = self._lp_window_sum(w, Q, 12, 15)
         U = self._lp_window_sum(w, Q, 18, 21)
@@ -1212,7 +1218,6 @@ class Estimator:
         if prev is None:  # (re)start: the plain window mean
             return (S[0] / T, S[1] / T, S[2] / T)
         (ux, uy, uz), wp = prev
-        R = self._lp_window_rotation(w, Q)  # start <- end: the previous rising half into this end frame
         k = 1.0 / (wp + T - wu)
         return ((R[0] * ux + R[3] * uy + R[6] * uz + S[0] - U[0]) * k,
                 (R[1] * ux + R[4] * uy + R[7] * uz + S[1] - U[1]) * k,
