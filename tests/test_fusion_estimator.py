@@ -590,3 +590,49 @@ def test_low_pass_does_not_mistake_its_own_prediction_for_a_measurement_after_a_
     err_deg = math.degrees(last.roll_inst_rad) - 12.0
     assert abs(err_deg) < GAP_RECOVERY_TOL_DEG, err_deg
     assert abs(err_deg) < 3.0 * math.degrees(last.sigma_roll_inst_rad)
+
+
+LP_ALIAS_TOL_DEG = 0.2  # max tilt of a level IMU shaken near the window rate, deg (measured 0.011; plain mean 0.94)
+LP_ALIAS_ACCEL_M_S2 = 20.0  # horizontal shaking amplitude (a hand-held IMU: BROAD 16 reaches tens of m/s^2)
+LP_ALIAS_HZ = 4.95  # near the 5 Hz window rate: a plain window mean folds it to 0.05 Hz, inside the low-pass band
+
+
+def test_lowpass_input_does_not_alias_shaking_near_the_window_rate() -> None:
+    """A level, non-rotating IMU shaken horizontally at 4.95 Hz: the low-pass path's tilt must stay level.
+    With a plain 0.2 s window mean as its input the shaking aliases to 0.05 Hz with gain ~1 % (0.2 m/s^2,
+    about 1 deg of tilt); the triangular input squares that gain."""
+    rate_hz, dur_s = 200.0, 40.0
+    n = int(rate_hz * dur_s)
+    t_ns = (np.arange(n) * 1e9 / rate_hz).astype(np.int64)
+    acc = np.zeros((n, 3))
+    acc[:, 2] = 9.80665
+    acc[:, 0] = LP_ALIAS_ACCEL_M_S2 * np.sin(2 * math.pi * LP_ALIAS_HZ * t_ns * 1e-9 + 0.3)
+    cfg = EstimatorConfig(accel=AccelUpdate.lowpass())
+    states, _ = run_filter(ImuArrays(t_ns, np.zeros((n, 3)), acc), (), cfg=cfg, use_vision=False)
+    late = [s for s in states if s.t_ns > 10e9]
+    err_deg = max(math.degrees(math.hypot(s.roll_rad, s.pitch_rad)) for s in late)
+    assert err_deg < LP_ALIAS_TOL_DEG, err_deg
+
+
+LP_ONSET_TOL_DEG = 5.0  # max tilt in the first 7 s of shaking after rest, deg (measured 2.9; started at onset: 17.7)
+
+
+def test_lowpass_warm_up_starts_from_rest() -> None:
+    """A level, non-rotating IMU at rest for 5 s, then shaken horizontally (12 m/s^2 at 1.1 Hz along x, 8 m/s^2
+    at 0.7 Hz along y): the automatic mode's low-pass starts a second into the motion. Started from that
+    window, it holds the motion's first accelerations (tens of degrees of tilt) for a time constant; started
+    from the rest gravity with the windows since fed, its error is the low-pass's ripple."""
+    rate_hz, rest_s, dur_s = 200.0, 5.0, 20.0
+    n = int(rate_hz * dur_s)
+    t_ns = (np.arange(n) * 1e9 / rate_hz).astype(np.int64)
+    t = t_ns * 1e-9
+    acc = np.zeros((n, 3))
+    acc[:, 2] = 9.80665
+    moving = t > rest_s
+    acc[moving, 0] += 12.0 * np.sin(2 * math.pi * 1.1 * (t[moving] - rest_s))
+    acc[moving, 1] += 8.0 * np.sin(2 * math.pi * 0.7 * (t[moving] - rest_s))
+    states, est = run_filter(ImuArrays(t_ns, np.zeros((n, 3)), acc), (), cfg=EstimatorConfig(), use_vision=False)
+    assert est.counters.accel_rejected_norm > 0  # the window path did reject: the low-pass took over
+    err_deg = max(math.degrees(math.hypot(s.roll_inst_rad, s.pitch_inst_rad))
+                  for s in states if rest_s * 1e9 < s.t_ns <= (rest_s + 7.0) * 1e9)
+    assert err_deg < LP_ONSET_TOL_DEG, err_deg
