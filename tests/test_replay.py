@@ -336,3 +336,21 @@ def test_vision_output_uses_the_relevelled_chain_and_the_filters_do_not() -> Non
     # the levelling moves the chain by a constant world tilt: a non-zero, bounded change of the vision roll
     d = np.abs(np.asarray(on.vision_series.roll_rad) - np.asarray(plain.roll_rad))
     assert 0.0 < float(d.max()) < math.radians(3.0)
+
+
+def test_replay_speed_parts_cover_a_replay(tmp_path: Path) -> None:
+    """``fieldroll bench replay-speed --parts``: every part is timed (positive CPU time), the vision parts come from
+    a replay that ran the tracker, and the scratch output is removed."""
+    import shutil
+
+    from tools.bench.replay_speed import replay_parts
+
+    log = tmp_path / "short.mcap"
+    shutil.copy(SHORT_LOG, log)
+    parts = replay_parts(str(log), repeats=1)
+    assert set(parts) == {"read_decode_s", "copy_input_s", "imu_estimators_s", "smoother_s", "write_estimates_s",
+                          "replay_s", "image_decode_s", "tracker_s", "rest_s"}
+    assert all(math.isfinite(v) for v in parts.values())
+    assert all(v > 0.0 for k, v in parts.items() if k != "rest_s")
+    assert parts["tracker_s"] < parts["replay_s"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["short.mcap"]

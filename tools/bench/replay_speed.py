@@ -7,11 +7,14 @@ only the CPU figures mean anything. OpenCV is limited to one thread (``cv2.setNu
 The goal compares the first replay of the process (what ``fieldroll replay`` costs, numba's import and kernel
 cache load included). ``--warm`` also replays the log a second time in the same process and reports it as
 ``replay_warm_cpu_s`` (an embedded estimator pays the once-per-process costs once).
+``--parts`` then times the parts of a replay one by one in the same (warm) process, best of 3 each
+(:func:`replay_parts`): what each costs on its own, i.e. where the floor of ``fieldroll replay`` lies.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import time
 from typing import Any
@@ -49,11 +52,77 @@ def bare_opencv_loop(path: str) -> dict[str, Any]:
             "wall_s": time.perf_counter() - w0}
 
 
+def replay_parts(path: str, repeats: int = 3) -> dict[str, float]:
+    """CPU time (best of ``repeats``) of each part of a replay of ``path``, measured on its own in this (warm)
+    process: reading and decoding the input records, the raw copy of the input (a separate pass here; the replay
+    copies while it reads), the two IMU estimators (imu and fused, every IMU sample), the RTS smoother, writing the
+    estimate topics, and from one full replay the image decoding and the tracker; ``replay_s`` is that full (warm)
+    replay and ``rest_s`` what the parts leave of it (the fused filter's vision updates with their re-propagation
+    over the latency, levelling the chain, the replay loop's own dispatch and its re-ordering merge)."""
+    from fusion.estimator import Estimator
+    from fusion.offline import smoothed_series
+    from logs import contract as c
+    from logs.reader import LogReader
+    from logs.writer import LogWriter
+    from tools import replay as rp
+
+    cfg = rp.ReplayConfig()
+    tp = c.InputTopics()
+    wanted = {tp.imu, tp.image_compressed, tp.image_raw, tp.camera_info, tp.tf_static, tp.odom}
+    scratch = path.replace(".mcap", ".parts.mcap")
+
+    def best(fn: Any) -> float:
+        out = math.inf
+        for _ in range(repeats):
+            c0 = time.process_time()
+            fn()
+            out = min(out, time.process_time() - c0)
+        return out
+
+    def copy() -> None:
+        with LogWriter(scratch, force=True) as w:
+            for _ in LogReader(path).iter_raw(set(), copy_to=rp._InputCopy(w)):
+                pass
+
+    imu = [r for r in LogReader(path).records({tp.imu}, imu_tuples=True)]
+
+    def estimators() -> Any:
+        a = Estimator(cfg.estimator, use_vision=False)
+        b = Estimator(cfg.estimator, store_history=True)
+        for r in imu:
+            s = r.value
+            a.feed_imu(r.t_ns, s.gyro_rad_s, s.accel_m_s2)
+            b.feed_imu(r.t_ns, s.gyro_rad_s, s.accel_m_s2)
+        return b
+
+    fused = estimators()
+    res = rp.compute_estimates(path, cfg)
+
+    def write() -> None:
+        with LogWriter(scratch, force=True) as w:
+            rp._write_estimates(w, res, cfg)
+
+    parts = {"read_decode_s": best(lambda: sum(1 for _ in LogReader(path).records(wanted, sensor_order=False,
+                                                                                    imu_tuples=True))),
+             "copy_input_s": best(copy), "imu_estimators_s": best(estimators),
+             "smoother_s": best(lambda: smoothed_series(fused)), "write_estimates_s": best(write)}
+    c0 = time.process_time()
+    s = rp.replay(path, scratch, cfg, force=True)
+    parts["replay_s"] = time.process_time() - c0
+    parts["image_decode_s"] = s["cpu_s"]["vision_decode"]
+    parts["tracker_s"] = s["cpu_s"]["vision_decode_track"] - s["cpu_s"]["vision_decode"]
+    if os.path.exists(scratch):
+        os.remove(scratch)
+    parts["rest_s"] = parts["replay_s"] - sum(v for k, v in parts.items() if k != "replay_s")
+    return parts
+
+
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workdir", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "fieldroll-bench"),
                    help="where the simulated log is cached")
     p.add_argument("--duration-s", type=float, default=60.0, help="simulated log length, s")
     p.add_argument("--warm", action="store_true", help="also time a second replay in the same process")
+    p.add_argument("--parts", action="store_true", help="also time the parts of a replay one by one (warm process)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -77,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
         c1 = time.process_time()
         replay(p, out, force=True)
         warm = time.process_time() - c1
+    parts = replay_parts(p) if args.parts else None
     res = {"log": p, "duration_s": summ["duration_s"], "images": summ["images"],
            "replay_cpu_s": cpu, "replay_wall_s": wall, "replay_realtime_factor_cpu": summ["duration_s"] / cpu,
            "replay_realtime_factor_wall": summ["duration_s"] / wall,
@@ -87,6 +157,7 @@ def run(args: argparse.Namespace) -> int:
            "goal_not_slower_than_bare": cpu <= bare["cpu_s"],
            "replay_warm_cpu_s": warm,
            "replay_warm_vs_bare_cpu": warm / bare["cpu_s"] if warm and bare["cpu_s"] > 0 else None,
+           "replay_parts_cpu_s": parts,
            "note": "CPU time of this process; wall times are noise on a shared machine"}
     if args.json:
         print_json(res)
@@ -103,4 +174,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"replay CPU split (main thread): decode {sp['vision_decode']:.2f} s + track "
               f"{sp['vision_decode_track'] - sp['vision_decode']:.2f} s, smoother {sp['smoother']:.2f} s, "
               f"read + copy + imu/fused estimators {rest:.2f} s, writing estimates {sp['write_estimates']:.2f} s")
+        if parts is not None:
+            print("parts of a warm replay, each on its own (CPU s): "
+                  + ", ".join(f"{k[:-2].replace('_', ' ')} {v:.3f}" for k, v in parts.items()))
     return 0
