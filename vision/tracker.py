@@ -15,7 +15,11 @@ Two modes (``TrackerConfig.mode``):
     composed with that rotation (rotation matrices, never summed angles), so error accumulates only when
     the keyframe changes. After a good registration the frame becomes the new keyframe when the
     inlier count, the overlap or the keyframe age crosses its threshold; after repeated failures the
-    keyframe is re-anchored at the attitude hint.
+    keyframe is re-anchored at the attitude hint. A weak registration against the keyframe makes the last
+    good frame (the candidate) the keyframe, and the frame is registered against that instead; when the
+    keyframe's corners that the prediction keeps in view at a usable scale (:func:`vision.register.usable_points`)
+    are already fewer than ``min_inliers_keep``, that weak registration is not computed at all (inliers cannot
+    exceed the points) and the candidate is tried first (the old keyframe only when the candidate fails).
 ``paper``
     The procedure of the seed paper (section 3.2.2): the uncalibrated in-plane angle ``theta_i`` between
     frames at least ``T1`` apart, accumulated ``delta_i = delta_{i-1} + theta_i``, and a new original
