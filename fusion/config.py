@@ -149,6 +149,54 @@ class AccelUpdate:
 
 
 @dataclass(frozen=True, slots=True)
+class NhcUpdate:
+    """Non-holonomic constraint: a state for the lateral velocity of base_link, propagated with the specific force,
+    and the measurement that it is zero (a land vehicle does not slide sideways), while odometry gives the speed.
+
+    Why: a window's mean specific force errs in tilt by the change of the chassis' bounded vibration velocity over the
+    window divided by its length. Those errors telescope (consecutive windows' errors cancel), but as independent
+    tilt measurements they converge like 1/sqrt(t) at best. Integrating the specific force to a velocity and bounding
+    that velocity uses the physics: a roll error ``e`` makes the predicted lateral velocity grow as ``g e t``, which
+    the constraint sees within a second or two, whatever the vibration does in between.
+
+    Propagation of ``v_y`` (body frame at base_link, m/s) at every filter step: ``dv_y/dt = f_y - b_ay - g sin(roll)
+    cos(pitch) - (r - b_z) u`` with ``f_y`` the step's mean specific force, lever-arm compensated to base_link
+    (``alpha x r`` from the gyro at the step's ends, ``omega x (omega x r)`` from its mean), ``b_ay`` the
+    accelerometer's y bias (a state: without it the constraint would hold the roll at the biased level with a
+    confidence it does not have; with it, a turn calibrates the bias against the vision chain) and ``u`` the odometry
+    speed (``omega x v`` with ``v = (u, v_y, 0)``; the vertical velocity's term ``p v_z`` is neglected). While it is
+    active the accelerometer window's roll is not fused (it is the same specific force: counting it twice would be
+    over-confident); its pitch still is (1 dof, gated by ``gate_chi2``). Active while odometry is fresh
+    (``accel.odom_max_age_s``), the accelerometer is used and the low-pass path is not; otherwise ``v_y`` is held at
+    0 with variance ``velocity_sigma0_m_s^2`` and no correlation (it restarts so at every activation and gap). The
+    constraint is applied at the accelerometer windows' ends (``accel.period_s``): successive updates see correlated
+    vibration velocities, so a higher rate would be over-confident."""
+
+    enabled: bool = True
+    """Use the constraint when odometry is available (False: the window path always, as without odometry)."""
+    sigma_m_s: float = 0.05
+    """1-sigma of ``v_y = 0``, m/s: the chassis' lateral vibration velocity (the simulator's lateral translation, half
+    of the 4 mm rms heave at 1.5-3 Hz, is 0.02-0.04 m/s rms at vibration scale 1, up to 0.06 at 1.5), side slip and
+    the lever-arm compensation's gyro noise. Not fitted to the bench logs."""
+    velocity_sigma0_m_s: float = 0.1
+    """1-sigma of ``v_y`` at the start, at every (re)activation and while inactive, m/s."""
+    accel_noise_m_s2_rthz: float = 0.02
+    """Process noise of ``v_y``, m/s^2/sqrt(Hz): accelerometer white noise (1.5e-3 in the simulator, ~2e-3 for a
+    consumer MEMS part), inflated for the discretisation (the gravity term at the step's start attitude) and the
+    engine vibration's aliasing."""
+    accel_bias_sigma0_m_s2: float = 0.04
+    """Prior 1-sigma of the body-y accelerometer bias state when no calibrated bias is subtracted, m/s^2 (0.23 deg of
+    roll; the simulator draws 0.04 per axis, a consumer MEMS part +-0.04-0.1)."""
+    accel_bias_calibrated_sigma_m_s2: float = 0.005
+    """The same when a calibrated ``imu.accel_bias_m_s2`` is subtracted (not all zero): the residual of a two-position
+    calibration (0.03 deg), m/s^2."""
+    accel_bias_rw_m_s2_rts: float = 1e-4
+    """Random walk of that bias, m/s^2/sqrt(s) (the simulator's 1e-4)."""
+    gate_chi2: float = 10.8
+    """Chi-square gate on the 1-dof innovation of ``v_y = 0`` and of the window's pitch while active (99.9 %)."""
+
+
+@dataclass(frozen=True, slots=True)
 class VisionUpdate:
     """The registration roll from ``vision`` (delayed, fused at its capture time)."""
 
@@ -263,6 +311,7 @@ class EstimatorConfig:
 
     imu: ImuNoise = field(default_factory=ImuNoise)
     accel: AccelUpdate = field(default_factory=AccelUpdate)
+    nhc: NhcUpdate = field(default_factory=NhcUpdate)
     vision: VisionUpdate = field(default_factory=VisionUpdate)
     zero_rate: ZeroRateUpdate = field(default_factory=ZeroRateUpdate)
     vibration: Vibration = field(default_factory=Vibration)

@@ -32,16 +32,19 @@ import numpy as np
 import scipy.linalg
 
 from fusion.config import EstimatorConfig, Vibration
-from fusion.models import BX, BY, BZ, CP, N_STATE, PITCH, ROLL, C
+from fusion.conventions import GRAVITY_M_S2
+from fusion.models import BAY, BX, BY, BZ, CP, N_STATE, PITCH, ROLL, VY, C
 
 MAX_PITCH_RAD = math.radians(85.0)
 """The process noise's ``tan(pitch)`` and the roll row of the Jacobian are evaluated at most this far from
 level (both are singular at 90 deg, where roll is undefined); the mean propagation itself is exact."""
 _ZEROS = np.zeros((N_STATE, N_STATE))
 _H_MIN = math.cos(MAX_PITCH_RAD)
-_Q_CACHE: tuple[object, float, float, float] = (None, 0.0, 0.0, 0.0)
-"""(config, gyro + attitude noise density^2, bias random-walk density^2, scale noise density^2) of the last
+_Q_CACHE: tuple[object, float, float, float, float, float, float] = (None, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+"""(config, gyro + attitude noise density^2, bias random-walk density^2, scale noise density^2, lateral velocity
+noise density^2, lateral velocity variance while inactive, accelerometer y-bias random walk density^2) of the last
 :func:`_predict_step` call."""
+_G = GRAVITY_M_S2
 JIT: bool | None = None
 """Whether the per-step kernels (:func:`compiled`) are compiled by numba: ``None`` until
 :func:`compile_kernels` ran (at the first kernel call), then False when numba is missing or
@@ -111,11 +114,11 @@ def compile_kernels() -> bool:
 
 
 @compiled
-def _transition_kernel(x: np.ndarray, gx: float, gy: float, gz: float, dt_s: float,
-                       ) -> tuple[np.ndarray, np.ndarray, float]:
+def _transition_kernel(x: np.ndarray, gx: float, gy: float, gz: float, dt_s: float, fy: float, u: float,
+                       vel: bool) -> tuple[np.ndarray, np.ndarray, float]:
     """Propagated state ``x_next`` (new array), ``F = d x_next / d x`` (the identity but for the roll, pitch,
-    c and c_p rows) and the squared rotation angle of the step (see :func:`transition`). Scalar arithmetic
-    (compiled by numba when available)."""
+    c, c_p and v_y rows) and the squared rotation angle of the step (see :func:`transition`; ``fy``, ``u``,
+    ``vel``: its ``vel``). Scalar arithmetic (compiled by numba when available)."""
     xn = x.copy()
     roll, pitch = x[ROLL], x[PITCH]
     tx = (gx - x[BX]) * dt_s
@@ -204,41 +207,55 @@ def _transition_kernel(x: np.ndarray, gx: float, gy: float, gz: float, dt_s: flo
     F[CP, PITCH] = -c1n * d_pitch
     F[CP, BY] = -c1n * d_by
     F[CP, BZ] = -c1n * d_bz
+    # lateral velocity: explicit Euler step of dv_y/dt = f_y - b_ay - g sin(roll) cos(pitch) - (r - b_z) u at the
+    # step's start attitude; inactive: held at zero (row of zeros; its variance is set by the process noise)
+    if vel:
+        xn[VY] = x[VY] + dt_s * (fy - x[BAY] - _G * sr * cp - (gz - x[BZ]) * u)
+        F[VY, ROLL] = -dt_s * _G * cr * cp
+        F[VY, PITCH] = dt_s * _G * sr * sp
+        F[VY, BZ] = dt_s * u
+        F[VY, BAY] = -dt_s
+    else:
+        xn[VY] = 0.0
+        F[VY, VY] = 0.0
     return xn, F, a2
 
 
 @compiled
 def _predict_kernel(x: np.ndarray, P: np.ndarray, gx: float, gy: float, gz: float, dt_s: float, q_att: float,
-                    q_bias: float, q_scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+                    q_bias: float, q_scale: float, fy: float, u: float, vel: bool, q_vel: float, var_v0: float,
+                    q_abias: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
     """One prediction in one call: ``(x_pred, P_pred, F, rate_roll, rate_pitch)``, ``P_pred = F P F^T + Q``
     (:func:`process_noise`, with the densities squared: ``q_att`` gyro + attitude, ``q_bias`` bias random
-    walk, ``q_scale`` scale noise) and the step's mean roll/pitch rates ``(x_pred - x) / dt`` (rad/s).
-    ``F`` differs from the identity only in its roll and pitch rows (in their first ``BZ + 1`` columns) and in
-    its c and c_p rows (the chain-offset rotation), so ``F P F^T`` is written out for those rows (the same
-    sums as the matrix product)."""
-    xn, F, rot2 = _transition_kernel(x, gx, gy, gz, dt_s)
+    walk, ``q_scale`` scale noise, ``q_vel`` lateral velocity, ``q_abias`` accelerometer y-bias random walk;
+    ``var_v0`` the lateral velocity's variance while inactive) and the
+    step's mean roll/pitch rates ``(x_pred - x) / dt`` (rad/s). ``F`` differs from the identity only in its roll
+    and pitch rows (in their first ``BZ + 1`` columns) and in its c, c_p and v_y rows (the chain-offset
+    rotation, the velocity integration), so ``F P F^T`` is written out for those rows (the same sums as the
+    matrix product)."""
+    xn, F, rot2 = _transition_kernel(x, gx, gy, gz, dt_s, fy, u, vel)
     nb = BZ + 1
-    FP = P.copy()  # F P: rows other than roll, pitch, c, c_p are those of P
+    FP = P.copy()  # F P: rows other than roll, pitch, c, c_p, v_y are those of P
     for i in (ROLL, PITCH):
         for j in range(N_STATE):
             s = 0.0
             for m in range(nb):
                 s += F[i, m] * P[m, j]
             FP[i, j] = s
-    for i in (C, CP):
+    for i in (C, CP, VY):
         for j in range(N_STATE):
             s = 0.0
             for m in range(N_STATE):
                 s += F[i, m] * P[m, j]
             FP[i, j] = s
-    Pn = FP.copy()  # (F P) F^T: columns other than roll, pitch, c, c_p are those of F P
+    Pn = FP.copy()  # (F P) F^T: columns other than roll, pitch, c, c_p, v_y are those of F P
     for i in range(N_STATE):
         for j in (ROLL, PITCH):
             s = 0.0
             for m in range(nb):
                 s += FP[i, m] * F[j, m]
             Pn[i, j] = s
-        for j in (C, CP):
+        for j in (C, CP, VY):
             s = 0.0
             for m in range(N_STATE):
                 s += FP[i, m] * F[j, m]
@@ -253,10 +270,13 @@ def _predict_kernel(x: np.ndarray, P: np.ndarray, gx: float, gy: float, gz: floa
     Pn[BX, BX] += b2
     Pn[BY, BY] += b2
     Pn[BZ, BZ] += b2
+    Pn[VY, VY] += q_vel * dt_s if vel else var_v0
+    Pn[BAY, BAY] += q_abias * dt_s
     return xn, Pn, F, (xn[ROLL] - x[ROLL]) / dt_s, (xn[PITCH] - x[PITCH]) / dt_s
 
 
-def transition(x: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+def transition(x: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float,
+               vel: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Propagate the state mean by one step of mean body rate ``gyro_rad_s`` over ``dt_s``.
 
     The attitude is propagated as a rotation, not by integrating Euler rates: the body-frame up direction
@@ -272,19 +292,27 @@ def transition(x: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: floa
     * dt`` (the Euler yaw rate at the step start; ``cos pitch`` evaluated at most ``MAX_PITCH_RAD`` from level).
     The biases are constant.
 
+    The lateral velocity ``v_y`` of base_link (:class:`fusion.config.NhcUpdate`): with ``vel = (f_y, u)`` (the
+    step's mean lateral specific force, lever-arm compensated to base_link, m/s^2, and the odometry speed, m/s) it
+    takes one explicit Euler step of ``dv_y/dt = f_y - b_ay - g sin(roll) cos(pitch) - (r - b_z) u`` (gravity at
+    the step's start attitude; ``omega x v`` with ``v = (u, v_y, 0)``; ``b_ay`` the accelerometer y-bias state,
+    constant); with ``vel = None`` (inactive) it is 0.
+
     Returns ``(x_next, F)`` with ``F = d x_next / d x`` (exact analytic Jacobian of this map, including the
     derivative of ``d`` w.r.t. roll, pitch and the biases times the offsets).
     """
+    fy, u = (0.0, 0.0) if vel is None else (float(vel[0]), float(vel[1]))
     xn, F, _ = _transition_kernel(np.ascontiguousarray(x, dtype=float), float(gyro_rad_s[0]), float(gyro_rad_s[1]),
-                                  float(gyro_rad_s[2]), float(dt_s))
+                                  float(gyro_rad_s[2]), float(dt_s), fy, u, vel is not None)
     return xn, F
 
 
 def process_noise(x: np.ndarray, dt_s: float, cfg: EstimatorConfig,
-                  gyro_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+                  gyro_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0), active: bool = False) -> np.ndarray:
     """Discrete process noise of one step: gyro white noise mapped through the Euler kinematics
     (``M M^T = diag(1 + tan^2 pitch, 1)``), extra attitude noise, the rate-proportional scale noise (at the
-    step's bias-corrected rate ``gyro_rad_s - b``), gyro bias random walk."""
+    step's bias-corrected rate ``gyro_rad_s - b``), gyro bias random walk; the lateral velocity's accelerometer
+    noise while ``active`` (the constraint), else its variance while inactive."""
     pc = max(-MAX_PITCH_RAD, min(MAX_PITCH_RAD, float(x[PITCH])))
     tp = math.tan(pc)
     w2 = sum((float(g) - float(b)) ** 2 for g, b in zip(gyro_rad_s, x[BX:BZ + 1], strict=True))
@@ -294,29 +322,40 @@ def process_noise(x: np.ndarray, dt_s: float, cfg: EstimatorConfig,
     Q[ROLL, ROLL] = n2 * dt_s * (1.0 + tp * tp)
     Q[PITCH, PITCH] = n2 * dt_s
     Q[BX, BX] = Q[BY, BY] = Q[BZ, BZ] = b2
+    Q[VY, VY] = cfg.nhc.accel_noise_m_s2_rthz**2 * dt_s if active else cfg.nhc.velocity_sigma0_m_s**2
+    Q[BAY, BAY] = cfg.nhc.accel_bias_rw_m_s2_rts**2 * dt_s
     return Q
 
 
 def predict(x: np.ndarray, P: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float,
-            cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One EKF prediction: ``(x_pred, P_pred, F)``, ``P_pred = F P F^T + process_noise(...)``."""
+            cfg: EstimatorConfig, vel: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One EKF prediction: ``(x_pred, P_pred, F)``, ``P_pred = F P F^T + process_noise(...)`` (``vel``: see
+    :func:`transition`)."""
+    v = None if vel is None else (float(vel[0]), float(vel[1]))
     xn, Pn, F, _, _ = _predict_step(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(P, dtype=float),
                                     (float(gyro_rad_s[0]), float(gyro_rad_s[1]), float(gyro_rad_s[2])),
-                                    float(dt_s), cfg)
+                                    float(dt_s), cfg, v)
     return xn, Pn, F
 
 
 def _predict_step(x: np.ndarray, P: np.ndarray, gyro_rad_s: tuple[float, float, float], dt_s: float,
-                  cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+                  cfg: EstimatorConfig, vel: tuple[float, float] | None = None,
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
     """The estimator's prediction: :func:`_predict_kernel` with the configuration's noise densities (cached);
-    ``x``/``P`` float64 arrays, gyro and ``dt_s`` floats. Returns ``(x_pred, P_pred, F, rate_roll_rad_s,
-    rate_pitch_rad_s)``."""
+    ``x``/``P`` float64 arrays, gyro and ``dt_s`` floats, ``vel`` None or ``(f_y, u)`` floats. Returns ``(x_pred,
+    P_pred, F, rate_roll_rad_s, rate_pitch_rad_s)``."""
     global _Q_CACHE
     q = _Q_CACHE
     if q[0] is not cfg:
         q = _Q_CACHE = (cfg, cfg.imu.gyro_noise_rad_s_rthz**2 + cfg.attitude_process_rad_s_rthz**2,
-                        cfg.imu.gyro_bias_rw_rad_s2_rthz**2, cfg.imu.gyro_scale_noise_rthz**2)
-    return _predict_kernel(x, P, gyro_rad_s[0], gyro_rad_s[1], gyro_rad_s[2], dt_s, q[1], q[2], q[3])
+                        cfg.imu.gyro_bias_rw_rad_s2_rthz**2, cfg.imu.gyro_scale_noise_rthz**2,
+                        cfg.nhc.accel_noise_m_s2_rthz**2, cfg.nhc.velocity_sigma0_m_s**2,
+                        cfg.nhc.accel_bias_rw_m_s2_rts**2)
+    if vel is None:
+        return _predict_kernel(x, P, gyro_rad_s[0], gyro_rad_s[1], gyro_rad_s[2], dt_s, q[1], q[2], q[3], 0.0, 0.0,
+                               False, q[4], q[5], q[6])
+    return _predict_kernel(x, P, gyro_rad_s[0], gyro_rad_s[1], gyro_rad_s[2], dt_s, q[1], q[2], q[3], vel[0], vel[1],
+                           True, q[4], q[5], q[6])
 
 
 def update(x: np.ndarray, P: np.ndarray, innov: np.ndarray, H: np.ndarray, R: np.ndarray,

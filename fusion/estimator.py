@@ -53,6 +53,7 @@ from fusion import ekf
 from fusion.config import EstimatorConfig
 from fusion.conventions import GRAVITY_M_S2, NS_PER_S, roll_pitch_from_accel, wrap_angle_rad
 from fusion.models import (
+    BAY,
     BX,
     BY,
     BZ,
@@ -60,9 +61,12 @@ from fusion.models import (
     N_STATE,
     PITCH,
     ROLL,
+    VY,
     C,
+    accel_pitch,
     accel_tilt,
     accel_tilt_lowpassed,
+    nhc,
     tilt_jacobian,
     vision_pitch,
     vision_roll,
@@ -259,6 +263,10 @@ class Counters(NamedTuple):
     """Steps whose covariance had to be made positive definite again (eigenvalues floored) or re-initialised."""
     accel_relevels: int = 0
     """Times the attitude variance was inflated after ``accel.relevel_after_rejections`` gated-out updates."""
+    nhc_fused: int = 0
+    """Non-holonomic constraint updates (``v_y = 0``, :class:`fusion.config.NhcUpdate`) applied ..."""
+    nhc_rejected_gate: int = 0
+    """... and rejected by their chi-square gate."""
 
 
 _COUNTER_NAMES = Counters._fields
@@ -331,7 +339,8 @@ class _Step:
     """One filter step's inputs and (after running) its posterior."""
 
     __slots__ = ("idx", "t_ns", "dt_s", "gyro", "extra_var", "accel", "zupt", "visions", "x", "P",
-                 "x_pred", "P_pred", "F", "flags", "rate_roll", "rate_pitch", "accel_gated_innov2", "psi_raw")
+                 "x_pred", "P_pred", "F", "flags", "rate_roll", "rate_pitch", "accel_gated_innov2", "psi_raw", "vel",
+                 "nhc", "pitch_only")
 
     def __init__(self, idx: int, t_ns: int, dt_s: float, gyro: tuple[float, float, float]) -> None:
         self.idx, self.t_ns, self.dt_s, self.gyro = idx, t_ns, dt_s, gyro
@@ -346,6 +355,11 @@ class _Step:
         self.accel_gated_innov2 = 0.0  # squared tilt innovation when the accelerometer update was gated out
         # raw-gyro heading (no bias removed) at the step's start and end, and its epoch (see _heading_pair)
         self.psi_raw: tuple[float, float, int] | None = None
+        # the lateral velocity's inputs (lever-arm compensated mean f_y m/s^2, odometry speed m/s) while the
+        # non-holonomic constraint is active, else None; a v_y = 0 update in this step; the window's pitch only
+        self.vel: tuple[float, float] | None = None
+        self.nhc = False
+        self.pitch_only = False
 
 
 def initial_state(roll_rad: float, pitch_rad: float, cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -356,7 +370,37 @@ def initial_state(roll_rad: float, pitch_rad: float, cfg: EstimatorConfig) -> tu
     P[ROLL, ROLL] = P[PITCH, PITCH] = cfg.attitude_sigma0_rad**2
     P[BX, BX] = P[BY, BY] = P[BZ, BZ] = cfg.imu.gyro_bias_sigma0_rad_s**2
     P[C, C] = P[CP, CP] = cfg.vision.offset_sigma0_rad**2
+    P[VY, VY] = cfg.nhc.velocity_sigma0_m_s**2
+    calibrated = any(cfg.imu.accel_bias_m_s2)
+    P[BAY, BAY] = (cfg.nhc.accel_bias_calibrated_sigma_m_s2 if calibrated else cfg.nhc.accel_bias_sigma0_m_s2) ** 2
     return x, P
+
+
+def levelled_covariance(P: np.ndarray, T_s: float, cfg: EstimatorConfig) -> np.ndarray:
+    """The levelling's roll covariance from its physics, for a start with the non-holonomic constraint active (a copy
+    of ``P`` from :func:`initial_state`). The levelled roll errs by ``b_x T/2`` (the raw gyro, bias unknown, moves the
+    mean attitude to the end), ``b_ay / g`` (the accelerometer's y bias) and ``(v_y(T) - v_y(0)) / (g T)`` (the mean
+    specific force of a chassis whose lateral vibration velocity changed), each a known function of a state's error
+    at the start (``v_y = 0`` at ``T``): roll variance ``(s_bg T/2)^2 + (s_ba/g)^2 + 2 (s_v/(g T))^2`` with
+    ``cov(roll, b_x) = -s_bg^2 T/2``, ``cov(roll, b_ay) = -s_ba^2/g``, ``cov(roll, v_y) = -s_v^2/(g T)`` (``s_bg``
+    ``imu.gyro_bias_sigma0_rad_s``, ``s_ba`` the bias state's prior, ``s_v`` ``nhc.sigma_m_s``). The generic
+    ``attitude_sigma0_rad`` (1.34 deg) is wider than this (0.5 deg at the defaults): with it the constraint's first
+    updates took the first fractions of a second's velocity as the roll, so a single sample mattered twice as much
+    as in the levelling. Pitch keeps ``attitude_sigma0_rad`` (the x bias is not a state)."""
+    P = P.copy()
+    sbg2 = P[BX, BX]
+    sba2 = P[BAY, BAY]
+    sv2 = cfg.nhc.sigma_m_s**2
+    g = GRAVITY_M_S2
+    T = max(T_s, cfg.accel.period_s)
+    half = 0.5 * T
+    P[ROLL, :] = 0.0
+    P[:, ROLL] = 0.0
+    P[ROLL, ROLL] = sbg2 * half * half + sba2 / (g * g) + 2.0 * sv2 / (g * g * T * T)
+    P[ROLL, BX] = P[BX, ROLL] = -sbg2 * half
+    P[ROLL, BAY] = P[BAY, ROLL] = -sba2 / g
+    P[ROLL, VY] = P[VY, ROLL] = -sv2 / (g * T)
+    return P
 
 
 def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
@@ -364,8 +408,9 @@ def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
     """Run one filter step (pure apart from writing results into ``step``): predict, then zero-rate,
     accelerometer and vision updates. ``count`` (first run only) receives counter increments."""
     # = ekf.predict (the same kernel), plus the step's roll/pitch rates
-    x_pred, P_pred, F, step.rate_roll, step.rate_pitch = ekf._predict_step(x, P, step.gyro, step.dt_s, cfg)
-    if step.extra_var == 0.0 and step.zupt is None and step.accel is None and not step.visions:
+    x_pred, P_pred, F, step.rate_roll, step.rate_pitch = ekf._predict_step(x, P, step.gyro, step.dt_s, cfg,
+                                                                            step.vel)
+    if step.extra_var == 0.0 and step.zupt is None and step.accel is None and not step.visions and not step.nhc:
         # prediction only (most steps): nothing below applies; the prediction of an SPD P is SPD
         step.x_pred, step.P_pred, step.F = x_pred, P_pred, F
         step.x, step.P = x_pred, P_pred
@@ -401,7 +446,32 @@ def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
         flags |= FLAG_STANDSTILL
         if count is not None:
             count["zero_rate_updates" if math.isfinite(nis_z) else "numeric_rejected"] += 1
-    if step.accel is not None:
+    if step.nhc:
+        # non-holonomic constraint: base_link's lateral velocity is zero (the vibration velocity is its noise)
+        r_nhc = cfg.nhc.sigma_m_s**2
+        y, H = nhc(xs)
+        S = float(Ps[VY, VY]) + r_nhc
+        if S > 0.0 and float(y[0]) ** 2 / S <= cfg.nhc.gate_chi2:
+            xs, Ps, nis_n = ekf.update(xs, Ps, y, H, np.array([[r_nhc]]))
+            if count is not None:
+                count["nhc_fused" if math.isfinite(nis_n) else "numeric_rejected"] += 1
+        elif count is not None:
+            count["nhc_rejected_gate"] += 1
+    if step.accel is not None and step.pitch_only:
+        # the window's pitch alone (its roll is the constraint's: the same specific force)
+        f, sigma, _ = step.accel
+        y, H = accel_pitch(xs, f)
+        S = float(Ps[PITCH, PITCH]) + sigma * sigma
+        if S > 0.0 and float(y[0]) ** 2 / S <= cfg.nhc.gate_chi2:
+            xs, Ps, nis_u = ekf.update(xs, Ps, y, H, np.array([[sigma * sigma]]))
+            if count is not None:
+                count["accel_fused" if math.isfinite(nis_u) else "numeric_rejected"] += 1
+        else:
+            flags |= FLAG_ACCEL_REJECTED
+            step.accel_gated_innov2 = float(y[0]) ** 2
+            if count is not None:
+                count["accel_rejected_gate"] += 1
+    elif step.accel is not None:
         f, sigma, J_bias = step.accel
         if J_bias is None:
             y, _ = accel_tilt(xs, f)
@@ -543,6 +613,17 @@ class Estimator:
                          ("vision.yaw_sigma_rad", cfg.vision.yaw_sigma_rad)):
             if not (math.isfinite(val) and val >= 0.0):  # (a negative weight can make a sigma 0 or negative)
                 raise ValueError(f"estimator.{key}: {val!r} is not a finite number >= 0")
+        for key, val in (("nhc.sigma_m_s", cfg.nhc.sigma_m_s), ("nhc.velocity_sigma0_m_s", cfg.nhc.velocity_sigma0_m_s),
+                         ("nhc.accel_bias_sigma0_m_s2", cfg.nhc.accel_bias_sigma0_m_s2),
+                         ("nhc.accel_bias_calibrated_sigma_m_s2", cfg.nhc.accel_bias_calibrated_sigma_m_s2)):
+            if not (math.isfinite(val) and val > 0.0):
+                raise ValueError(f"estimator.{key}: {val!r} is not a finite number > 0")
+        for key, val in (("nhc.accel_noise_m_s2_rthz", cfg.nhc.accel_noise_m_s2_rthz),
+                         ("nhc.accel_bias_rw_m_s2_rts", cfg.nhc.accel_bias_rw_m_s2_rts)):
+            if not (math.isfinite(val) and val >= 0.0):
+                raise ValueError(f"estimator.{key}: {val!r} is not a finite number >= 0")
+        self._nhc_on = self.use_accel and cfg.nhc.enabled
+        self._odom_age_ns = int(round(cfg.accel.odom_max_age_s * NS_PER_S))
         self._lp_on = cfg.accel.lowpass_tau_s > 0.0 and mode != "never"
         self._lp_always = mode == "always" and self._lp_on
         self._lp_fill = max(math.ceil(cfg.accel.lowpass_tau_s / max(cfg.accel.period_s, 1e-9)), 1)
@@ -601,6 +682,7 @@ class Estimator:
         self._raw_last: tuple[float, ...] | None = None  # the sample at _t_last_ns as given (gyro, accel)
         self._bridge_n = 0  # samples rejected since the last accepted one (see _bridge)
         self._acc_g_start = (0.0, 0.0, 0.0)
+        self._g_step_end = (0.0, 0.0, 0.0)  # mean gyro rate of the last step (the lateral velocity's lever arm)
         self._init_theta = [0.0, 0.0, 0.0, 0.0]  # integral of p, q; sums of those integrals
         self._acc_t_ns = 0
         self._lp_reset()
@@ -847,11 +929,14 @@ class Estimator:
         roll0 += th[0] - th[2] / n
         pitch0 += th[1] - th[3] / n
         self._x, self._P = initial_state(roll0, pitch0, self.cfg)
+        od = self._odom
+        if self._nhc_on and not self._lp_always and od is not None and abs(t_ns - od[0]) <= self._odom_age_ns:
+            self._P = levelled_covariance(self._P, T_s, self.cfg)
         self._initialising = False
         self._t_step_start_ns = t_ns
         self._t_step_end_ns = t_ns + self._period_ns
         self._acc_t_ns = t_ns
-        self._acc_g_start = self._g_last
+        self._acc_g_start = self._g_step_end = self._g_last
         return self._emit_initial(t_ns)
 
     def _emit_initial(self, t_ns: int) -> EstimatorState:
@@ -890,7 +975,7 @@ class Estimator:
         self._acc_t_ns = t_ns
         self._lp_reset()  # the rotation across the gap is unknown: the low-passed gravity is lost
         self._g_last = (gx, gy, gz)
-        self._acc_g_start = self._g_last
+        self._acc_g_start = self._g_step_end = self._g_last
         if self._band_s is not None:
             self._band_s[:] = 0.0
         out2 = self._finish_step(step, band=False)
@@ -915,6 +1000,12 @@ class Estimator:
         if self._next_extra_var > 0.0:
             step.extra_var = self._next_extra_var
             self._next_extra_var = 0.0
+        if self._nhc_on:
+            od = self._odom
+            if (od is not None and abs(t_ns - od[0]) <= self._odom_age_ns and not self._lp_mode
+                    and not self._lp_always):
+                step.vel = self._lateral_force(gyro, inv, od[1])
+            self._g_step_end = gyro
         if self.use_accel:
             w = self._acc_window
             # the window mean of the specific force is taken in the body frame of the window's end: each
@@ -988,6 +1079,23 @@ class Estimator:
         assert out is not None
         return out
 
+    def _lateral_force(self, gyro: tuple[float, float, float], inv: float, u: float) -> tuple[float, float]:
+        """``(f_y, u)`` of the step ending now for the lateral velocity (:func:`fusion.ekf.transition`): the mean
+        lateral specific force, compensated to base_link (``alpha x r`` with the angular acceleration from the mean
+        rates of this step and the last, in which the bias cancels and whose sum over steps telescopes: the state is
+        then base_link's velocity plus ``(omega - mean omega) x r``, the engine vibration's lever velocity, a few
+        mm/s, inside the constraint's sigma; a single gyro sample, its white noise or a bridged stand-in, moves it by a
+        quarter at 200 Hz; ``omega x (omega x r)`` with the step's bias-corrected mean rate), and the speed ``u``."""
+        fy = self._say * inv
+        if self._has_lever:
+            rx, ry, rz = self._lever
+            g0, g1 = self._g_step_end, gyro
+            ax, az = (g1[0] - g0[0]) * inv, (g1[2] - g0[2]) * inv
+            b = self._bias
+            ox, oy, oz = gyro[0] - b[0], gyro[1] - b[1], gyro[2] - b[2]
+            fy -= az * rx - ax * rz + oy * (ox * rx + oy * ry + oz * rz) - ry * (ox * ox + oy * oy + oz * oz)
+        return fy, u
+
     def _lp_start(self, f: tuple[float, float, float]) -> list[tuple[tuple[float, float, float], tuple[float, ...]]]:
         """Both low-passes in the steady state of a constant input ``f`` (zero bias sensitivity):
         [first-order output, Butterworth s1, s2, Butterworth output], each (vector, D)."""
@@ -1060,6 +1168,9 @@ class Estimator:
         if (zr.enabled and w[7] <= zr.gyro_max_rad_s and win_norm_dev <= zr.accel_dev_max_m_s2
                 and (not speed_known or abs(od[1]) <= zr.speed_max_m_s)):  # type: ignore[index]
             step.zupt = (w[3] / T, w[4] / T, w[5] / T)
+        if step.vel is not None:  # the constraint is active: v_y = 0 at the window's end, the window's pitch only
+            step.nhc = True
+            step.pitch_only = True
         # the window path's hard gates (also the evidence for the automatic low-pass mode)
         win_reject = None
         if win_norm_dev > cfg.norm_gate_m_s2:
@@ -1084,6 +1195,7 @@ class Estimator:
                 self._lp = None
             use_lp = self._lp_mode
         if use_lp and self._lp_n >= self._lp_fill:
+            step.pitch_only = False  # (the window when the low-pass path takes over: its measurement is 2-dof)
             self._lp_measurement(step, speed_known)
             return
         # (while the low-pass is filling after a start, reset or gap, the window path measures)

@@ -1,6 +1,6 @@
 """Measurement models of the attitude EKF: pure functions returning ``(innovation, H)``.
 
-State vector (indices below): ``x = [roll, pitch, b_x, b_y, b_z, c, c_p]``
+State vector (indices below): ``x = [roll, pitch, b_x, b_y, b_z, c, c_p, v_y, b_ay]``
 
 * ``roll``, ``pitch`` (rad): the *instantaneous* attitude of base_link (with vibration), Z-Y-X Euler angles
   of :mod:`fusion.conventions`; the vibration-free attitude is this minus the band model's vibration angle.
@@ -18,6 +18,15 @@ State vector (indices below): ``x = [roll, pitch, b_x, b_y, b_z, c, c_p]``
   ``c_p`` is needed for ``c`` even when the chain's pitch is not fused (``vision.use_pitch``). Pitch also
   matters for roll directly: in a headland turn the yaw rate couples a pitch error into the roll rate
   (``r tan(pitch)``).
+* ``v_y`` (m/s): lateral velocity of base_link in its body frame, integrated from the specific force while odometry
+  gives the speed, and measured as zero (non-holonomic constraint, :class:`fusion.config.NhcUpdate`): the
+  accelerometer's roll information without the window mean's vibration error (see :func:`fusion.ekf.transition`).
+  Without odometry it is held at zero, uncorrelated (inactive).
+* ``b_ay`` (m/s^2): the accelerometer's bias along body y (after any calibrated bias was subtracted), in the
+  lateral velocity's propagation. On a straight drive it is indistinguishable from roll (``b_ay / g`` rad), so it
+  keeps the roll sigma honest; through a turn the vision chain's world-fixed level error and this body-fixed bias
+  separate, and the turn calibrates it. A random constant with a small random walk; it enters nothing while the
+  constraint is inactive (the window path does not model it).
 """
 
 from __future__ import annotations
@@ -28,10 +37,10 @@ import numpy as np
 
 from fusion.conventions import roll_pitch_from_accel, wrap_angle_rad
 
-ROLL, PITCH, BX, BY, BZ, C, CP = range(7)
-N_STATE = 7
+ROLL, PITCH, BX, BY, BZ, C, CP, VY, BAY = range(9)
+N_STATE = 9
 STATE_NAMES = ("roll_rad", "pitch_rad", "bias_x_rad_s", "bias_y_rad_s", "bias_z_rad_s", "vision_offset_rad",
-               "vision_pitch_offset_rad")
+               "vision_pitch_offset_rad", "lateral_velocity_m_s", "accel_bias_y_m_s2")
 
 _H_ACCEL = np.zeros((2, N_STATE))
 _H_ACCEL[0, ROLL] = 1.0
@@ -48,6 +57,14 @@ _H_VISION_PITCH[0, PITCH] = 1.0
 _H_VISION_PITCH[0, CP] = 1.0
 _H_VISION_PITCH.setflags(write=False)
 
+_H_ACCEL_PITCH = np.zeros((1, N_STATE))
+_H_ACCEL_PITCH[0, PITCH] = 1.0
+_H_ACCEL_PITCH.setflags(write=False)
+
+_H_NHC = np.zeros((1, N_STATE))
+_H_NHC[0, VY] = 1.0
+_H_NHC.setflags(write=False)
+
 _H_ZERO_RATE = np.zeros((3, N_STATE))
 _H_ZERO_RATE[0, BX] = _H_ZERO_RATE[1, BY] = _H_ZERO_RATE[2, BZ] = 1.0
 _H_ZERO_RATE.setflags(write=False)
@@ -61,11 +78,24 @@ def h_accel(x: np.ndarray) -> np.ndarray:
 def accel_tilt(x: np.ndarray, f_body_m_s2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Accelerometer tilt: the roll and pitch of the (compensated) mean specific force against the state.
 
-    Innovation is wrapped to (-pi, pi]; ``H`` is (2, 6).
+    Innovation is wrapped to (-pi, pi]; ``H`` is (2, N_STATE).
     """
     roll_m, pitch_m = roll_pitch_from_accel(f_body_m_s2)
     innov = np.array([wrap_angle_rad(roll_m - x[ROLL]), wrap_angle_rad(pitch_m - x[PITCH])])
     return innov, _H_ACCEL
+
+
+def accel_pitch(x: np.ndarray, f_body_m_s2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pitch of :func:`accel_tilt` alone (its roll is the constraint's while :func:`nhc` is active);
+    innovation (1,), ``H`` (1, N_STATE)."""
+    _, pitch_m = roll_pitch_from_accel(f_body_m_s2)
+    return np.array([wrap_angle_rad(pitch_m - x[PITCH])]), _H_ACCEL_PITCH
+
+
+def nhc(x: np.ndarray, v_y_meas_m_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Non-holonomic constraint: base_link's lateral velocity ``v_y`` is measured (as zero); innovation (1,),
+    ``H`` (1, N_STATE)."""
+    return np.array([v_y_meas_m_s - x[VY]]), _H_NHC
 
 
 def tilt_jacobian(f_body_m_s2: tuple[float, float, float]) -> tuple[tuple[float, float, float],
@@ -85,7 +115,7 @@ def accel_tilt_lowpassed(x: np.ndarray, f_body_m_s2: np.ndarray, J_bias: np.ndar
     The low-passed vector was rotated with the estimated gyro bias, so its tilt depends on the true bias:
     ``z = (roll, pitch) + J_bias (b - b_hat)`` with ``J_bias`` (2, 3) the tilt's sensitivity to the bias that
     propagated it (see the estimator). At the linearisation point ``b = b_hat`` the innovation is that of
-    :func:`accel_tilt`; ``H`` (2, 7) has ``J_bias`` in the bias columns (the bias is observable through it
+    :func:`accel_tilt`; ``H`` (2, N_STATE) has ``J_bias`` in the bias columns (the bias is observable through it
     without a lag of the low-pass's time constant).
     """
     innov, _ = accel_tilt(x, f_body_m_s2)
@@ -102,12 +132,12 @@ def h_vision(x: np.ndarray) -> np.ndarray:
 
 
 def vision_roll(x: np.ndarray, roll_meas_rad: float) -> tuple[np.ndarray, np.ndarray]:
-    """Vision chain roll: ``z = roll + c``; innovation (1,), ``H`` (1, 6)."""
+    """Vision chain roll: ``z = roll + c``; innovation (1,), ``H`` (1, N_STATE)."""
     return np.array([wrap_angle_rad(roll_meas_rad - x[ROLL] - x[C])]), _H_VISION
 
 
 def vision_pitch(x: np.ndarray, pitch_meas_rad: float) -> tuple[np.ndarray, np.ndarray]:
-    """Vision chain pitch: ``z = pitch + c_p``; innovation (1,), ``H`` (1, 7)."""
+    """Vision chain pitch: ``z = pitch + c_p``; innovation (1,), ``H`` (1, N_STATE)."""
     return np.array([wrap_angle_rad(pitch_meas_rad - x[PITCH] - x[CP])]), _H_VISION_PITCH
 
 
@@ -117,7 +147,7 @@ def h_zero_rate(x: np.ndarray) -> np.ndarray:
 
 
 def zero_rate(x: np.ndarray, gyro_mean_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-rate update at standstill: the mean body rate is the bias; innovation (3,), ``H`` (3, 6)."""
+    """Zero-rate update at standstill: the mean body rate is the bias; innovation (3,), ``H`` (3, N_STATE)."""
     g = np.asarray(gyro_mean_rad_s, dtype=float)
     return g - h_zero_rate(x), _H_ZERO_RATE
 

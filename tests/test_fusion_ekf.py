@@ -29,23 +29,59 @@ def _rand_state(rng: np.random.Generator) -> np.ndarray:
     x[models.BX:models.BZ + 1] = rng.uniform(-0.01, 0.01, 3)
     x[models.C] = rng.uniform(-0.05, 0.05)
     x[models.CP] = rng.uniform(-0.05, 0.05)
+    x[models.VY] = rng.uniform(-0.1, 0.1)
+    x[models.BAY] = rng.uniform(-0.05, 0.05)
     return x
 
 
-def test_transition_jacobian_matches_finite_differences() -> None:
+@pytest.mark.parametrize("active", [False, True])
+def test_transition_jacobian_matches_finite_differences(active: bool) -> None:
+    """Also with the lateral velocity integrated (``vel = (f_y, u)``: the non-holonomic constraint active)."""
     rng = np.random.default_rng(RNG_SEED)
     for _ in range(50):
         x = _rand_state(rng)
         gyro = tuple(rng.uniform(-0.8, 0.8, 3))  # includes yaw rates of 20-45 deg/s
+        vel = (float(rng.normal(0.0, 1.0)), float(rng.uniform(-3.0, 3.0))) if active else None
         dt = 0.02
-        _, F = ekf.transition(x, gyro, dt)
+        _, F = ekf.transition(x, gyro, dt, vel)
         eps = 1e-6
         F_num = np.zeros_like(F)
         for j in range(models.N_STATE):
             d = np.zeros(models.N_STATE)
             d[j] = eps
-            F_num[:, j] = (ekf.transition(x + d, gyro, dt)[0] - ekf.transition(x - d, gyro, dt)[0]) / (2 * eps)
+            xp, xm = ekf.transition(x + d, gyro, dt, vel)[0], ekf.transition(x - d, gyro, dt, vel)[0]
+            F_num[:, j] = (xp - xm) / (2 * eps)
         assert np.max(np.abs(F - F_num)) < JAC_TOL
+        if active:
+            assert F[models.VY, models.ROLL] != 0.0 and F[models.VY, models.VY] == 1.0
+            assert F[models.VY, models.BAY] == -dt
+        else:
+            assert not F[models.VY].any()
+
+
+def test_lateral_velocity_integrates_the_specific_force() -> None:
+    """Level-ruler physics of the lateral velocity: a body rolled by ``phi`` at rest reads ``f_y = g sin(phi)``
+    and its v_y stays 0; a roll error ``e`` makes it grow as ``g e t``; turning at rate r with speed u needs the
+    centripetal ``f_y = r u`` to keep v_y at 0."""
+    from fusion.conventions import GRAVITY_M_S2
+
+    phi, e, r, u, dt = math.radians(3.0), math.radians(0.5), 0.3, 2.0, 0.02
+    x = np.zeros(models.N_STATE)
+    x[models.ROLL] = phi
+    for _ in range(50):
+        x, _ = ekf.transition(x, (0.0, 0.0, 0.0), dt, (GRAVITY_M_S2 * math.sin(phi), 0.0))
+    assert x[models.VY] == pytest.approx(0.0, abs=1e-12)
+    x = np.zeros(models.N_STATE)
+    x[models.ROLL] = phi - e
+    for _ in range(50):  # 1 s
+        x, _ = ekf.transition(x, (0.0, 0.0, 0.0), dt, (GRAVITY_M_S2 * math.sin(phi), 0.0))
+    assert x[models.VY] == pytest.approx(GRAVITY_M_S2 * (math.sin(phi) - math.sin(phi - e)), rel=1e-9)
+    x = np.zeros(models.N_STATE)
+    x[models.BZ] = 0.01
+    for _ in range(10):
+        x, _ = ekf.transition(x, (0.0, 0.0, r + 0.01), dt, (r * u, u))
+        x[models.ROLL] = x[models.PITCH] = 0.0  # (the turn's own kinematics are tested above)
+    assert x[models.VY] == pytest.approx(0.0, abs=1e-12)
 
 
 def test_chain_offsets_rotate_with_the_heading() -> None:
@@ -68,6 +104,7 @@ def test_chain_offsets_rotate_with_the_heading() -> None:
 
 @pytest.mark.parametrize("model,arg", [(models.accel_tilt, np.array([0.3, -0.8, 9.7])),
                                        (models.vision_roll, 0.12), (models.vision_pitch, -0.03),
+                                       (models.accel_pitch, np.array([0.3, -0.8, 9.7])), (models.nhc, 0.0),
                                        (models.zero_rate, np.array([0.01, -0.02, 0.005]))])
 def test_measurement_jacobians_match_finite_differences(model, arg) -> None:  # type: ignore[no-untyped-def]
     rng = np.random.default_rng(RNG_SEED)
@@ -140,15 +177,16 @@ def test_core_equals_filterpy_kalman_filter() -> None:
     rng = np.random.default_rng(RNG_SEED)
     cfg = EstimatorConfig()
     x = _rand_state(rng)
-    P = np.diag([0.01, 0.01, 1e-4, 1e-4, 1e-4, 0.003, 0.003])
+    P = np.diag([0.01, 0.01, 1e-4, 1e-4, 1e-4, 0.003, 0.003, 0.01, 1e-3])
     kf = KalmanFilter(dim_x=models.N_STATE, dim_z=2)
     kf.x = x.reshape(-1, 1).copy()
     kf.P = P.copy()
     for k in range(200):
         gyro = tuple(rng.normal(0, 0.2, 3))
         dt = 0.02
-        x_new, P_new, F = ekf.predict(x, P, gyro, dt, cfg)
-        Q = ekf.process_noise(x, dt, cfg)
+        vel = (float(rng.normal(0.0, 0.5)), 2.0) if k >= 100 else None  # the lateral velocity inactive, then active
+        x_new, P_new, F = ekf.predict(x, P, gyro, dt, cfg, vel)
+        Q = ekf.process_noise(x, dt, cfg, active=vel is not None)
         kf.F, kf.Q = F, Q
         kf.B = np.eye(models.N_STATE)
         kf.predict(u=(x_new - F @ x).reshape(-1, 1))
@@ -164,13 +202,20 @@ def test_core_equals_filterpy_kalman_filter() -> None:
             assert kf.x.shape == (models.N_STATE, 1)
             assert np.max(np.abs(kf.x.ravel() - x)) < FILTERPY_TOL
             assert np.max(np.abs(kf.P - P)) < FILTERPY_TOL
+        if k % 5 == 2 and vel is not None:
+            y, H = models.nhc(x)
+            R = np.array([[0.05**2]])
+            x, P, _ = ekf.update(x, P, y, H, R)
+            kf.update((y + H @ kf.x.ravel()).reshape(1, 1), R=R, H=H)
+            assert np.max(np.abs(kf.x.ravel() - x)) < FILTERPY_TOL
+            assert np.max(np.abs(kf.P - P)) < FILTERPY_TOL
 
 
 def test_joseph_update_keeps_P_symmetric_positive_definite() -> None:
     rng = np.random.default_rng(RNG_SEED)
     cfg = EstimatorConfig()
     x = _rand_state(rng)
-    P = np.diag([1e-2, 1e-2, 1e-4, 1e-4, 1e-4, 1e-2, 1e-2])
+    P = np.diag([1e-2, 1e-2, 1e-4, 1e-4, 1e-4, 1e-2, 1e-2, 1e-2, 1e-3])
     for _ in range(2000):
         x, P, _ = ekf.predict(x, P, tuple(rng.normal(0, 0.3, 3)), 0.02, cfg)
         # nearly noise-free measurements are where the simple (I - KH) P form loses symmetry/PD

@@ -13,7 +13,7 @@ import pytest
 from scipy.stats import chi2
 
 from fusion import ekf, models
-from fusion.config import AccelUpdate, EstimatorConfig, Vibration, VisionUpdate
+from fusion.config import AccelUpdate, EstimatorConfig, NhcUpdate, Vibration, VisionUpdate
 from fusion.conventions import gravity_dir_body
 from fusion.estimator import FLAG_GAP, FLAG_INITIALISING, FLAG_INPUT_REJECTED, Estimator
 from fusion.offline import ImuArrays, interp_at, run_all, run_filter, synthetic_scenario
@@ -51,8 +51,15 @@ MATCHED_ACCEL_SIGMA_RAD = math.radians(0.059)
 """The window measurement's roll error on other seeds (200-215, 704 windows: rms 0.059 deg, also after dividing by
 each window's norm-deviation inflation, mean 1.003), measured at the window end against the true instantaneous
 roll."""
+MATCHED_NHC = NhcUpdate(sigma_m_s=0.005, accel_noise_m_s2_rthz=0.05 / math.sqrt(200.0), accel_bias_sigma0_m_s2=0.001,
+                        accel_bias_rw_m_s2_rts=0.0)
+"""The non-holonomic constraint matched to ``synthetic_scenario``: no lateral translation (its true body-frame lateral
+velocity is ``u sin(pitch) sin(roll)``, under 1e-3 m/s; 0.005 also covers the Euler step's gravity at the step start)
+and its accelerometer's white noise (0.05 m/s^2 per sample at 200 Hz) without a bias (prior 0.001 m/s^2, no random
+walk). The defaults (0.05 m/s, 0.02) are for a real
+chassis' lateral vibration: here they are conservative (NEES 1.09, below the bound)."""
 MATCHED_CFG = EstimatorConfig(imu=ImuNoise(gyro_noise_rad_s_rthz=0.002, gyro_bias_sigma0_rad_s=math.radians(0.25)),
-                              accel=AccelUpdate(sigma_rad=MATCHED_ACCEL_SIGMA_RAD),
+                              accel=AccelUpdate(sigma_rad=MATCHED_ACCEL_SIGMA_RAD), nhc=MATCHED_NHC,
                               attitude_process_rad_s_rthz=0.0)  # imufusion untuned: 3.3 deg on trial 07 (data README)
 
 

@@ -55,12 +55,13 @@ def _assert_same(a: object, b: object) -> None:
 def test_predict_kernel_equals_the_matrix_form() -> None:
     rng = np.random.default_rng(RNG_SEED)
     cfg = EstimatorConfig()
-    for _ in range(200):
+    for k in range(200):
         x, P = _rand_state(rng), _rand_spd(rng)
         gyro = tuple(rng.normal(0.0, 0.5, 3).tolist())
         dt = float(rng.uniform(0.005, 0.05))
-        xp, Pp, F = ekf.predict(x, P, gyro, dt, cfg)
-        xt, Ft = ekf.transition(x, gyro, dt)
+        vel = (float(rng.normal(0.0, 1.0)), float(rng.uniform(0.0, 3.0))) if k % 2 else None
+        xp, Pp, F = ekf.predict(x, P, gyro, dt, cfg, vel)
+        xt, Ft = ekf.transition(x, gyro, dt, vel)
         np.testing.assert_array_equal(xp, xt)
         np.testing.assert_array_equal(F, Ft)
         # the sparsity the written-out product relies on: bias rows identity, roll/pitch rows zero beyond the
@@ -69,9 +70,9 @@ def test_predict_kernel_equals_the_matrix_form() -> None:
         assert np.array_equal(F[models.BX:models.BZ + 1], eye[models.BX:models.BZ + 1])
         assert not F[:2, models.BZ + 1:].any() and not F[models.C:, models.BX].any()
         assert F[models.C:, models.ROLL].any() and F[models.C, models.CP] != 0.0  # the rotation is there
-        ref = F @ P @ F.T + ekf.process_noise(x, dt, cfg, gyro)
+        ref = F @ P @ F.T + ekf.process_noise(x, dt, cfg, gyro, active=vel is not None)
         np.testing.assert_allclose(Pp, ref, rtol=0.0, atol=FAST_TOL)
-        _, _, _, rate_r, rate_p = ekf._predict_step(x, P, gyro, dt, cfg)
+        _, _, _, rate_r, rate_p = ekf._predict_step(x, P, gyro, dt, cfg, vel)
         assert rate_r == (xp[models.ROLL] - x[models.ROLL]) / dt and rate_p == (xp[models.PITCH] - x[models.PITCH]) / dt
 
 
@@ -83,10 +84,12 @@ def test_compiled_kernels_equal_their_source() -> None:
         x, P = _rand_state(rng), _rand_spd(rng)
         g = rng.normal(0.0, 0.5, 3).tolist()
         dt = float(rng.uniform(0.005, 0.05))
-        args = (x, *g, dt)
-        _assert_same(ekf._transition_kernel(*args), ekf._transition_kernel.py_func(*args))
-        args = (x, P, *g, dt, 1e-6, 1e-9, 1e-5)
-        _assert_same(ekf._predict_kernel(*args), ekf._predict_kernel.py_func(*args))
+        for vel in (False, True):
+            fy, u = float(rng.normal(0.0, 1.0)), float(rng.uniform(0.0, 3.0))
+            args = (x, *g, dt, fy, u, vel)
+            _assert_same(ekf._transition_kernel(*args), ekf._transition_kernel.py_func(*args))
+            args = (x, P, *g, dt, 1e-6, 1e-9, 1e-5, fy, u, vel, 4e-4, 1e-2, 1e-8)
+            _assert_same(ekf._predict_kernel(*args), ekf._predict_kernel.py_func(*args))
         y0, y1, var = *rng.normal(0.0, 0.02, 2).tolist(), float(rng.uniform(1e-6, 1e-2))
         _assert_same(ekf._update_roll_pitch(x, P, y0, y1, var), ekf._update_roll_pitch.py_func(x, P, y0, y1, var))
         s1 = rng.normal(0.0, 0.01, (band.n + 1, 2))
