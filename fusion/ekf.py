@@ -432,6 +432,43 @@ def _update_roll_pitch(x: np.ndarray, P: np.ndarray, y0: float, y1: float, var_r
     return xn, Pn, y0 * (i00 * y0 + i10 * y1) + y1 * (i01 * y0 + i11 * y1)
 
 
+@compiled
+def _update_unit(x: np.ndarray, P: np.ndarray, i: int, y: float, var: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """:func:`update` for a 1-dof measurement of state ``i`` alone (``H = e_i``, ``R = var``; the non-holonomic
+    constraint's ``v_y = 0`` and the window's pitch while it is active): the same Joseph-form update written out for
+    that ``H`` (a compiled kernel; equal to :func:`update` up to rounding order). Same contract: ``(x, P, nan)``
+    (the same objects) when ``S`` is not positive or anything is not finite."""
+    S = P[i, i] + var
+    if not (S > 0.0 and math.isfinite(S + y)):
+        return x, P, math.nan
+    n = P.shape[0]
+    K = np.empty(n)
+    xn = np.empty(n)
+    for k in range(n):
+        K[k] = P[k, i] / S
+        xn[k] = x[k] + K[k] * y
+    A = np.empty((n, n))  # (I - K H) P
+    for r in range(n):
+        for c in range(n):
+            A[r, c] = P[r, c] - K[r] * P[i, c]
+    Pn = np.empty((n, n))  # A (I - K H)^T + K R K^T
+    for r in range(n):
+        for c in range(n):
+            Pn[r, c] = A[r, c] - A[r, i] * K[c] + K[r] * var * K[c]
+    total = 0.0
+    for r in range(n):
+        total += xn[r]
+        for c in range(r):
+            v = 0.5 * (Pn[r, c] + Pn[c, r])
+            Pn[r, c] = v
+            Pn[c, r] = v
+            total += v
+        total += Pn[r, r]
+    if not math.isfinite(total):
+        return x, P, math.nan
+    return xn, Pn, y * y / S
+
+
 def repair_covariance(P: np.ndarray, floor: float = 1e-14) -> np.ndarray | None:
     """``P`` made symmetric positive definite: symmetrised, eigenvalues floored at ``floor`` (variance units
     of each state). ``None`` when ``P`` has a non-finite entry (the caller must re-initialise)."""

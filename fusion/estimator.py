@@ -66,7 +66,6 @@ from fusion.models import (
     accel_pitch,
     accel_tilt,
     accel_tilt_lowpassed,
-    nhc,
     tilt_jacobian,
     vision_pitch,
     vision_roll,
@@ -449,10 +448,11 @@ def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
     if step.nhc:
         # non-holonomic constraint: base_link's lateral velocity is zero (the vibration velocity is its noise)
         r_nhc = cfg.nhc.sigma_m_s**2
-        y, H = nhc(xs)
+        y_n = -float(xs[VY])  # = models.nhc(xs)[0]: H selects v_y
         S = float(Ps[VY, VY]) + r_nhc
-        if S > 0.0 and float(y[0]) ** 2 / S <= cfg.nhc.gate_chi2:
-            xs, Ps, nis_n = ekf.update(xs, Ps, y, H, np.array([[r_nhc]]))
+        if S > 0.0 and y_n * y_n / S <= cfg.nhc.gate_chi2:
+            # = ekf.update(xs, Ps, y, H, r I) for models.nhc's H
+            xs, Ps, nis_n = ekf._update_unit(xs, Ps, VY, y_n, r_nhc)
             if count is not None:
                 count["nhc_fused" if math.isfinite(nis_n) else "numeric_rejected"] += 1
         elif count is not None:
@@ -460,10 +460,11 @@ def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
     if step.accel is not None and step.pitch_only:
         # the window's pitch alone (its roll is the constraint's: the same specific force)
         f, sigma, _ = step.accel
-        y, H = accel_pitch(xs, f)
+        y, _ = accel_pitch(xs, f)
         S = float(Ps[PITCH, PITCH]) + sigma * sigma
         if S > 0.0 and float(y[0]) ** 2 / S <= cfg.nhc.gate_chi2:
-            xs, Ps, nis_u = ekf.update(xs, Ps, y, H, np.array([[sigma * sigma]]))
+            # = ekf.update(xs, Ps, y, H, sigma^2) for models.accel_pitch's H
+            xs, Ps, nis_u = ekf._update_unit(xs, Ps, PITCH, float(y[0]), sigma * sigma)
             if count is not None:
                 count["accel_fused" if math.isfinite(nis_u) else "numeric_rejected"] += 1
         else:

@@ -91,6 +91,8 @@ def test_compiled_kernels_equal_their_source() -> None:
             args = (x, P, *g, dt, 1e-6, 1e-9, 1e-5, fy, u, vel, 4e-4, 1e-2, 1e-8)
             _assert_same(ekf._predict_kernel(*args), ekf._predict_kernel.py_func(*args))
         y0, y1, var = *rng.normal(0.0, 0.02, 2).tolist(), float(rng.uniform(1e-6, 1e-2))
+        for i in (models.PITCH, models.VY):
+            _assert_same(ekf._update_unit(x, P, i, y0, var), ekf._update_unit.py_func(x, P, i, y0, var))
         _assert_same(ekf._update_roll_pitch(x, P, y0, y1, var), ekf._update_roll_pitch.py_func(x, P, y0, y1, var))
         s1 = rng.normal(0.0, 0.01, (band.n + 1, 2))
         s2 = s1.copy()
@@ -107,6 +109,21 @@ def test_compiled_kernels_equal_their_source() -> None:
     x, P = _rand_state(rng), _rand_spd(rng)
     xb, Pb, nis = ekf._update_roll_pitch(x, P, float("nan"), 0.0, 1e-4)
     assert xb is x and Pb is P and np.isnan(nis)
+    xb, Pb, nis = ekf._update_unit(x, P, models.VY, float("nan"), 1e-4)
+    assert xb is x and Pb is P and np.isnan(nis)
+
+
+def test_unit_update_equals_the_matrix_form() -> None:
+    """The written-out 1-dof update of one state (non-holonomic constraint, window pitch) equals ekf.update."""
+    rng = np.random.default_rng(RNG_SEED + 2)
+    for _ in range(100):
+        x, P = _rand_state(rng), _rand_spd(rng)
+        for i, model, arg in ((models.VY, models.nhc, 0.0), (models.PITCH, models.accel_pitch,
+                                                              np.array([0.3, -0.2, 9.7]))):
+            y, H = model(x, arg)
+            var = float(rng.uniform(1e-6, 1e-2))
+            ref = ekf.update(x, P, y, H, np.array([[var]]))
+            _assert_same(ekf._update_unit(x, P, i, float(y[0]), var), ref)
 
 
 _RUN = r"""
