@@ -319,6 +319,53 @@ def window_errors(workdir: str, duration_s: float, cases: list[dict[str, Any]],
             "fit_sigma_deg": math.degrees(base), "fit_norm_weight_per_m_s2": k, "by_norm_dev": bins}
 
 
+def first_output(workdir: str, duration_s: float, cases: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """What the first output (the end of the start-up levelling, ``timing.init_s``) errs by, per log: the estimator
+    without vision (vision is relative at the start), the simulator's true accelerometer bias subtracted, against the
+    vehicle roll at that time. Split into the vibration angle there (instantaneous - vehicle: the band model starts
+    at zero), the part of the raw gyro's x bias in moving the levelling's mean attitude to its end (true bias times
+    the mean of the time from each sample to the end, ~T/2), and the rest (lateral vibration translation, lever arm,
+    gyro noise). A causal estimator has only the levelling's data at that time."""
+    import numpy as np
+
+    from fusion.estimator import Estimator
+    from logs.reader import read_records
+    from tools.replay import _mounts
+    from tools.simulator import SimConfig, draw_imu_errors
+
+    rows = []
+    for case in cases:
+        p = ensure_sim(workdir, case, duration_s)
+        rc, _ = calibrated_config(case, duration_s)
+        sc = SimConfig(duration_s=duration_s, **case)
+        bias = draw_imu_errors(sc, int(duration_s * sc.imu_hz)).gyro_bias_rad_s
+        recs = read_records(p, ["/imu/data_raw", "/odom", "/tf_static", "/truth/attitude",
+                                "/truth/attitude_instantaneous"])
+        R, lever, _ = _mounts([x for r in recs if r.topic == "/tf_static" for x in r.value])
+        est = Estimator(rc.estimator, R_body_from_imu=R, p_imu_in_body_m=lever, use_vision=False)
+        first = None
+        t_imu = []
+        for r in recs:
+            if r.topic == "/odom":
+                est.feed_odom(r.t_ns, r.value.speed_m_s)
+            elif r.topic == "/imu/data_raw" and first is None:
+                t_imu.append(r.t_ns)
+                first = est.feed_imu(r.t_ns, r.value.gyro_rad_s, r.value.accel_m_s2)
+        assert first is not None and first.initialising
+        veh = np.array([(r.t_ns, r.value.x) for r in recs if r.topic == "/truth/attitude"])
+        inst = np.array([(r.t_ns, r.value.x) for r in recs if r.topic == "/truth/attitude_instantaneous"])
+        t = np.array(t_imu, dtype=np.int64)
+        lag_s = float(np.mean((t[-1] - t) * 1e-9))  # mean time from each levelling sample to its end
+        b_body = (R @ bias[: len(t)].mean(axis=0)) if R is not None else bias[: len(t)].mean(axis=0)
+        e = first.roll_rad - float(np.interp(first.t_ns, veh[:, 0], veh[:, 1]))
+        vib = float(np.interp(first.t_ns, inst[:, 0], inst[:, 1]) - np.interp(first.t_ns, veh[:, 0], veh[:, 1]))
+        gb = float(b_body[0]) * lag_s
+        rows.append({"case": case, "t_s": (first.t_ns - t[0]) * 1e-9, "error_deg": math.degrees(e),
+                     "vibration_angle_deg": math.degrees(vib), "gyro_bias_part_deg": math.degrees(gb),
+                     "rest_deg": math.degrees(e - vib - gb), "sigma_deg": math.degrees(first.sigma_roll_rad)})
+    return rows
+
+
 def delay_gain(workdir: str, duration_s: float, latency_s: float = 0.15) -> dict[str, Any]:
     """Fuse-at-capture vs ignore-the-delay on the headland-turn case (instantaneous roll vs exact)."""
     import dataclasses
@@ -466,6 +513,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--window-errors", action="store_true",
                    help="only the accelerometer window path's error vs its sigma model, fitted on the held-out "
                         "logs and checked on the default ones (true accelerometer bias subtracted)")
+    p.add_argument("--first-output", action="store_true",
+                   help="only the first output's (end of the start-up levelling) roll error on the default and "
+                        "held-out logs, split into the vibration angle, the gyro bias's part and the rest")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -486,6 +536,16 @@ def run(args: argparse.Namespace) -> int:
                 print(f"  seed {row['case']['seed']}: std {row['std_deg']:.3f} deg, median sigma "
                       f"{row['median_sigma_deg']:.3f} deg, mean (e/sigma)^2 {row['mean_err_over_sigma2']:.3f}, "
                       f"lag-1 corr {row['corr_lag1_5'][0]:+.2f}")
+        return 0
+    if args.first_output:
+        fo = first_output(args.workdir, args.duration_s, CASES[: args.cases] + HELDOUT_CASES)
+        if args.json:
+            print_json({"first_output": fo})
+            return 0
+        for row in fo:
+            print(f"seed {row['case']['seed']}: first output at {row['t_s']:.2f} s errs {row['error_deg']:+.3f} deg "
+                  f"(sigma {row['sigma_deg']:.3f}): vibration angle {row['vibration_angle_deg']:+.3f}, gyro x bias "
+                  f"{row['gyro_bias_part_deg']:+.3f}, rest {row['rest_deg']:+.3f}")
         return 0
     res: dict[str, Any] = {"note": "timings are CPU time of this process; the machine may be shared"}
     res["throughput"] = [throughput(imu_hz=200.0), throughput(imu_hz=400.0)]
