@@ -56,8 +56,9 @@ MATCHED_NHC = NhcUpdate(sigma_m_s=0.005, accel_noise_m_s2_rthz=0.05 / math.sqrt(
 """The non-holonomic constraint matched to ``synthetic_scenario``: no lateral translation (its true body-frame lateral
 velocity is ``u sin(pitch) sin(roll)``, under 1e-3 m/s; 0.005 also covers the Euler step's gravity at the step start)
 and its accelerometer's white noise (0.05 m/s^2 per sample at 200 Hz) without a bias (prior 0.001 m/s^2, no random
-walk). The defaults (0.05 m/s, 0.02) are for a real
-chassis' lateral vibration: here they are conservative (NEES 1.09, below the bound)."""
+walk). The defaults (0.05 m/s, 0.02, bias prior 0.04 m/s^2) are for a real chassis' lateral vibration and an
+uncalibrated part: here they are conservative (NEES 0.76, below the bound; matched 1.46, NIS 0.95 either way; with
+the constraint off 1.42 and 1.07)."""
 MATCHED_CFG = EstimatorConfig(imu=ImuNoise(gyro_noise_rad_s_rthz=0.002, gyro_bias_sigma0_rad_s=math.radians(0.25)),
                               accel=AccelUpdate(sigma_rad=MATCHED_ACCEL_SIGMA_RAD), nhc=MATCHED_NHC,
                               attitude_process_rad_s_rthz=0.0)  # imufusion untuned: 3.3 deg on trial 07 (data README)
