@@ -284,6 +284,16 @@ class Vibration:
     several degrees within seconds)."""
     rate_noise_rad_s: float = math.radians(0.25)
     """1-sigma of one filter step's mean rate as seen by the band model, rad/s."""
+    validity_tau_s: float = 1.0
+    """Validity test of the band model: time constant of the running mean of each axis' normalised rate innovation
+    squared (``nu^2 / S``, 1 on average where the model holds), s."""
+    validity_off_nis: float = 10.0
+    """The band model is switched off (vibration 0: the vibration-free output is the instantaneous one; flag
+    ``vibration_model_off``) while either running mean exceeds this. A vehicle's rates fit the model (the simulated
+    field logs stay below 0.5); a hand-held or flying IMU's real motion at the modes' frequencies does not (BROAD,
+    EuRoC: hundreds to millions), and the model would subtract tens of degrees of real motion as vibration."""
+    validity_on_nis: float = 3.0
+    """... and on again once both running means are below this (hysteresis; below ``validity_off_nis``)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -521,6 +521,10 @@ class BandModel:
     M_step: np.ndarray
     """One causal step as a single product: ``[s+; vib] = M_step @ [s; z]`` ((n+1) x (n+1)), with
     ``s+ = (I - K H) A s + K z``; used by the streaming estimator (one matrix product per step)."""
+    HA: np.ndarray
+    """Row (n,): the predicted measurement of the next step, ``z_pred = HA @ s`` (innovation ``z - HA @ s``)."""
+    S: float
+    """Steady-state innovation variance of one axis' rate measurement, (rad/s)^2."""
 
     @property
     def n(self) -> int:
@@ -591,9 +595,51 @@ def band_model(cfg: Vibration, dt_s: float) -> BandModel:
     M_step[:n, n] = K
     M_step[n, :n] = E_vib @ G
     M_step[n, n] = E_vib @ K
-    for arr in (A, Q, H, K, P_post, P_pred, C_smooth, v_index, K_col, E_vib, M_step):
+    HA = H @ A
+    for arr in (A, Q, H, K, P_post, P_pred, C_smooth, v_index, K_col, E_vib, M_step, HA):
         arr.setflags(write=False)
-    return BandModel(dt_s, A, Q, H, R, K, P_post, P_pred, C_smooth, v_index, K_col, E_vib, M_step)
+    return BandModel(dt_s, A, Q, H, R, K, P_post, P_pred, C_smooth, v_index, K_col, E_vib, M_step, HA, S)
+
+
+def band_validity_step(m_roll: float, m_pitch: float, off: bool, q_roll: float, q_pitch: float, a: float,
+                       off_nis: float, on_nis: float) -> tuple[float, float, bool]:
+    """One step of the band model's validity test (:class:`fusion.config.Vibration` ``validity_*``).
+
+    ``m_*`` are running means (weight ``a`` per step) of each axis' normalised innovation squared ``q = nu^2 / S``,
+    1 on average where the model describes the rates. The model is declared not to hold (``off``) once either
+    mean exceeds ``off_nis``, and to hold again once both are below ``on_nis``. Returns the new ``(m_roll,
+    m_pitch, off)``. Pure (compiled into the estimator's output kernel; the offline smoother calls it as is)."""
+    m_roll += a * (q_roll - m_roll)
+    m_pitch += a * (q_pitch - m_pitch)
+    m = max(m_roll, m_pitch)
+    return m_roll, m_pitch, (m > on_nis) if off else (m > off_nis)
+
+
+def band_off_mask(model: BandModel, cfg: Vibration, rates_rad_s: np.ndarray, s_pred: np.ndarray, *,
+                  lookahead: bool = False) -> np.ndarray:
+    """Per step (N,), True where the validity test says the band model does not hold, from the mean rates (N, 2)
+    and :func:`band_filter`'s predicted states; steps with NaN rates (gaps) leave the running means as they are.
+    The same rule, step by step, as the streaming estimator's output. With ``lookahead`` (offline) each off
+    stretch also covers the ``validity_tau_s`` before it: the running mean crosses the off level up to about one
+    time constant after the motion stopped fitting the model, and the band filter has absorbed that motion."""
+    z = np.asarray(rates_rad_s, dtype=float)
+    nu = z - np.einsum("n,tnk->tk", model.H, s_pred)
+    q = (nu * nu / model.S).tolist()
+    a = model.dt_s / cfg.validity_tau_s
+    off_nis, on_nis = cfg.validity_off_nis, cfg.validity_on_nis
+    out = np.zeros(len(q), dtype=bool)
+    mr = mp = 0.0
+    off = False
+    for i, (qr, qp) in enumerate(q):
+        if math.isfinite(qr) and math.isfinite(qp):
+            mr, mp, off = band_validity_step(mr, mp, off, qr, qp, a, off_nis, on_nis)
+        out[i] = off
+    if lookahead and out.any():
+        n = max(int(math.ceil(cfg.validity_tau_s / model.dt_s)), 1)
+        starts = np.flatnonzero(out & ~np.concatenate(([False], out[:-1])))
+        for i in starts:
+            out[max(i - n, 0):i] = True
+    return out
 
 
 def band_filter(model: BandModel, rates_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -622,12 +668,22 @@ def band_filter(model: BandModel, rates_rad_s: np.ndarray) -> tuple[np.ndarray, 
     return s_pred, s_post, vib
 
 
-def band_smooth(model: BandModel, s_pred: np.ndarray, s_post: np.ndarray) -> np.ndarray:
-    """Steady-state RTS smoothing of :func:`band_filter` output; returns the smoothed vibration angle (N, k)."""
+def band_smooth(model: BandModel, s_pred: np.ndarray, s_post: np.ndarray, off: np.ndarray | None = None,
+                ) -> np.ndarray:
+    """Steady-state RTS smoothing of :func:`band_filter` output; returns the smoothed vibration angle (N, k).
+
+    ``off`` (N,) marks steps where the model does not hold (:func:`band_off_mask`): their vibration is 0 and the
+    backward pass does not carry information across them (it restarts from the filtered state before each)."""
     N = s_post.shape[0]
     s_s = np.empty_like(s_post)
     s_s[-1] = s_post[-1]
     C = model.C_smooth
     for i in range(N - 2, -1, -1):
-        s_s[i] = s_post[i] + C @ (s_s[i + 1] - s_pred[i + 1])
-    return s_s[:, model.v_index, :].sum(axis=1)
+        if off is not None and off[i + 1]:
+            s_s[i] = s_post[i]
+        else:
+            s_s[i] = s_post[i] + C @ (s_s[i + 1] - s_pred[i + 1])
+    vib = s_s[:, model.v_index, :].sum(axis=1)
+    if off is not None:
+        vib[off] = 0.0
+    return vib

@@ -80,9 +80,13 @@ FLAG_INPUT_REJECTED = 8
 FLAG_GAP = 16
 FLAG_STANDSTILL = 32
 FLAG_VISION_FUSED = 64
+FLAG_VIBRATION_OFF = 128
+"""The band model's validity test says the rates are not a vehicle's vibration: the vibration-free output is the
+instantaneous one (``vibration.validity_*``)."""
 FLAG_NAMES = {FLAG_INITIALISING: "initialising", FLAG_VISION_REJECTED: "vision_rejected",
               FLAG_ACCEL_REJECTED: "accel_rejected", FLAG_INPUT_REJECTED: "input_rejected", FLAG_GAP: "gap",
-              FLAG_STANDSTILL: "standstill", FLAG_VISION_FUSED: "vision_fused"}
+              FLAG_STANDSTILL: "standstill", FLAG_VISION_FUSED: "vision_fused",
+              FLAG_VIBRATION_OFF: "vibration_model_off"}
 
 
 _ACC_ROT_MIN2 = math.radians(0.25) ** 2
@@ -206,20 +210,25 @@ def _gravity_rotated(roll_rad: float, pitch_rad: float, tx: float, ty: float, tz
 
 
 _wrap_angle = ekf.compiled(wrap_angle_rad, namespace=globals(), name="_wrap_angle")
+_band_check = ekf.compiled(ekf.band_validity_step, namespace=globals(), name="_band_check")
 
 
 @ekf.compiled
 def _output_kernel(t_ns: int, x: np.ndarray, P: np.ndarray, gx: float, gy: float, gz: float, dt_s: float,
                    yaw_rad: float, yaw_var_rad2: float, yaw_q: float, band_s: np.ndarray, band_M: np.ndarray,
                    band_var_rad2: float, rate_roll: float, rate_pitch: float, advance: bool, band_step: bool,
-                   flags: int) -> tuple:  # type: ignore[type-arg]
+                   flags: int, band_HA: np.ndarray, band_par: np.ndarray, band_chk: np.ndarray,
+                   ) -> tuple:  # type: ignore[type-arg]
     """The numbers of one output (compiled with :mod:`fusion.ekf`'s kernels when numba is available).
 
     With ``advance`` the relative yaw is integrated over the step (``dt_s``, mean body rate ``g - b`` with the
     posterior bias) and its variance grows by the z-bias uncertainty and the gyro noise (``yaw_q``); with
     ``band_step`` the band model runs one step in place on ``band_s`` (``[s; z] <- M_step [s; z]``, the last
     row: the step's Euler roll/pitch rates in, the vibration angles out). The vibration is the last row of
-    ``band_s`` (zero after a gap or when the band model is off). Returns the first 15 fields of
+    ``band_s`` (zero after a gap or when the band model is off). Before the band step, the validity test
+    (:func:`fusion.ekf.band_validity_step`) runs in place on ``band_chk`` = (running means of roll and pitch, off
+    0/1) with the step's innovations ``z - band_HA @ s`` and ``band_par`` = (1 / S, weight, off level, on level);
+    while it says off, the vibration is 0 and ``FLAG_VIBRATION_OFF`` is set. Returns the first 15 fields of
     :class:`EstimatorState` (``t_ns`` .. ``flags``) and the yaw variance."""
     roll, pitch = x[ROLL], x[PITCH]
     bx, by, bz = x[BX], x[BY], x[BZ]
@@ -231,6 +240,15 @@ def _output_kernel(t_ns: int, x: np.ndarray, P: np.ndarray, gx: float, gy: float
         yaw_var_rad2 += P[BZ, BZ] * dt_s * dt_s + yaw_q * dt_s
     last = band_s.shape[0] - 1
     if band_step:
+        nu_r, nu_p = rate_roll, rate_pitch
+        for k in range(last):
+            nu_r -= band_HA[k] * band_s[k, 0]
+            nu_p -= band_HA[k] * band_s[k, 1]
+        m_r, m_p, off = _band_check(band_chk[0], band_chk[1], band_chk[2] > 0.5, nu_r * nu_r * band_par[0],
+                                    nu_p * nu_p * band_par[0], band_par[1], band_par[2], band_par[3])
+        band_chk[0] = m_r
+        band_chk[1] = m_p
+        band_chk[2] = 1.0 if off else 0.0
         band_s[last, 0] = rate_roll
         band_s[last, 1] = rate_pitch
         s_new = np.empty_like(band_s)
@@ -242,6 +260,9 @@ def _output_kernel(t_ns: int, x: np.ndarray, P: np.ndarray, gx: float, gy: float
                 s_new[i, j] = acc
         band_s[:, :] = s_new
     vr, vp = band_s[last, 0], band_s[last, 1]
+    if band_chk[2] > 0.5:
+        vr = vp = 0.0
+        flags |= FLAG_VIBRATION_OFF
     var_r, var_p = P[ROLL, ROLL], P[PITCH, PITCH]
     return (t_ns, roll - vr, pitch - vp, yaw_rad, math.sqrt(var_r + band_var_rad2), math.sqrt(var_p + band_var_rad2),
             math.sqrt(yaw_var_rad2), roll, pitch, math.sqrt(var_r), math.sqrt(var_p), (bx, by, bz), x[C],
@@ -625,6 +646,23 @@ class Estimator:
         self._band_on = self._band is not None
         self._band_M = self._band.M_step if self._band is not None else np.zeros((1, 1))
         self._band_M.setflags(write=False)  # (M_step is read-only: one compiled signature)
+        vb = cfg.vibration
+        for key, val in (("validity_tau_s", vb.validity_tau_s), ("validity_off_nis", vb.validity_off_nis),
+                         ("validity_on_nis", vb.validity_on_nis)):
+            if not (math.isfinite(val) and val > 0.0):
+                raise ValueError(f"estimator.vibration.{key}: {val!r} is not a finite number > 0")
+        if vb.validity_on_nis > vb.validity_off_nis:
+            raise ValueError(f"estimator.vibration.validity_on_nis: {vb.validity_on_nis!r} is above validity_off_nis "
+                             f"{vb.validity_off_nis!r}")
+        if self._band is not None:
+            self._band_HA = self._band.HA
+            self._band_par = np.array([1.0 / self._band.S, t.filter_period_s / vb.validity_tau_s,
+                                       vb.validity_off_nis, vb.validity_on_nis])
+        else:
+            self._band_HA = np.zeros(1)
+            self._band_par = np.zeros(4)
+        self._band_HA.setflags(write=False)
+        self._band_par.setflags(write=False)
         self._yaw_q = cfg.imu.gyro_noise_rad_s_rthz**2
         self._acc_period_s = cfg.accel.period_s
         mode = cfg.accel.lowpass_mode
@@ -733,6 +771,7 @@ class Estimator:
         """(keyframe id, capture t_ns, raw-gyro heading, chain heading, epoch) of the last attached frame."""
         # band model state with the vibration angles in its last row (see _output_kernel)
         self._band_s = np.zeros((self._band.n + 1 if self._band is not None else 1, 2))
+        self._band_chk = np.zeros(3)  # validity test: running means (roll, pitch), off (see _output_kernel)
 
     # -- inputs ----------------------------------------------------------------------------------------------
     def feed_imu(self, t_ns: int, gyro_rad_s: object, accel_m_s2: object) -> EstimatorState | None:
@@ -1005,6 +1044,7 @@ class Estimator:
         self._acc_g_start = self._g_step_end = self._g_last
         if self._band_s is not None:
             self._band_s[:] = 0.0
+            self._band_chk[:] = 0.0
         out2 = self._finish_step(step, band=False)
         self._t_step_start_ns = t_ns
         self._t_step_end_ns = t_ns + self._period_ns
@@ -1500,7 +1540,7 @@ class Estimator:
         gyro = step.gyro
         o = _output_kernel(int(step.t_ns), x, P, gyro[0], gyro[1], gyro[2], step.dt_s, self._yaw, self._yaw_var,
                            self._yaw_q, self._band_s, self._band_M, self._band_var, step.rate_roll, step.rate_pitch,
-                           True, band and self._band_on, flags)
+                           True, band and self._band_on, flags, self._band_HA, self._band_par, self._band_chk)
         self._yaw = o[3]
         self._yaw_var = o[15]
         self._bias = o[11]
@@ -1609,7 +1649,8 @@ class Estimator:
         """Output of the current posterior without advancing anything (snapshot, levelling), rate given."""
         x, P = self._x, self._P
         o = _output_kernel(int(t_ns), x, P, 0.0, 0.0, 0.0, 0.0, self._yaw, self._yaw_var, self._yaw_q,
-                           self._band_s, self._band_M, self._band_var, 0.0, 0.0, False, False, int(flags))
+                           self._band_s, self._band_M, self._band_var, 0.0, 0.0, False, False, int(flags),
+                           self._band_HA, self._band_par, self._band_chk)
         return _tuple_new(EstimatorState, o[:13] + (rate, o[14], _tuple_new(Counters, self._count.values())))
 
     # -- outputs ---------------------------------------------------------------------------------------------

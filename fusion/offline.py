@@ -193,7 +193,8 @@ def smoothed_series(est: Estimator) -> Series:
     band = est.band
     if band is not None:
         s_pred, s_post, _ = ekf.band_filter(band, h["rates_rad_s"])
-        vib = ekf.band_smooth(band, s_pred, s_post)
+        off = ekf.band_off_mask(band, est.cfg.vibration, h["rates_rad_s"], s_pred, lookahead=True)
+        vib = ekf.band_smooth(band, s_pred, s_post, off)
         bv = band.vibration_var_smoothed_rad2()
     else:
         vib = np.zeros((len(t), 2))

@@ -97,14 +97,20 @@ def test_compiled_kernels_equal_their_source() -> None:
         s1 = rng.normal(0.0, 0.01, (band.n + 1, 2))
         s2 = s1.copy()
         rr, rp = rng.normal(0.0, 0.05, 2).tolist()
-        for advance, band_step in ((True, True), (True, False), (False, False)):
+        par = np.array([1.0 / band.S, 0.02, 10.0, 3.0])
+        for advance, band_step, chk0 in ((True, True, (0.0, 0.0, 0.0)), (True, True, (9.9, 4.0, 0.0)),
+                                         (True, True, (3.1, 2.0, 1.0)), (True, False, (0.0, 0.0, 1.0)),
+                                         (False, False, (0.0, 0.0, 0.0))):
+            c1, c2 = np.array(chk0), np.array(chk0)
             a = estimator._output_kernel(123, x, P, *g, dt, 0.3, 1e-4, 1e-6, s1, band.M_step, 1e-6, rr, rp,
-                                         advance, band_step, 5)
+                                         advance, band_step, 5, band.HA, par, c1)
             b = estimator._output_kernel.py_func(123, x, P, *g, dt, 0.3, 1e-4, 1e-6, s2, band.M_step, 1e-6, rr,
-                                                 rp, advance, band_step, 5)
-            assert a[0] == b[0] == 123 and a[14] == b[14] == 5
+                                                 rp, advance, band_step, 5, band.HA, par, c2)
+            assert a[0] == b[0] == 123 and a[14] == b[14]
+            assert a[14] == (5 | estimator.FLAG_VIBRATION_OFF if c1[2] else 5)
             _assert_same(a[1:14] + a[15:], b[1:14] + b[15:])
             np.testing.assert_allclose(s1, s2, rtol=0.0, atol=FAST_TOL)  # the band state stepped in place alike
+            np.testing.assert_allclose(c1, c2, rtol=0.0, atol=FAST_TOL)  # and the validity test
     # the update's contract on bad numbers holds for the compiled kernel: the same objects back, NIS NaN
     x, P = _rand_state(rng), _rand_spd(rng)
     xb, Pb, nis = ekf._update_roll_pitch(x, P, float("nan"), 0.0, 1e-4)
