@@ -309,6 +309,11 @@ class Counters(NamedTuple):
     """Non-holonomic constraint updates (``v_y = 0``, :class:`fusion.config.NhcUpdate`) applied ..."""
     nhc_rejected_gate: int = 0
     """... and rejected by their chi-square gate."""
+    nhc_restarts: int = 0
+    """Times the lateral velocity was restarted (0, uncorrelated) and the attitude variance inflated by the window
+    roll's innovation squared after ``accel.relevel_after_rejections`` consecutive gated-out constraint updates (a
+    drifted roll makes the predicted ``v_y`` grow as ``g e t``: without the restart the gate would never pass
+    again and the roll, not fused from the windows while the constraint is active, would stay drifted)."""
 
 
 _COUNTER_NAMES = Counters._fields
@@ -382,7 +387,7 @@ class _Step:
 
     __slots__ = ("idx", "t_ns", "dt_s", "gyro", "extra_var", "accel", "zupt", "visions", "x", "P",
                  "x_pred", "P_pred", "F", "flags", "rate_roll", "rate_pitch", "accel_gated_innov2", "psi_raw", "vel",
-                 "nhc", "pitch_only")
+                 "nhc", "pitch_only", "nhc_gated_innov2")
 
     def __init__(self, idx: int, t_ns: int, dt_s: float, gyro: tuple[float, float, float]) -> None:
         self.idx, self.t_ns, self.dt_s, self.gyro = idx, t_ns, dt_s, gyro
@@ -402,6 +407,9 @@ class _Step:
         self.vel: tuple[float, float] | None = None
         self.nhc = False
         self.pitch_only = False
+        # when the v_y = 0 update was gated out: the squared roll innovation of the window's specific force (-1: not
+        # gated out; see Counters.nhc_restarts)
+        self.nhc_gated_innov2 = -1.0
 
 
 def initial_state(roll_rad: float, pitch_rad: float, cfg: EstimatorConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -498,8 +506,10 @@ def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
             xs, Ps, nis_n = ekf._update_unit(xs, Ps, VY, y_n, r_nhc)
             if count is not None:
                 count["nhc_fused" if math.isfinite(nis_n) else "numeric_rejected"] += 1
-        elif count is not None:
-            count["nhc_rejected_gate"] += 1
+        else:
+            step.nhc_gated_innov2 = float(accel_tilt(xs, step.accel[0])[0][0]) ** 2 if step.accel is not None else 0.0
+            if count is not None:
+                count["nhc_rejected_gate"] += 1
     if step.accel is not None and step.pitch_only:
         # the window's pitch alone (its roll is the constraint's: the same specific force)
         f, sigma, _ = step.accel
@@ -756,6 +766,8 @@ class Estimator:
         self._lp_seed_ok = False  # the low-pass may start from the state's gravity (auto warm-up, no gap since)
         self._backwards_run = 0
         self._accel_gated_run = 0
+        self._nhc_gated_run = 0  # consecutive gated-out v_y = 0 updates ...
+        self._nhc_restart = False  # ... and the lateral velocity restarts at the next step (Counters.nhc_restarts)
         self._next_extra_var = 0.0
         self._pending: list[_VisionPayload] = []
         self._last_vision_t_ns: int | None = None
@@ -1069,7 +1081,9 @@ class Estimator:
             self._next_extra_var = 0.0
         if self._nhc_on:
             od = self._odom
-            if (od is not None and abs(t_ns - od[0]) <= self._odom_age_ns and not self._lp_mode
+            if self._nhc_restart:  # (step.vel None: v_y restarts at 0, uncorrelated)
+                self._nhc_restart = False
+            elif (od is not None and abs(t_ns - od[0]) <= self._odom_age_ns and not self._lp_mode
                     and not self._lp_always):
                 step.vel = self._lateral_force(gyro, inv, od[1])
             self._g_step_end = gyro
@@ -1526,6 +1540,18 @@ class Estimator:
                     self._next_extra_var = step.accel_gated_innov2
             else:
                 self._accel_gated_run = 0
+        if step.nhc:
+            if step.nhc_gated_innov2 >= 0.0:
+                self._nhc_gated_run += 1
+                n_relevel = self.cfg.accel.relevel_after_rejections
+                if n_relevel > 0 and self._nhc_gated_run >= n_relevel:
+                    # restart v_y at the next step (inactive for one step) and let the roll re-level through it
+                    self._nhc_gated_run = 0
+                    self._count["nhc_restarts"] += 1
+                    self._nhc_restart = True
+                    self._next_extra_var = max(self._next_extra_var, step.nhc_gated_innov2)
+            else:
+                self._nhc_gated_run = 0
         steps = self._steps
         steps.append(step)
         horizon = step.t_ns - self._history_ns

@@ -124,3 +124,27 @@ def test_configuration_errors_are_one_line() -> None:
         cfg = EstimatorConfig(nhc=dataclasses.replace(NhcUpdate(), **{key: val}))
         with pytest.raises(ValueError, match=f"estimator.nhc.{key}"):
             Estimator(cfg)
+
+
+GLITCH_RECOVERY_TOL_DEG = 1.0
+"""Roll error 5 s after a gyro glitch that turned the attitude by 29 deg (without odometry the window path's relevel:
+0.08 deg; the constraint's restart: 0.06; before it: 28.5 deg, never recovering)."""
+
+
+def test_constraint_recovers_from_a_drifted_roll() -> None:
+    """A 0.1 s glitch of +5 rad/s on the gyro x axis (a spurious 29 deg roll): the predicted lateral velocity then
+    grows as g e t, every v_y = 0 update is gated out and the window's roll is not fused while the constraint is
+    active. After ``accel.relevel_after_rejections`` of them the lateral velocity restarts and the attitude variance
+    is inflated, as the window path relevels."""
+    sc = synthetic_scenario(seed=4, duration_s=20.0)
+    g = sc.imu.gyro_rad_s.copy()
+    i0 = int(np.searchsorted(sc.imu.t_ns, sc.imu.t_ns[0] + int(10e9)))
+    g[i0:i0 + 20, 0] += 5.0
+    out, est = run_filter(ImuArrays(sc.imu.t_ns, g, sc.imu.accel_m_s2), (), odom=sc.odom, use_vision=False)
+    assert est.counters.nhc_restarts >= 1
+    t = np.array([s.t_ns for s in out])
+    late = t >= sc.imu.t_ns[0] + int(15e9)
+    truth = interp_at(sc.imu.t_ns, sc.roll_rad, t[late])
+    err = np.degrees(np.abs(np.array([s.roll_rad for s in out])[late] - truth))
+    assert float(err.max()) < GLITCH_RECOVERY_TOL_DEG, float(err.max())
+    assert est._x is not None and abs(float(est._x[models.VY])) < 1.0
