@@ -618,10 +618,10 @@ def band_validity_step(m_roll: float, m_pitch: float, off: bool, q_roll: float, 
 def band_off_mask(model: BandModel, cfg: Vibration, rates_rad_s: np.ndarray, s_pred: np.ndarray, *,
                   lookahead: bool = False) -> np.ndarray:
     """Per step (N,), True where the validity test says the band model does not hold, from the mean rates (N, 2)
-    and :func:`band_filter`'s predicted states; steps with NaN rates (gaps) leave the running means as they are.
-    The same rule, step by step, as the streaming estimator's output. With ``lookahead`` (offline) each off
-    stretch also covers the ``validity_tau_s`` before it: the running mean crosses the off level up to about one
-    time constant after the motion stopped fitting the model, and the band filter has absorbed that motion."""
+    and :func:`band_filter`'s predicted states; a step with NaN rates (a gap) restarts the test (running means 0, on),
+    as the streaming estimator does at a gap. The same rule, step by step, as its output. With ``lookahead`` (offline)
+    each off stretch also covers the ``validity_tau_s`` before it: the running mean crosses the off level up to about
+    one time constant after the motion stopped fitting the model, and the band filter has absorbed that motion."""
     z = np.asarray(rates_rad_s, dtype=float)
     nu = z - np.einsum("n,tnk->tk", model.H, s_pred)
     q = (nu * nu / model.S).tolist()
@@ -633,6 +633,9 @@ def band_off_mask(model: BandModel, cfg: Vibration, rates_rad_s: np.ndarray, s_p
     for i, (qr, qp) in enumerate(q):
         if math.isfinite(qr) and math.isfinite(qp):
             mr, mp, off = band_validity_step(mr, mp, off, qr, qp, a, off_nis, on_nis)
+        else:  # a gap
+            mr = mp = 0.0
+            off = False
         out[i] = off
     if lookahead and out.any():
         n = max(int(math.ceil(cfg.validity_tau_s / model.dt_s)), 1)

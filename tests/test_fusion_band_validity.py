@@ -92,3 +92,19 @@ def test_band_model_is_switched_off_on_a_hand_held_imu(data_dir):
     # the offline (smoothed) output applies the same test
     sm = smoothed_series(est)
     assert math.degrees(np.abs(sm.roll_rad - sm.roll_inst_rad).max()) < BROAD_VIB_MAX_DEG
+
+
+def test_offline_mask_restarts_at_a_gap_as_the_streaming_test_does():
+    """The streaming estimator zeroes the running means at a gap (the band state restarts there); the offline mask
+    must too: rates that switch the model off, a gap (NaN rates), then rates that fit it."""
+    cfg = Vibration()
+    model = ekf.band_model(cfg, 0.02)
+    rng = np.random.default_rng(11)
+    n = 300
+    rates = rng.normal(0.0, math.sqrt(model.S), (n, 2))  # consistent with the model: running means ~1
+    rates[50:150] += rng.normal(0.0, 20.0 * math.sqrt(model.S), (100, 2))  # does not fit: off
+    rates[150] = math.nan  # a gap right after it
+    s_pred, _, _ = ekf.band_filter(model, rates)
+    off = ekf.band_off_mask(model, cfg, rates, s_pred)
+    assert off[149]
+    assert not off[150:].any()  # the streaming rule: on again after the gap (before: off for about 1 s more)
