@@ -35,7 +35,8 @@ class ImuNoise:
     accel_bias_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Calibrated accelerometer bias in the IMU frame, subtracted from every sample, m/s^2 (e.g. from a
     two-position calibration on level ground). A bias along y is indistinguishable from roll while driving
-    (b_y / g rad of roll error: 0.04 m/s^2 is 0.23 deg); nothing in the filter can observe it."""
+    (b_y / g rad of roll error: 0.04 m/s^2 is 0.23 deg): the window path cannot observe it; with odometry the
+    non-holonomic constraint's y-bias state (:class:`NhcUpdate`) is calibrated through turns."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,7 +46,8 @@ class AccelUpdate:
     *Window path* (a vehicle: the default while it works): the window's mean specific force (in the body frame of
     the window's end, lever arm and, with odometry, centripetal/longitudinal acceleration compensated), with a
     base sigma adaptively inflated by the norm deviation from g and, without odometry, by the yaw rate; hard gates
-    reject a window that is accelerating (norm) or turning fast without odometry.
+    reject a window that is accelerating (norm) or turning fast without odometry. While the non-holonomic
+    constraint is active (:class:`NhcUpdate`, fresh odometry) only the window's pitch is fused.
 
     *Low-pass path* (a handheld or drone IMU, whose linear accelerations are large but zero-mean over seconds):
     the windows' specific force (under a triangular window over two windows, which keeps shaking near multiples
@@ -104,7 +106,8 @@ class AccelUpdate:
     gate_chi2: float = 13.8
     """Chi-square gate on the 2-dof innovation (13.8 = 99.9 %)."""
     odom_max_age_s: float = 0.5
-    """Odometry older than this is not used for centripetal compensation, s."""
+    """Odometry older than this is not used for centripetal compensation nor for the non-holonomic constraint
+    (:class:`NhcUpdate`), s."""
     relevel_after_rejections: int = 5
     """After this many consecutive accelerometer updates rejected by the chi-square gate (not by the norm or
     turn gates) the attitude has drifted away from gravity (dead reckoning through a long manoeuvre): the
@@ -171,8 +174,9 @@ class NhcUpdate:
     speed (``omega x v`` with ``v = (u, v_y, 0)``; the vertical velocity's term ``p v_z`` is neglected). While it is
     active the accelerometer window's roll is not fused (it is the same specific force: counting it twice would be
     over-confident); its pitch still is (1 dof, gated by ``gate_chi2``). Active while odometry is fresh
-    (``accel.odom_max_age_s``), the accelerometer is used and the low-pass path is not; otherwise ``v_y`` is held at
-    0 with variance ``velocity_sigma0_m_s^2`` and no correlation (it restarts so at every activation and gap). The
+    (``accel.odom_max_age_s``), the accelerometer is used and the low-pass path is not; otherwise ``v_y`` is held at 0
+    with variance ``velocity_sigma0_m_s^2`` and no correlation (it restarts so at every activation and gap, and after
+    ``accel.relevel_after_rejections`` consecutive gated-out updates, which also inflate the attitude variance). The
     constraint is applied at the accelerometer windows' ends (``accel.period_s``): successive updates see correlated
     vibration velocities, so a higher rate would be over-confident."""
 

@@ -16,11 +16,16 @@ Data flow of :class:`Estimator`
   roll rate. Two frames of the same keyframe also give a heading-rate measurement: the chain's heading change
   against the raw gyro's over the same interval observes the vertical gyro bias (``vision.yaw_sigma_rad``;
   otherwise unobserved while driving, and the relative heading ``yaw_rad`` drifts with it).
-* ``feed_odom(t_ns, speed_m_s)``: optional forward speed for centripetal compensation of the accelerometer.
+* ``feed_odom(t_ns, speed_m_s)``: optional forward speed for centripetal compensation of the accelerometer and,
+  while it is fresh, the non-holonomic constraint (:class:`fusion.config.NhcUpdate`).
 
 The accelerometer update (see :class:`fusion.config.AccelUpdate`) has two measurements: the window mean of the
 specific force with hard gates (a vehicle), and its low-pass in a gyro-propagated frame with soft weights and a
 bias-coupled Jacobian (a handheld or drone IMU), used automatically while the window path rejects many windows.
+With fresh odometry on the window path the specific force is also integrated into the lateral velocity state
+``v_y`` (with an accelerometer y-bias state), measured as zero at each window's end; the window's roll is then not
+fused (its pitch is). The vibration band model's validity test switches it off (``vibration_model_off``) where
+the rates are not a vehicle's vibration (:class:`fusion.config.Vibration` ``validity_*``).
 
 Rules for bad input (each counted in :class:`Counters` and flagged in the step's ``flags``)
 -----------------------------------------------------------------------------------------------
@@ -36,7 +41,8 @@ Rules for bad input (each counted in :class:`Counters` and flagged in the step's
 * The streaming estimator never raises on numbers and never emits NaN: an update whose innovation covariance
   is not positive definite is skipped (``numeric_rejected``), P is kept symmetric positive definite
   (``covariance_repairs``), and ``accel.relevel_after_rejections`` consecutive gated-out accelerometer
-  updates inflate the attitude variance (``accel_relevels``) so that a drifted attitude re-levels.
+  updates inflate the attitude variance (``accel_relevels``) so that a drifted attitude re-levels; as many
+  consecutive gated-out constraint updates restart ``v_y`` and inflate it (``nhc_restarts``).
 * Vision measurements that are not ``ok``, non-finite, too uncertain, out of order, or older than the history
   are rejected (counted by reason); fused ones pass a chi-square gate.
 """
@@ -434,9 +440,9 @@ def levelled_covariance(P: np.ndarray, T_s: float, cfg: EstimatorConfig) -> np.n
     at the start (``v_y = 0`` at ``T``): roll variance ``(s_bg T/2)^2 + (s_ba/g)^2 + 2 (s_v/(g T))^2`` with
     ``cov(roll, b_x) = -s_bg^2 T/2``, ``cov(roll, b_ay) = -s_ba^2/g``, ``cov(roll, v_y) = -s_v^2/(g T)`` (``s_bg``
     ``imu.gyro_bias_sigma0_rad_s``, ``s_ba`` the bias state's prior, ``s_v`` ``nhc.sigma_m_s``). The generic
-    ``attitude_sigma0_rad`` (1.34 deg) is wider than this (0.5 deg at the defaults): with it the constraint's first
-    updates took the first fractions of a second's velocity as the roll, so a single sample mattered twice as much
-    as in the levelling. Pitch keeps ``attitude_sigma0_rad`` (the x bias is not a state)."""
+    ``attitude_sigma0_rad`` (1.34 deg) is wider than this (0.56 deg at the defaults, ``timing.init_s`` 1 s): with it the
+    constraint's first updates took the first fractions of a second's velocity as the roll, so a single sample mattered
+    twice as much as in the levelling. Pitch keeps ``attitude_sigma0_rad`` (the x bias is not a state)."""
     P = P.copy()
     sbg2 = P[BX, BX]
     sba2 = P[BAY, BAY]
@@ -456,7 +462,8 @@ def levelled_covariance(P: np.ndarray, T_s: float, cfg: EstimatorConfig) -> np.n
 def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
              count: dict[str, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Run one filter step (pure apart from writing results into ``step``): predict, then zero-rate,
-    accelerometer and vision updates. ``count`` (first run only) receives counter increments."""
+    non-holonomic constraint, accelerometer and vision updates. ``count`` (first run only) receives counter
+    increments."""
     # = ekf.predict (the same kernel), plus the step's roll/pitch rates
     x_pred, P_pred, F, step.rate_roll, step.rate_pitch = ekf._predict_step(x, P, step.gyro, step.dt_s, cfg,
                                                                             step.vel)
@@ -689,6 +696,8 @@ class Estimator:
                          ("nhc.accel_bias_calibrated_sigma_m_s2", cfg.nhc.accel_bias_calibrated_sigma_m_s2)):
             if not (math.isfinite(val) and val > 0.0):
                 raise ValueError(f"estimator.{key}: {val!r} is not a finite number > 0")
+        if not (math.isfinite(cfg.nhc.gate_chi2) and cfg.nhc.gate_chi2 > 0.0):
+            raise ValueError(f"estimator.nhc.gate_chi2: {cfg.nhc.gate_chi2!r} is not a finite number > 0")
         for key, val in (("nhc.accel_noise_m_s2_rthz", cfg.nhc.accel_noise_m_s2_rthz),
                          ("nhc.accel_bias_rw_m_s2_rts", cfg.nhc.accel_bias_rw_m_s2_rts)):
             if not (math.isfinite(val) and val >= 0.0):
@@ -1703,10 +1712,10 @@ class Estimator:
         return self._band
 
     def history(self) -> dict[str, np.ndarray]:
-        """Stored steps (``store_history=True``): ``t_ns`` (N,), ``x``/``x_pred`` (N, 6), ``P``/``P_pred``/``F``
-        (N, 6, 6), ``rates_rad_s`` (N, 2) Euler roll/pitch rates of each step (gyro only), ``yaw_rad`` (N,) and
-        ``var_yaw_rad2`` (N,) the causal gyro-integrated relative heading and its variance (not smoothed: no
-        measurement observes yaw, so smoothing cannot improve it)."""
+        """Stored steps (``store_history=True``): ``t_ns`` (N,), ``x``/``x_pred`` (N, N_STATE),
+        ``P``/``P_pred``/``F`` (N, N_STATE, N_STATE) (:mod:`fusion.models`), ``rates_rad_s`` (N, 2) Euler roll/pitch
+        rates of each step (gyro only), ``yaw_rad`` (N,) and ``var_yaw_rad2`` (N,) the causal gyro-integrated relative
+        heading and its variance (not smoothed: no measurement observes yaw, so smoothing cannot improve it)."""
         if not self.store_history:
             raise ValueError("Estimator(store_history=True) is needed for history()")
         return {"t_ns": np.array(self._hist_t, dtype=np.int64), "x": np.array(self._hist_x),

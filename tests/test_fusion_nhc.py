@@ -120,10 +120,12 @@ def test_configuration_errors_are_one_line() -> None:
     from fusion.estimator import Estimator
 
     for key, val in (("sigma_m_s", 0.0), ("velocity_sigma0_m_s", -1.0), ("accel_noise_m_s2_rthz", math.nan),
-                     ("accel_bias_rw_m_s2_rts", -1.0), ("accel_bias_sigma0_m_s2", 0.0)):
+                     ("accel_bias_rw_m_s2_rts", -1.0), ("accel_bias_sigma0_m_s2", 0.0),
+                     ("accel_bias_calibrated_sigma_m_s2", math.inf), ("gate_chi2", math.nan), ("gate_chi2", 0.0)):
         cfg = EstimatorConfig(nhc=dataclasses.replace(NhcUpdate(), **{key: val}))
-        with pytest.raises(ValueError, match=f"estimator.nhc.{key}"):
+        with pytest.raises(ValueError, match=f"estimator.nhc.{key}") as ei:
             Estimator(cfg)
+        assert "\n" not in str(ei.value)
 
 
 GLITCH_RECOVERY_TOL_DEG = 1.0
