@@ -389,6 +389,23 @@ def update(x: np.ndarray, P: np.ndarray, innov: np.ndarray, H: np.ndarray, R: np
 
 
 @compiled
+def _symmetrised_finite(xn: np.ndarray, Pn: np.ndarray) -> bool:
+    """The written-out updates' last step: ``Pn`` made exactly symmetric in place (mean of each off-diagonal pair);
+    True when ``xn`` and ``Pn`` are all finite."""
+    n = Pn.shape[0]
+    total = 0.0
+    for i in range(n):
+        total += xn[i]
+        for j in range(i):
+            v = 0.5 * (Pn[i, j] + Pn[j, i])
+            Pn[i, j] = v
+            Pn[j, i] = v
+            total += v
+        total += Pn[i, i]
+    return math.isfinite(total)
+
+
+@compiled
 def _update_roll_pitch(x: np.ndarray, P: np.ndarray, y0: float, y1: float, var_rad2: float,
                        ) -> tuple[np.ndarray, np.ndarray, float]:
     """:func:`update` for ``H`` selecting (roll, pitch) (:func:`fusion.models.accel_tilt`) and ``R = var I``:
@@ -418,16 +435,7 @@ def _update_roll_pitch(x: np.ndarray, P: np.ndarray, y0: float, y1: float, var_r
         for j in range(n):
             Pn[i, j] = (A[i, j] - (A[i, 0] * K[j, 0] + A[i, 1] * K[j, 1])
                         + (K[i, 0] * var_rad2 * K[j, 0] + K[i, 1] * var_rad2 * K[j, 1]))
-    total = 0.0
-    for i in range(n):
-        total += xn[i]
-        for j in range(i):
-            v = 0.5 * (Pn[i, j] + Pn[j, i])
-            Pn[i, j] = v
-            Pn[j, i] = v
-            total += v
-        total += Pn[i, i]
-    if not math.isfinite(total):
+    if not _symmetrised_finite(xn, Pn):
         return x, P, math.nan
     return xn, Pn, y0 * (i00 * y0 + i10 * y1) + y1 * (i01 * y0 + i11 * y1)
 
@@ -455,16 +463,7 @@ def _update_unit(x: np.ndarray, P: np.ndarray, i: int, y: float, var: float) -> 
     for r in range(n):
         for c in range(n):
             Pn[r, c] = A[r, c] - A[r, i] * K[c] + K[r] * var * K[c]
-    total = 0.0
-    for r in range(n):
-        total += xn[r]
-        for c in range(r):
-            v = 0.5 * (Pn[r, c] + Pn[c, r])
-            Pn[r, c] = v
-            Pn[c, r] = v
-            total += v
-        total += Pn[r, r]
-    if not math.isfinite(total):
+    if not _symmetrised_finite(xn, Pn):
         return x, P, math.nan
     return xn, Pn, y * y / S
 
