@@ -1187,9 +1187,11 @@ class Estimator:
         """``(f_y, u)`` of the step ending now for the lateral velocity (:func:`fusion.ekf.transition`): the mean
         lateral specific force, compensated to base_link (``alpha x r`` with the angular acceleration from the mean
         rates of this step and the last, in which the bias cancels and whose sum over steps telescopes: the state is
-        then base_link's velocity plus ``(omega - mean omega) x r``, the engine vibration's lever velocity, a few
-        mm/s, inside the constraint's sigma; a single gyro sample, its white noise or a bridged stand-in, moves it by a
-        quarter at 200 Hz; ``omega x (omega x r)`` with the step's bias-corrected mean rate), and the speed ``u``."""
+        then base_link's velocity plus ``(omega - mean omega) x r`` at the step's end, the vibration's lever velocity:
+        0.02 m/s rms at r = 1.2 m up on ``synthetic_scenario``'s vibration, 0.05 at 2.5 m, inside the constraint's
+        sigma; the rates at the step's ends instead would remove it but carry a single sample's white noise, or a
+        bridged stand-in, times r: worse with the simulated gyro noise; ``omega x (omega x r)`` with the step's
+        bias-corrected mean rate), and the speed ``u``."""
         fy = self._say * inv
         if self._has_lever:
             rx, ry, rz = self._lever
