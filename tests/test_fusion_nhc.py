@@ -40,8 +40,8 @@ def test_constraint_active_only_with_odometry_and_the_window_roll_not_fused_twic
     n_windows = c.accel_fused + c.accel_rejected_gate + c.accel_rejected_norm + c.accel_rejected_turn
     assert c.nhc_fused > 0.9 * n_windows  # one v_y = 0 per window
     assert c.nhc_rejected_gate < 0.05 * n_windows
-    # while active the window update is 1-dof (pitch): a window of a biased accelerometer moves the roll only
-    # through the lateral velocity, so the same y bias gives the same roll error as without the window update
+    # without odometry the constraint is inactive: nothing fused or gated, and the outputs are those of the
+    # constraint switched off (the inactive states change nothing)
     off, est_off = run_filter(sc.imu, sc.rolls)
     assert est_off.counters.nhc_fused == 0 and est_off.counters.nhc_rejected_gate == 0
     cfg_off = EstimatorConfig(nhc=NhcUpdate(enabled=False))
