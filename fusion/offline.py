@@ -353,20 +353,54 @@ def relevel_chain(rolls: Sequence[RollMeasurement], level: ChainLevel) -> list[R
     return out
 
 
+SEGMENT_MIN_WINDOWS = 10
+"""A chain segment between re-anchors gets its own levelling fit from at least this many accelerometer windows;
+a shorter one keeps the fit over the whole chain."""
+
+
+def chain_segments(rolls: Sequence[RollMeasurement]) -> list[list[RollMeasurement]]:
+    """The chain split at the tracker's re-anchors, in order: a measurement carrying ``extra["reanchored"]`` starts
+    a new segment (the tracker lost its chain and anchored a new keyframe at a guessed attitude, so the level error
+    after it is not the one before it)."""
+    segs: list[list[RollMeasurement]] = [[]]
+    for m in rolls:
+        if m.extra and m.extra.get("reanchored", 0.0) and segs[-1]:
+            segs.append([])
+        segs[-1].append(m)
+    return segs
+
+
+def level_segments(rolls: Sequence[RollMeasurement], t_ns: np.ndarray, gdir_body: np.ndarray,
+                   ) -> tuple[list[RollMeasurement], ChainLevel | None]:
+    """:func:`chain_level` and :func:`relevel_chain` per re-anchor segment (:func:`chain_segments`): each segment
+    with at least :data:`SEGMENT_MIN_WINDOWS` windows gets its own tilt, the others the fit over the whole chain.
+    Returns the re-levelled measurements and the whole chain's fit (None, measurements unchanged: too few
+    windows overlap the chain)."""
+    lv = chain_level(rolls, t_ns, gdir_body)
+    if lv is None:
+        return list(rolls), None
+    segs = chain_segments(rolls)
+    if len(segs) == 1:
+        return relevel_chain(rolls, lv), lv
+    out: list[RollMeasurement] = []
+    for seg in segs:
+        lv_s = chain_level(seg, t_ns, gdir_body)
+        out.extend(relevel_chain(seg, lv_s if lv_s is not None and lv_s.n_windows >= SEGMENT_MIN_WINDOWS else lv))
+    return out, lv
+
+
 def level_chain(imu: ImuArrays, rolls: Sequence[RollMeasurement], *, cfg: EstimatorConfig | None = None,
                 odom: Sequence[tuple[int, float]] = (), R_body_from_imu: np.ndarray | None = None,
                 p_imu_in_body_m: np.ndarray | None = None) -> tuple[list[RollMeasurement], ChainLevel | None]:
     """The chain re-levelled against the accelerometer over the whole recording (offline): the paper's initial
     angle theta_0 chosen by averaging the (calibrated: ``cfg.imu.accel_bias_m_s2``) accelerometer over every
-    window of the drive instead of the first second, the chain removing the attitude changes between windows.
-    Returns the measurements unchanged and None when too few windows overlap the chain."""
+    window of the drive instead of the first second, the chain removing the attitude changes between windows;
+    each segment between the tracker's re-anchors is levelled on its own (:func:`level_segments`). Returns the
+    measurements unchanged and None when too few windows overlap the chain; else the whole chain's fit."""
     cfg = cfg or EstimatorConfig()
     tw, gw = accel_gravity_windows(imu, R_body_from_imu=R_body_from_imu, p_imu_in_body_m=p_imu_in_body_m, odom=odom,
                                    accel_bias_m_s2=cfg.imu.accel_bias_m_s2)
-    lv = chain_level(rolls, tw, gw)
-    if lv is None:
-        return list(rolls), None
-    return relevel_chain(rolls, lv), lv
+    return level_segments(rolls, tw, gw)
 
 
 def levelled_offline(imu: ImuArrays, rolls: Sequence[RollMeasurement], *, cfg: EstimatorConfig | None = None,

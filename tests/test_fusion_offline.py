@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -13,6 +14,8 @@ from fusion.types import RollMeasurement
 
 EXACT_TILT_TOL_RAD = 1e-7  # exact gravity directions, chain sampled at the window stamps
 ROLL_TOL_RAD = 1e-7
+# per segment: exact gravity, but the windows next to the re-anchor interpolate across it (one or two)
+SEGMENT_ROLL_TOL_RAD = math.radians(0.01)
 WINDOW_DIR_TOL = 1e-9
 NOISY_TILT_TOL_RAD = math.radians(0.2)  # 3 sigma: 0.5 deg white noise per window on 59 windows, 0.065 deg (seeded)
 
@@ -69,6 +72,33 @@ def test_chain_level_with_noisy_gravity_seeded() -> None:
     assert lv is not None
     assert abs(lv.tilt_x_rad - tilt[0]) < NOISY_TILT_TOL_RAD and abs(lv.tilt_y_rad - tilt[1]) < NOISY_TILT_TOL_RAD
     assert lv.residual_rms_rad > math.radians(0.5)  # the residual reports the noise, not zero
+
+
+def test_each_segment_between_re_anchors_is_levelled_on_its_own() -> None:
+    """A re-anchored keyframe starts the chain again from a guessed attitude: the segments before and after carry
+    different level errors, which one tilt for the whole chain cannot remove."""
+    t, att = _drive()
+    tc, attc = _drive(rate_hz=5.0)
+    cut = 150  # the re-anchor at 30.5 s (after the turn's start)
+    tilt_a, tilt_b = (math.radians(0.3), math.radians(-0.6)), (math.radians(-0.4), math.radians(0.2))
+    chain = _chain(tc[:cut], attc[:cut], tilt_a) + _chain(tc[cut:], attc[cut:], tilt_b)
+    chain[cut] = dataclasses.replace(chain[cut], extra={"reanchored": 1.0})
+    segs = off.chain_segments(chain)
+    assert [len(sg) for sg in segs] == [cut, len(tc) - cut]
+    fixed, lv = off.level_segments(chain, t, _gravity(att))
+    assert lv is not None
+    np.testing.assert_allclose([m.roll_rad for m in fixed], attc[:, 0], atol=SEGMENT_ROLL_TOL_RAD)
+    np.testing.assert_allclose([m.pitch_rad for m in fixed], attc[:, 1], atol=SEGMENT_ROLL_TOL_RAD)
+    assert [m.t_ns for m in fixed] == [m.t_ns for m in chain] and fixed[cut].extra == {"reanchored": 1.0}
+    one = off.relevel_chain(chain, lv)  # the whole chain's single tilt leaves each segment off by a share
+    assert np.abs(np.array([m.roll_rad for m in one]) - attc[:, 0]).max() > math.radians(0.2)
+    # a segment too short for its own fit keeps the whole chain's
+    short = _chain(tc[:-5], attc[:-5], tilt_a) + _chain(tc[-5:], attc[-5:], tilt_b)
+    short[-5] = dataclasses.replace(short[-5], extra={"reanchored": 1.0})
+    fixed_s, lv_s = off.level_segments(short, t, _gravity(att))
+    assert lv_s is not None
+    whole = off.relevel_chain(short, lv_s)
+    np.testing.assert_allclose([m.roll_rad for m in fixed_s[-5:]], [m.roll_rad for m in whole[-5:]])
 
 
 def test_chain_level_needs_overlapping_windows() -> None:
