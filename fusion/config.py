@@ -232,6 +232,12 @@ class VisionUpdate:
     latency_s: float = 0.1
     """Replay only: delay between capture and availability of a measurement, s (the tracker's
     processing time on the machine); the estimator itself uses whatever arrives."""
+    levelling_bias: bool = True
+    """Frames registered during the start-up levelling (``timing.init_s``) fit the roll-axis gyro bias
+    (:func:`fusion.levelling.chain_gyro_bias`): the levelled roll is moved to the levelling's end without that bias's
+    error and the filter starts with the fitted bias and its variance. Needs two frames of one keyframe inside the
+    levelling (their chain roll change against the raw gyro's); a fit whose residuals fail the 99.9 % chi-square gate
+    is not used (``Counters.levelling_bias_rejected``). False: the frames are rejected as stale, as before."""
     yaw_sigma_rad: float = math.radians(0.005)
     """1-sigma of one frame's chain heading against its keyframe (``RollMeasurement.yaw_rad`` within one keyframe),
     rad; 0 disables the heading-rate update (negative or non-finite: a configuration error). The chain's heading

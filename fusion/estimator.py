@@ -58,6 +58,7 @@ import numpy as np
 from fusion import ekf
 from fusion.config import EstimatorConfig
 from fusion.conventions import GRAVITY_M_S2, NS_PER_S, roll_pitch_from_accel, wrap_angle_rad
+from fusion.levelling import ChainBias, chain_gyro_bias, chi2_quantile, euler_roll_rate
 from fusion.models import (
     BAY,
     BX,
@@ -302,6 +303,12 @@ class Counters(NamedTuple):
     vision_rejected_invalid: int = 0
     vision_rejected_stale: int = 0
     vision_failed: int = 0
+    vision_levelling: int = 0
+    """Frames taken during a start-up levelling for its gyro-bias fit (``vision.levelling_bias``) ..."""
+    levelling_bias_fits: int = 0
+    """... levellings that used the fit ..."""
+    levelling_bias_rejected: int = 0
+    """... and fits not used because their residuals failed the chi-square gate."""
     vision_resets: int = 0
     keyframe_changes: int = 0
     repropagated_steps: int = 0
@@ -719,6 +726,7 @@ class Estimator:
         checks (1 dof each); ``vision_heading``: of the heading-rate updates (:meth:`_heading_pair`)."""
         self._yaw_sigma2 = cfg.vision.yaw_sigma_rad**2
         self._heading_on = self.use_vision and cfg.vision.yaw_sigma_rad > 0.0
+        self._lvl_on = self.use_vision and cfg.vision.levelling_bias
         self._pending_flags = 0
         self._hist_x: list[np.ndarray] = []
         self._hist_P: list[np.ndarray] = []
@@ -743,6 +751,8 @@ class Estimator:
         self._init_thz = 0.0  # integral of the z rate over the levelling, rad
         self._init_g0 = (0.0, 0.0, 0.0)  # rate of the first levelling sample, rad/s
         self._init_t0: int | None = None
+        self._init_tg: list[tuple[int, float, float, float]] = []  # levelling samples (t_ns, body rates), with vision
+        self._init_vis: list[tuple[int, float, float, int]] = []  # levelling frames (t_ns, roll, var, keyframe id)
         self._x: np.ndarray | None = None
         self._P: np.ndarray | None = None
         self._steps: deque[_Step] = deque()
@@ -925,6 +935,12 @@ class Estimator:
             self._pending_flags |= FLAG_VISION_REJECTED
             return False
         if self._initialising or self._x is None:
+            if (self._lvl_on and self._initialising and self._init_t0 is not None and m.t_ns >= self._init_t0
+                    and (not self._init_vis or m.t_ns > self._init_vis[-1][0])):
+                # kept for the levelling's gyro-bias fit (see _levelling_bias)
+                self._init_vis.append((int(m.t_ns), float(m.roll_rad), max(var, smin * smin), int(m.keyframe_id)))
+                cnt["vision_levelling"] += 1
+                return True
             cnt["vision_rejected_stale"] += 1
             return False
         if self._last_vision_t_ns is not None and m.t_ns <= self._last_vision_t_ns:
@@ -991,6 +1007,8 @@ class Estimator:
         self._t_last_ns = t_ns
         self._raw_last = self._raw_in
         self._g_last = (gx, gy, gz)
+        if self._lvl_on:
+            self._init_tg.append((t_ns, gx, gy, gz))
         s = self._init_sum
         s[0] += ax
         s[1] += ay
@@ -1012,9 +1030,19 @@ class Estimator:
         roll0, pitch0 = roll_pitch_from_accel(f_mean)
         # the mean specific force gives the mean attitude over the window; move it to the window's end with
         # the gyro (small-angle: the mean over samples of the rate integral from each sample to the end)
+        fit = self._levelling_bias(roll0, pitch0) if self._init_vis else None
         roll0 += th[0] - th[2] / n
         pitch0 += th[1] - th[3] / n
+        if fit is not None:
+            # the move to the end with the fitted bias: minus the bias times the mean time from each sample to the end
+            tg = self._init_tg
+            roll0 -= fit.bias_rad_s * (t_ns - sum(r[0] for r in tg) / len(tg)) * 1e-9
         self._x, self._P = initial_state(roll0, pitch0, self.cfg)
+        if fit is not None:
+            self._x[BX] = fit.bias_rad_s
+            self._P[BX, BX] = fit.var_rad2_s2
+        self._init_tg = []
+        self._init_vis = []
         od = self._odom
         if self._nhc_on and not self._lp_always and od is not None and abs(t_ns - od[0]) <= self._odom_age_ns:
             self._P = levelled_covariance(self._P, T_s, self.cfg)
@@ -1024,6 +1052,23 @@ class Estimator:
         self._acc_t_ns = t_ns
         self._acc_g_start = self._g_step_end = self._g_last
         return self._emit_initial(t_ns)
+
+    def _levelling_bias(self, roll_rad: float, pitch_rad: float) -> ChainBias | None:
+        """The levelling frames' roll-axis gyro bias fit, when there is one and it passes its gate (counted)."""
+        tg = np.array(self._init_tg, float)
+        vis = np.array(self._init_vis, float)
+        t0 = tg[0, 0]
+        fit = chain_gyro_bias((tg[:, 0] - t0) * 1e-9, euler_roll_rate(tg[:, 1:], roll_rad, pitch_rad),
+                              (vis[:, 0] - t0) * 1e-9, vis[:, 1], vis[:, 2], vis[:, 3].astype(np.int64),
+                              prior_sigma_rad_s=self.cfg.imu.gyro_bias_sigma0_rad_s,
+                              gyro_noise_rad_s_rthz=self.cfg.imu.gyro_noise_rad_s_rthz)
+        if fit is None:
+            return None
+        if fit.dof >= 1 and fit.chi2 > chi2_quantile(fit.dof):
+            self._count["levelling_bias_rejected"] += 1
+            return None
+        self._count["levelling_bias_fits"] += 1
+        return fit
 
     def _emit_initial(self, t_ns: int) -> EstimatorState:
         assert self._x is not None and self._P is not None

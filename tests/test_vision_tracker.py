@@ -258,3 +258,55 @@ def test_keyframe_without_enough_usable_points_is_skipped_with_the_same_result(m
     assert runs[True][0] == runs[False][0]
     assert max(o[5] for o in runs[True][0]) >= 1  # the keyframe changed
     assert runs[True][1] < runs[False][1]  # and at least once the doomed registration was skipped
+
+
+def test_a_duplicated_frame_is_not_registered_again(sim: tuple) -> None:
+    """A message written twice (same stamp) or a reordered one: a failed measurement, the tracker's state (and so
+    every later measurement) as if it had not come."""
+    _, R_bo, frames = sim
+    a = RollTracker(TrackerConfig(), K=CFG.K(), D=None, image_size=(640, 480), R_base_from_optical=R_bo)
+    b = RollTracker(TrackerConfig(), K=CFG.K(), D=None, image_size=(640, 480), R_base_from_optical=R_bo)
+    out_a = [a.feed(*f) for f in frames[:6]]
+    out_b = []
+    for k, f in enumerate(frames[:6]):
+        out_b.append(b.feed(*f))
+        if k == 2:
+            dup = b.feed(*f)
+            assert not dup.ok and "duplicate or out of order" in dup.reason
+            old = b.feed(*frames[1])
+            assert not old.ok and "duplicate or out of order" in old.reason
+    assert [m.roll_rad for m in out_a] == [m.roll_rad for m in out_b]
+
+
+def test_relevel_tilts_the_chain_and_keeps_its_differences(sim: tuple) -> None:
+    """``RollTracker.relevel``: the chain's attitude at its last frame becomes the given one; the next frame's roll
+    moves by the same tilt, so its change from the last frame is unchanged."""
+    _, R_bo, frames = sim
+    a = RollTracker(TrackerConfig(), K=CFG.K(), D=None, image_size=(640, 480), R_base_from_optical=R_bo)
+    b = RollTracker(TrackerConfig(), K=CFG.K(), D=None, image_size=(640, 480), R_base_from_optical=R_bo)
+    for f in frames[:3]:
+        ma, mb = a.feed(*f), b.feed(*f)
+    assert b.chain_t_ns == frames[2][0]
+    Rc = b.relevel(mb.roll_rad + 0.02, mb.pitch_rad - 0.01)
+    assert Rc is not None and np.allclose(Rc @ Rc.T, np.eye(3))
+    na, nb = a.feed(*frames[3]), b.feed(*frames[3])
+    assert na.ok and nb.ok
+    assert (nb.roll_rad - 0.02) == pytest.approx(na.roll_rad, abs=1e-4)
+    assert (nb.roll_rad - 0.02) - mb.roll_rad == pytest.approx(na.roll_rad - ma.roll_rad, abs=1e-4)
+    assert RollTracker(TrackerConfig(), K=CFG.K(), D=None, image_size=(640, 480),
+                       R_base_from_optical=R_bo).relevel(0.0, 0.0) is None  # no keyframe yet
+
+
+def test_sky_mask_is_a_function_of_the_rounded_attitude(sim: tuple) -> None:
+    """Hints within one rounding step (a quarter of a degree) give the very same mask, whichever came first (the
+    corners, and so the registrations, do not depend on noise upstream: a rejected IMU sample changed the hint by
+    thousandths of a degree and a frame's roll by 0.02 deg when the mask was that of the first hint of its step)."""
+    from vision.tracker import MASK_STEP_RAD
+
+    _, R_bo, _ = sim
+    lo, hi = -0.45 * MASK_STEP_RAD, 0.45 * MASK_STEP_RAD  # one rounding step, ~2 px of horizon apart
+    masks = []
+    for order in ((lo, hi), (hi, lo)):
+        tr = RollTracker(TrackerConfig(), K=CFG.K(), D=None, image_size=(640, 480), R_base_from_optical=R_bo)
+        masks.append([tr._mask(r, 0.0).copy() for r in order])
+    assert all(np.array_equal(masks[0][0], m) for pair in masks for m in pair)

@@ -34,12 +34,18 @@ Timing model: vision measurements are delivered to the fused estimator ``estimat
 capture (the tracker's processing time on the machine) and fused at their capture time; the recorded fused
 output at each step is what a controller had at that moment. The vision chain starts from the estimator's
 levelled instantaneous attitude at the first frame after levelling (``estimator.timing.init_s``); earlier
-frames are reported as failed ("before IMU levelling").
+frames are reported as failed ("before IMU levelling"). With ``estimator.vision.levelling_bias`` (the default) it
+starts at the first frame after the first IMU sample instead, from the levelling's mean accelerometer attitude so
+far: the frames registered during the levelling fit the roll-axis gyro bias the levelling needs
+(:mod:`fusion.levelling`), and at the levelling's end the chain is tilted (``RollTracker.relevel``) to the levelled
+attitude at its last frame (extrapolated back with the rates), so that later frames start from the same level as
+before.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import heapq
 import math
 import os
@@ -53,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from fusion.config import EstimatorConfig
-from fusion.conventions import NS_PER_S, R_from_quat_xyzw, R_world_from_body, quat_xyzw_from_R
+from fusion.conventions import NS_PER_S, R_from_quat_xyzw, R_world_from_body, euler_from_R, quat_xyzw_from_R
 from fusion.estimator import Estimator, EstimatorState, flag_names
 from fusion.offline import vision_series
 from fusion.types import RollMeasurement
@@ -283,7 +289,12 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     odom_l: list[tuple[int, float]] = []
 
     def hint_at(t_ns: int) -> tuple[float, float]:
-        """The fused instantaneous (roll, pitch) extrapolated to ``t_ns`` with the last rates."""
+        """The fused instantaneous (roll, pitch) extrapolated to ``t_ns`` with the last rates (while the fused
+        estimator levels: its mean accelerometer attitude so far)."""
+        if not fused_states:
+            assert fused_est is not None
+            st = fused_est.state
+            return st.roll_inst_rad, st.pitch_inst_rad
         st = fused_states[-1]
         dt = (t_ns - st.t_ns) / NS_PER_S
         return st.roll_inst_rad + st.rate_rad_s[0] * dt, st.pitch_inst_rad + st.rate_rad_s[1] * dt
@@ -316,7 +327,8 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
                                  "IMU-only (fused = imu) until one arrives")
                 no_mount_warned = True
             return False
-        # the first keyframe's attitude: the IMU-levelled instantaneous attitude at the frame's capture time
+        # the first keyframe's attitude: the IMU-levelled instantaneous attitude at the frame's capture time (or the
+        # levelling's mean attitude so far)
         roll0, pitch0 = hint_at(t_frame_ns)
         tracker = RollTracker(cfg.tracker, K=cam_info.K, D=cam_info.D, image_size=(cam_info.width, cam_info.height),
                               R_base_from_optical=R_cam, initial_roll_rad=roll0, initial_pitch_rad=pitch0)
@@ -368,13 +380,25 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             st = fused_est.feed_imu(t, gyro, acc)
             if st is not None:
                 fused_states.append(st)
+                if len(fused_states) == 1 and tracker is not None and tracker.chain_t_ns is not None:
+                    # the chain started during the levelling from a rough attitude: level it at its last frame,
+                    # and its measurements so far with it (the vision output is that one chain)
+                    Rc = tracker.relevel(*hint_at(tracker.chain_t_ns))
+                    if Rc is not None:
+                        for i, mv in enumerate(vision):
+                            if mv.ok and math.isfinite(mv.roll_rad + mv.pitch_rad + mv.yaw_rad):
+                                r_, p_, y_ = euler_from_R(Rc @ R_world_from_body(mv.roll_rad, mv.pitch_rad,
+                                                                                 mv.yaw_rad))
+                                vision[i] = dataclasses.replace(mv, roll_rad=r_, pitch_rad=p_, yaw_rad=y_)
         elif topic in (tp.image_compressed, tp.image_raw):
             n_img += 1
             if not run_vision:
                 continue
             fr = rec.value
             if tracker is None:
-                if not fused_states or cam_info is None:
+                early = (ecfg.vision.levelling_bias and fused_est is not None
+                         and math.isfinite(fused_est.state.roll_inst_rad))
+                if not (fused_states or early) or cam_info is None:
                     m = RollMeasurement(t_ns=fr.t_ns, ok=False, reason="before IMU levelling or camera_info")
                     vision.append(m)
                     vision_wall.append(0.0)

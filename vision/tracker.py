@@ -86,6 +86,10 @@ class _LazyMask:
         return self._mask
 
 
+MASK_STEP_RAD = 0.005
+"""The sky mask is computed for the attitude hint rounded to this step, rad (see ``RollTracker._mask``)."""
+
+
 @dataclass(slots=True)
 class _Keyframe:
     id: int
@@ -136,10 +140,12 @@ class RollTracker:
         self._Rbo = np.asarray(R_base_from_optical, float).reshape(3, 3)
         self._focal_px = float(self._K[0, 0]) if self._K is not None else float(max(self._size))
         self._R_wb_last = R_world_from_body(initial_roll_rad, initial_pitch_rad, 0.0)
+        self._t_wb_last_ns: int | None = None  # capture stamp of the frame _R_wb_last belongs to (None: none yet)
         self._initial = (float(initial_roll_rad), float(initial_pitch_rad))
         self._kf: _Keyframe | None = None
         self._next_id = 0
         self._failures = 0
+        self._t_fed_ns: int | None = None  # capture stamp of the last frame registered (only later ones are)
         self._mask_cache: tuple[tuple[float, float], np.ndarray] | None = None
         self._candidate: _Keyframe | None = None  # last well-registered frame: the next keyframe
         self._H_last: np.ndarray | None = None  # keyframe -> last good frame (None: no prediction)
@@ -162,10 +168,13 @@ class RollTracker:
     def _mask(self, roll_rad: float, pitch_rad: float) -> np.ndarray | None:
         if self._K is None:
             return None
-        key = (round(roll_rad, 3), round(pitch_rad, 3))  # ~0.06 deg steps: the mask changes by < 1 px
+        # the mask of the attitude rounded to MASK_STEP_RAD (~0.29 deg: the horizon moves by < 1.5 px at 500 px focal
+        # length, against the sky margin's 3 deg): a function of the rounded attitude only, so that hints differing by
+        # hundredths of a degree (e.g. a rejected IMU sample upstream) give the same mask and the same corners
+        key = (round(roll_rad / MASK_STEP_RAD) * MASK_STEP_RAD, round(pitch_rad / MASK_STEP_RAD) * MASK_STEP_RAD)
         if self._mask_cache is not None and self._mask_cache[0] == key:
             return self._mask_cache[1]
-        R_wo = R_world_from_body(roll_rad, pitch_rad) @ self._Rbo
+        R_wo = R_world_from_body(*key) @ self._Rbo
         # frames are undistorted before they get here (see __init__), so the pinhole mask is exact
         m = ground_mask(self._size, self._K, R_wo, margin_rad=self.config.sky_margin_rad)
         self._mask_cache = (key, m)
@@ -210,14 +219,47 @@ class RollTracker:
         return _Keyframe(self._next_id, cand.t_ns, cand.features, cand.gray, cand.R_world_from_body,
                          cand.roll_pitch_rad, cand.mask, self._track_points(cand.gray, cand.mask))
 
+    @property
+    def chain_t_ns(self) -> int | None:
+        """Capture stamp of the last frame the chain's attitude belongs to (None before the first keyframe)."""
+        return self._t_wb_last_ns if self._kf is not None else None
+
+    def relevel(self, roll_rad: float, pitch_rad: float) -> np.ndarray | None:
+        """Tilt the whole chain (keyframe, promotion candidate, last attitude) by the world-frame rotation that makes
+        its attitude at :attr:`chain_t_ns` the body's ``(roll_rad, pitch_rad)``, heading kept: for a chain anchored
+        from a rough guess (e.g. the accelerometer attitude of the first IMU samples) once a levelled attitude at
+        that time is known. Only the level of later measurements changes, not their differences within a keyframe.
+        Returns that rotation ``R_new_from_old`` of the world frame (3x3: earlier measurements of the chain can be
+        re-expressed with it), or None (nothing changed) in paper mode, before the first keyframe, or for a
+        non-finite attitude."""
+        if self.config.mode != "keyframe" or self._kf is None or not (math.isfinite(roll_rad)
+                                                                      and math.isfinite(pitch_rad)):
+            return None
+        _, _, yaw = euler_from_R(self._R_wb_last)
+        Rc = R_world_from_body(float(roll_rad), float(pitch_rad), yaw) @ self._R_wb_last.T
+        kfs = [self._kf] + ([self._candidate] if self._candidate is not None and self._candidate is not self._kf
+                            else [])
+        for k in kfs:
+            k.R_world_from_body = orthonormalize(Rc @ k.R_world_from_body)
+            r, p, _ = euler_from_R(k.R_world_from_body)
+            k.roll_pitch_rad = (r, p)
+        self._R_wb_last = orthonormalize(Rc @ self._R_wb_last)
+        return Rc
+
     # ------------------------------------------------------------------ main entry
     def feed(self, t_ns: int, gray: np.ndarray, attitude_hint: tuple[float, float] | None = None) -> RollMeasurement:
         """Register one frame (uint8 gray or BGR, ``image_size``) captured at ``t_ns``.
 
         ``attitude_hint`` = (roll, pitch) rad of the body from the fused estimator, when available: it
         positions the sky mask and the expected ground normal, and re-anchors a lost keyframe.
+        A frame whose stamp is not after the last registered frame's (a duplicated or reordered message) is not
+        registered: a failed measurement, the tracker's state unchanged (as for a frame without ground in view).
         """
         t_start = time.perf_counter()
+        if self._t_fed_ns is not None and t_ns <= self._t_fed_ns:
+            # a duplicated or reordered message: registering it again would reset the constant-velocity prediction
+            return self._fail(t_ns, f"stamp not after the previous frame's ({self._t_fed_ns} ns): duplicate or out "
+                                    "of order, not registered")
         g = to_gray(gray)
         if (g.shape[1], g.shape[0]) != self._size:
             raise ValueError(f"frame at t={t_ns} ns: size {g.shape[1]}x{g.shape[0]} != configured "
@@ -230,6 +272,7 @@ class RollTracker:
         mask = _LazyMask(self._mask, rp)
         if self._ground_fraction(*rp) < MIN_GROUND_FRACTION:
             return self._fail(t_ns, "no ground below the horizon in view (sky mask)")
+        self._t_fed_ns = int(t_ns)  # from here on the frame is registered (changes the tracker's state)
         if self._D is not None:
             assert self._K is not None
             g = undistort_image(g, self._K, self._D)
@@ -262,6 +305,7 @@ class RollTracker:
                 m0.extra["features"] = float(len(f0))
                 return m0
             self._new_keyframe(t_ns, f0, g, self._R_wb_last, rp, mask)
+            self._t_wb_last_ns = int(t_ns)
             self._H_last, self._H_step = np.eye(3), np.eye(3)
             kf = self._kf
             assert kf is not None
@@ -334,6 +378,7 @@ class RollTracker:
         self._H_last = H
         R_wb = kf.R_world_from_body @ r.R_bodyA_from_bodyB
         self._R_wb_last = R_wb
+        self._t_wb_last_ns = int(t_ns)
         roll, pitch, yaw = euler_from_R(R_wb)
         vm = cfg.variance if not predicted else replace(cfg.variance, gain=cfg.variance.predicted_gain)
         var = registration_variance_rad2(vm, r.reprojection_rms_px, r.refined_points or r.inliers, self._focal_px)

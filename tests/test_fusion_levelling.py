@@ -1,0 +1,120 @@
+"""The start-up levelling's roll-axis gyro bias from the frames registered during it (``fusion.levelling``), as the
+estimator uses it: the first output no longer carries ``bias x T/2`` of roll error."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from fusion.config import EstimatorConfig
+from fusion.estimator import Estimator
+from fusion.levelling import chain_gyro_bias, chi2_quantile
+from fusion.types import RollMeasurement
+
+BIAS_TOL_RAD_S = math.radians(0.005)  # noise-free lines, frames at EXACT_SIGMA_RAD: the bias is recovered to this
+EXACT_SIGMA_RAD = math.radians(0.001)  # (at 0.03 deg the 0.6 deg/s prior would shrink it by 2.4 %, as it should)
+FIRST_OUTPUT_TOL_DEG = 0.03  # first output with the fit, vibration-free synthetic start (gyro noise only)
+GYRO_NOISE_RAD_S_RTHZ = 0.0005  # a seventh of the default's: its 0.5 s integral would otherwise hide the bias part
+FRAME_SIGMA_RAD = math.radians(0.03)  # the estimator's vision sigma floor (vision.sigma_min_rad)
+
+
+def test_chain_gyro_bias_recovers_a_known_bias_from_two_keyframes() -> None:
+    t = np.linspace(0.0, 1.0, 201)
+    b = math.radians(0.5)
+    true_rate = 0.05 * np.sin(2 * math.pi * 1.3 * t)  # rad/s: the roll moves
+    roll = np.concatenate(([0.0], np.cumsum(0.5 * (true_rate[1:] + true_rate[:-1]) * np.diff(t))))
+    vt = np.array([0.0, 0.2, 0.4, 0.6, 0.8])
+    key = np.array([0, 0, 0, 1, 1])
+    off = np.where(key == 0, 0.03, -0.02)  # each keyframe's chain offset
+    v = np.interp(vt, t, roll) + off
+    fit = chain_gyro_bias(t, true_rate + b, vt, v, np.full(5, EXACT_SIGMA_RAD**2), key,
+                          prior_sigma_rad_s=math.radians(0.6))
+    assert fit is not None and fit.keyframes == 2 and fit.n == 5 and fit.dof == 3
+    assert abs(fit.bias_rad_s - b) < BIAS_TOL_RAD_S
+    assert fit.var_rad2_s2 < math.radians(0.01) ** 2  # far below the 0.6 deg/s prior
+    assert fit.chi2 < chi2_quantile(fit.dof)
+
+
+def test_chain_gyro_bias_needs_two_frames_of_one_keyframe_and_flags_outliers() -> None:
+    t = np.linspace(0.0, 1.0, 201)
+    w = np.zeros_like(t)
+    var = np.full(3, FRAME_SIGMA_RAD**2)
+    assert chain_gyro_bias(t, w, np.array([0.1, 0.5, 0.9]), np.zeros(3), var, np.array([0, 1, 2]),
+                           prior_sigma_rad_s=0.01) is None
+    assert chain_gyro_bias(t, w, np.array([1.5, 2.0]), np.zeros(2), var[:2], np.array([0, 0]),
+                           prior_sigma_rad_s=0.01) is None  # frames after the samples: not used
+    bad = chain_gyro_bias(t, w, np.array([0.1, 0.5, 0.9]), np.array([0.0, math.radians(1.0), 0.0]), var,
+                          np.array([0, 0, 0]), prior_sigma_rad_s=0.01)
+    assert bad is not None and bad.chi2 > chi2_quantile(bad.dof)
+
+
+def test_chi2_quantile_is_scipys() -> None:
+    from scipy.stats import chi2
+
+    for dof in (1, 2, 3, 5, 10, 30):
+        assert chi2_quantile(dof) == pytest.approx(chi2.ppf(0.999, dof), rel=1e-9)
+
+
+def _start(cfg: EstimatorConfig, bias_x_rad_s: float, frames: bool, seed: int = 0) -> tuple[Estimator, float]:
+    """A vehicle rolling 0.5 deg at 0.7 Hz from t = 0, level IMU with gyro x bias (white noise GYRO_NOISE_RAD_S_RTHZ);
+    frames at 5 Hz during the levelling
+    carry the true roll + a chain offset (+ frame noise). Returns the estimator and the first output's error, deg."""
+    rng = np.random.default_rng(seed)  # gyro noise
+    rng_f = np.random.default_rng(seed + 1)  # frame noise (the gyro's draws do not depend on the frames)
+    est = Estimator(cfg, use_vision=True)
+    g = 9.80665
+    amp, f = math.radians(0.5), 0.7
+    t0 = 1_000_000_000
+    first = None
+    next_frame = 0.0
+    k = 0
+    while first is None:
+        ts = k * 0.005
+        roll = amp * math.sin(2 * math.pi * f * ts)
+        rate = amp * 2 * math.pi * f * math.cos(2 * math.pi * f * ts)
+        gyro = (rate + bias_x_rad_s + rng.normal(0, GYRO_NOISE_RAD_S_RTHZ / math.sqrt(0.005)), 0.0, 0.0)
+        acc = (0.0, g * math.sin(roll), g * math.cos(roll))
+        out = est.feed_imu(t0 + round(ts * 1e9), gyro, acc)
+        if frames and ts >= next_frame - 1e-9 and out is None:
+            est.feed_roll(RollMeasurement(t_ns=t0 + round(ts * 1e9), ok=True, roll_rad=roll + 0.01
+                                          + rng_f.normal(0, math.radians(0.01)), pitch_rad=0.0, yaw_rad=0.0,
+                                          var_rad2=FRAME_SIGMA_RAD**2, keyframe_id=0))
+            next_frame += 0.2
+        if out is not None:
+            first = out
+            err = math.degrees(out.roll_rad - amp * math.sin(2 * math.pi * f * ts))
+        k += 1
+    return est, err
+
+
+def test_levelling_with_frames_removes_the_bias_part_of_the_first_output() -> None:
+    cfg = EstimatorConfig(imu=dataclasses.replace(EstimatorConfig().imu, gyro_noise_rad_s_rthz=GYRO_NOISE_RAD_S_RTHZ))
+    off_cfg = dataclasses.replace(cfg, vision=dataclasses.replace(cfg.vision, levelling_bias=False))
+    b = math.radians(0.5)
+    est, err_on = _start(cfg, b, frames=True)
+    est_off, err_off = _start(off_cfg, b, frames=True)
+    assert est.counters.vision_levelling == 5 and est.counters.levelling_bias_fits == 1
+    assert est_off.counters.vision_levelling == 0 and est_off.counters.vision_rejected_stale == 5
+    assert abs(err_on) < FIRST_OUTPUT_TOL_DEG
+    assert abs(err_off) > 0.2  # b T/2 = 0.25 deg without the fit
+    assert abs(est.state.gyro_bias_rad_s[0] - b) < math.radians(0.05)
+    # without frames: the old levelling, same as switched off
+    _, err_none = _start(cfg, b, frames=False)
+    assert err_none == err_off
+
+
+def test_a_levelling_fit_failing_its_gate_is_not_used() -> None:
+    cfg = EstimatorConfig()
+    est = Estimator(cfg)
+    t0 = 1_000_000_000
+    for i, r in enumerate((0.0, 0.02, -0.02, 0.03, 0.0)):  # rolls 1 deg apart from a still IMU: not a chain
+        for k in range(40):
+            est.feed_imu(t0 + i * 200_000_000 + k * 5_000_000, (0.0, 0.0, 0.0), (0.0, 0.0, 9.80665))
+        est.feed_roll(RollMeasurement(t_ns=t0 + i * 200_000_000, ok=True, roll_rad=r, pitch_rad=0.0, yaw_rad=0.0,
+                                      var_rad2=FRAME_SIGMA_RAD**2, keyframe_id=0))
+    est.feed_imu(t0 + 1_000_000_000, (0.0, 0.0, 0.0), (0.0, 0.0, 9.80665))
+    assert est.counters.levelling_bias_rejected == 1 and est.counters.levelling_bias_fits == 0
+    assert est.state.gyro_bias_rad_s[0] == 0.0
