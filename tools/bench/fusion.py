@@ -325,12 +325,14 @@ def first_output(workdir: str, duration_s: float, cases: list[dict[str, Any]]) -
     vehicle roll at that time. Split into the vibration angle there (instantaneous - vehicle: the band model starts
     at zero), the part of the raw gyro's x bias in moving the levelling's mean attitude to its end (true bias times
     the mean of the time from each sample to the end, ~T/2), and the rest (lateral vibration translation, lever arm,
-    gyro noise). A causal estimator has only the levelling's data at that time."""
+    gyro noise). A causal estimator has only the levelling's data at that time. ``fused_error_deg``: the fused
+    estimator's first output of a replay with the same configuration (whose frames during the levelling fit the
+    gyro bias, ``vision.levelling_bias``)."""
     import numpy as np
 
     from fusion.estimator import Estimator
     from logs.reader import read_records
-    from tools.replay import _mounts
+    from tools.replay import _mounts, compute_estimates
     from tools.simulator import SimConfig, draw_imu_errors
 
     rows = []
@@ -360,7 +362,11 @@ def first_output(workdir: str, duration_s: float, cases: list[dict[str, Any]]) -
         e = first.roll_rad - float(np.interp(first.t_ns, veh[:, 0], veh[:, 1]))
         vib = float(np.interp(first.t_ns, inst[:, 0], inst[:, 1]) - np.interp(first.t_ns, veh[:, 0], veh[:, 1]))
         gb = float(b_body[0]) * lag_s
+        # the fused estimator's first output (vision during the levelling: vision.levelling_bias), same config
+        fused0 = compute_estimates(p, rc).fused_states[0]
+        e_fused = fused0.roll_rad - float(np.interp(fused0.t_ns, veh[:, 0], veh[:, 1]))
         rows.append({"case": case, "t_s": (first.t_ns - t[0]) * 1e-9, "error_deg": math.degrees(e),
+                     "fused_error_deg": math.degrees(e_fused),
                      "vibration_angle_deg": math.degrees(vib), "gyro_bias_part_deg": math.degrees(gb),
                      "rest_deg": math.degrees(e - vib - gb), "sigma_deg": math.degrees(first.sigma_roll_rad)})
     return rows
@@ -545,7 +551,8 @@ def run(args: argparse.Namespace) -> int:
         for row in fo:
             print(f"seed {row['case']['seed']}: first output at {row['t_s']:.2f} s errs {row['error_deg']:+.3f} deg "
                   f"(sigma {row['sigma_deg']:.3f}): vibration angle {row['vibration_angle_deg']:+.3f}, gyro x bias "
-                  f"{row['gyro_bias_part_deg']:+.3f}, rest {row['rest_deg']:+.3f}")
+                  f"{row['gyro_bias_part_deg']:+.3f}, rest {row['rest_deg']:+.3f}; fused first output "
+                  f"{row['fused_error_deg']:+.3f}")
         return 0
     res: dict[str, Any] = {"note": "timings are CPU time of this process; the machine may be shared"}
     res["throughput"] = [throughput(imu_hz=200.0), throughput(imu_hz=400.0)]
