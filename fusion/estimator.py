@@ -15,7 +15,10 @@ Data flow of :class:`Estimator`
   horizon re-propagated). Within a step the measurement is moved to the step's end with the step's Euler
   roll rate. Two frames of the same keyframe also give a heading-rate measurement: the chain's heading change
   against the raw gyro's over the same interval observes the vertical gyro bias (``vision.yaw_sigma_rad``;
-  otherwise unobserved while driving, and the relative heading ``yaw_rad`` drifts with it).
+  otherwise unobserved while driving, and the relative heading ``yaw_rad`` drifts with it). Frames captured while
+  the filter still levels (its first ``timing.init_s``) are kept instead: their rotations from their keyframe
+  against the raw gyro fit the roll-axis gyro bias the levelling needs (``vision.levelling_bias``,
+  :mod:`fusion.levelling`); the filter then starts with that bias.
 * ``feed_odom(t_ns, speed_m_s)``: optional forward speed for centripetal compensation of the accelerometer and,
   while it is fresh, the non-holonomic constraint (:class:`fusion.config.NhcUpdate`).
 
@@ -44,7 +47,9 @@ Rules for bad input (each counted in :class:`Counters` and flagged in the step's
   updates inflate the attitude variance (``accel_relevels``) so that a drifted attitude re-levels; as many
   consecutive gated-out constraint updates restart ``v_y`` and inflate it (``nhc_restarts``).
 * Vision measurements that are not ``ok``, non-finite, too uncertain, out of order, or older than the history
-  are rejected (counted by reason); fused ones pass a chi-square gate.
+  are rejected (counted by reason); fused ones pass a chi-square gate. The levelling's bias fit uses only frames
+  with a finite rotation from their keyframe and a variance > 0, and is not used when its residuals fail their
+  99.9 % chi-square gate or it is not finite (``levelling_bias_rejected``).
 """
 
 from __future__ import annotations
@@ -57,8 +62,15 @@ import numpy as np
 
 from fusion import ekf
 from fusion.config import EstimatorConfig
-from fusion.conventions import GRAVITY_M_S2, NS_PER_S, roll_pitch_from_accel, wrap_angle_rad
-from fusion.levelling import ChainBias, chain_gyro_bias, chi2_quantile, euler_roll_rate
+from fusion.conventions import (
+    GRAVITY_M_S2,
+    NS_PER_S,
+    R_world_from_body,
+    euler_from_R,
+    roll_pitch_from_accel,
+    wrap_angle_rad,
+)
+from fusion.levelling import chain_gyro_bias, chi2_quantile, euler_roll_rate
 from fusion.models import (
     BAY,
     BX,
@@ -752,7 +764,8 @@ class Estimator:
         self._init_g0 = (0.0, 0.0, 0.0)  # rate of the first levelling sample, rad/s
         self._init_t0: int | None = None
         self._init_tg: list[tuple[int, float, float, float]] = []  # levelling samples (t_ns, body rates), with vision
-        self._init_vis: list[tuple[int, float, float, int]] = []  # levelling frames (t_ns, roll, var, keyframe id)
+        # levelling frames (t_ns, delta roll, delta pitch, delta yaw from their keyframe, variance, keyframe id)
+        self._init_vis: list[tuple[int, float, float, float, float, int]] = []
         self._x: np.ndarray | None = None
         self._P: np.ndarray | None = None
         self._steps: deque[_Step] = deque()
@@ -916,8 +929,9 @@ class Estimator:
             self._odom = (int(t_ns), float(speed_m_s))
 
     def feed_roll(self, m: RollMeasurement) -> bool:
-        """A vision measurement (any time after its capture). True when it was queued for fusion; False when
-        rejected before fusion (failed, invalid, stale, out of order; counted). Gating happens in the step."""
+        """A vision measurement (any time after its capture). True when it was queued for fusion, or kept for the
+        start-up levelling's gyro-bias fit (``vision_levelling``); False when rejected before fusion (failed,
+        invalid, stale, out of order; counted). Gating happens in the step."""
         cnt = self._count
         if not self.use_vision:
             return False
@@ -935,10 +949,16 @@ class Estimator:
             self._pending_flags |= FLAG_VISION_REJECTED
             return False
         if self._initialising or self._x is None:
+            d = (float(m.delta_roll_rad), float(m.delta_pitch_rad), float(m.delta_yaw_rad))
             if (self._lvl_on and self._initialising and self._init_t0 is not None and m.t_ns >= self._init_t0
-                    and (not self._init_vis or m.t_ns > self._init_vis[-1][0])):
-                # kept for the levelling's gyro-bias fit (see _levelling_bias)
-                self._init_vis.append((int(m.t_ns), float(m.roll_rad), max(var, smin * smin), int(m.keyframe_id)))
+                    and math.isfinite(d[0] + d[1] + d[2])):
+                if self._init_vis and m.t_ns <= self._init_vis[-1][0]:
+                    cnt["vision_rejected_invalid"] += 1  # out of order, as after the levelling
+                    self._pending_flags |= FLAG_VISION_REJECTED
+                    return False
+                # kept for the levelling's gyro-bias fit (see _levelling_bias): the rotation from its keyframe, which
+                # does not depend on the attitude the chain was anchored at
+                self._init_vis.append((int(m.t_ns), *d, max(var, smin * smin), int(m.keyframe_id)))
                 cnt["vision_levelling"] += 1
                 return True
             cnt["vision_rejected_stale"] += 1
@@ -957,6 +977,8 @@ class Estimator:
                 jump = max(jump, self.cfg.vision.offset_sigma0_rad**2)
             self._reanchor_pending = False
             cnt["keyframe_changes"] += 1
+        elif first:
+            self._reanchor_pending = False  # a re-anchor before the offset is first acquired changes nothing
         payload = _VisionPayload(int(m.t_ns), float(m.roll_rad), var, jump, first, float(m.pitch_rad),
                                  int(m.keyframe_id), float(m.yaw_rad))
         t_done = self._steps[-1].t_ns if self._steps else self._t_step_start_ns
@@ -1030,17 +1052,17 @@ class Estimator:
         roll0, pitch0 = roll_pitch_from_accel(f_mean)
         # the mean specific force gives the mean attitude over the window; move it to the window's end with
         # the gyro (small-angle: the mean over samples of the rate integral from each sample to the end)
-        fit = self._levelling_bias(roll0, pitch0) if self._init_vis else None
-        roll0 += th[0] - th[2] / n
+        lev = self._levelling_bias(roll0, pitch0) if self._init_vis else None
+        if lev is None:
+            roll0 += th[0] - th[2] / n
         pitch0 += th[1] - th[3] / n
-        if fit is not None:
-            # the move to the end with the fitted bias: minus the bias times the mean time from each sample to the end
-            tg = self._init_tg
-            roll0 -= fit.bias_rad_s * (t_ns - sum(r[0] for r in tg) / len(tg)) * 1e-9
         self._x, self._P = initial_state(roll0, pitch0, self.cfg)
-        if fit is not None:
-            self._x[BX] = fit.bias_rad_s
-            self._P[BX, BX] = fit.var_rad2_s2
+        if lev is not None:
+            # the move to the end with the Euler roll rate the fit used, minus its bias (h . b over the fitted biases)
+            move_rad, h, b, Pb = lev
+            self._x[ROLL] += move_rad
+            self._x[BX:BZ + 1] = b
+            self._P[BX:BZ + 1, BX:BZ + 1] = Pb
         self._init_tg = []
         self._init_vis = []
         od = self._odom
@@ -1053,22 +1075,47 @@ class Estimator:
         self._acc_g_start = self._g_step_end = self._g_last
         return self._emit_initial(t_ns)
 
-    def _levelling_bias(self, roll_rad: float, pitch_rad: float) -> ChainBias | None:
-        """The levelling frames' roll-axis gyro bias fit, when there is one and it passes its gate (counted)."""
-        tg = np.array(self._init_tg, float)
-        vis = np.array(self._init_vis, float)
-        t0 = tg[0, 0]
-        fit = chain_gyro_bias((tg[:, 0] - t0) * 1e-9, euler_roll_rate(tg[:, 1:], roll_rad, pitch_rad),
-                              (vis[:, 0] - t0) * 1e-9, vis[:, 1], vis[:, 2], vis[:, 3].astype(np.int64),
-                              prior_sigma_rad_s=self.cfg.imu.gyro_bias_sigma0_rad_s,
-                              gyro_noise_rad_s_rthz=self.cfg.imu.gyro_noise_rad_s_rthz)
+    def _levelling_bias(self, roll_rad: float, pitch_rad: float
+                        ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray] | None:
+        """The levelling frames' gyro-bias fit at the levelling's mean attitude ``(roll_rad, pitch_rad)``, when there
+        is one and it passes its gate (counted): (the roll's move from the mean attitude to the end, rad; ``h``, the
+        Euler roll rate's sensitivity to the body biases; the biases and their 3x3 covariance after the fit as a
+        measurement of ``h . b`` over the prior). The frames' rolls are their rotations from their keyframes composed
+        onto the mean attitude (a chain anchored a few degrees off would mix its heading change into the roll)."""
+        tg = self._init_tg
+        t_ns0 = tg[0][0]
+        t_s = np.array([r[0] - t_ns0 for r in tg], float) * 1e-9  # integer differences: ns exact
+        rates = np.array([r[1:] for r in tg], float)
+        w = euler_roll_rate(rates, roll_rad, pitch_rad)
+        R0 = R_world_from_body(roll_rad, pitch_rad, 0.0)
+        vis = self._init_vis
+        vt = np.array([v[0] - t_ns0 for v in vis], float) * 1e-9
+        vroll = np.array([euler_from_R(R0 @ R_world_from_body(v[1], v[2], v[3]))[0] for v in vis])
+        s0 = self.cfg.imu.gyro_bias_sigma0_rad_s
+        fit = chain_gyro_bias(t_s, w, vt, vroll, np.array([v[4] for v in vis]), np.array([v[5] for v in vis]),
+                              prior_sigma_rad_s=s0, gyro_noise_rad_s_rthz=self.cfg.imu.gyro_noise_rad_s_rthz)
         if fit is None:
             return None
-        if fit.dof >= 1 and fit.chi2 > chi2_quantile(fit.dof):
+        if not fit.chi2 <= chi2_quantile(fit.dof):
             self._count["levelling_bias_rejected"] += 1
             return None
+        # the fit measures h . b (the Euler roll rate's bias): a scalar update of the three body biases' prior
+        tp = math.tan(pitch_rad)
+        h = np.array([1.0, tp * math.sin(roll_rad), tp * math.cos(roll_rad)])
+        Pb = np.eye(3) * s0 * s0
+        Ph = Pb @ h
+        S = float(h @ Ph) + fit.var_frames_rad2_s2
+        K = Ph / S
+        b = K * fit.bias_frames_rad_s
+        Pb = Pb - np.outer(K, Ph)
+        Pb = 0.5 * (Pb + Pb.T)
+        G = np.concatenate(([0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * np.diff(t_s))))
+        lag_s = float(t_s[-1] - t_s.mean())  # mean time from each sample to the end
+        move = float(G[-1] - G.mean()) - float(h @ b) * lag_s
+        if not (math.isfinite(move) and np.all(np.isfinite(b)) and np.all(np.isfinite(Pb))):
+            return None
         self._count["levelling_bias_fits"] += 1
-        return fit
+        return move, h, b, Pb
 
     def _emit_initial(self, t_ns: int) -> EstimatorState:
         assert self._x is not None and self._P is not None

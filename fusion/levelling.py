@@ -6,8 +6,10 @@ roll-axis bias ``b`` unknown that move errs by ``b`` times the mean time from ea
 0.3 deg 1-sigma at the 0.6 deg/s prior and 1 s; ``fieldroll bench fusion --first-output`` measured 0.13-0.24 deg of
 the first output's error on the simulated logs).
 
-Frames registered during the levelling measure the roll *change* between them without that bias. A frame's chain
-roll is ``v_k = roll(tau_k) + c_j`` (``c_j``: the unknown offset of its keyframe ``j``), while the raw Euler roll
+Frames registered during the levelling measure the roll *change* between them without that bias. A frame's roll
+``v_k = roll(tau_k) + c_j`` (its rotation from its keyframe ``j`` composed onto the levelling's mean attitude, so
+that a chain anchored a few degrees off does not mix its heading change into the roll; ``c_j`` the keyframe's
+unknown offset), while the raw Euler roll
 rate integrates to ``G(tau) = roll(tau) - roll(0) + b tau``. So ``y_k = G(tau_k) - v_k = a_j + b tau_k``: one line
 per keyframe, the bias their common slope. The vibration is in both the chain and the gyro and cancels; what is
 left is the registration noise and the gyro's white noise. :func:`chain_gyro_bias` fits that slope by weighted
@@ -27,11 +29,15 @@ GATE_P = 0.999
 
 @dataclass(frozen=True, slots=True)
 class ChainBias:
-    """The fitted roll-axis gyro bias and its variance; ``n`` frames on ``keyframes`` keyframes; ``chi2`` of the
-    residuals (prior included) on ``dof`` degrees of freedom."""
+    """The fitted Euler roll-rate bias with the prior (``bias_rad_s``, ``var_rad2_s2``) and from the frames alone
+    (``bias_frames_rad_s``, ``var_frames_rad2_s2``: the measurement of it, for a prior over several bias axes);
+    ``n`` frames on ``keyframes`` keyframes; ``chi2`` of the residuals (prior included) on ``dof`` degrees of
+    freedom."""
 
     bias_rad_s: float
     var_rad2_s2: float
+    bias_frames_rad_s: float
+    var_frames_rad2_s2: float
     n: int
     keyframes: int
     chi2: float
@@ -62,19 +68,24 @@ def chain_gyro_bias(t_s: np.ndarray, rate_rad_s: np.ndarray, vis_t_s: np.ndarray
     (:func:`euler_roll_rate`); ``vis_*`` (M,) the frames' capture times, chain rolls, variances and keyframe ids.
     Frames outside ``[t_s[0], t_s[-1]]`` and keyframes with a single frame (no slope) are not used. Each frame's
     variance gets the gyro's white noise integrated from the keyframe's first used frame
-    (``gyro_noise_rad_s_rthz**2 * dt``; the shared path's correlation is neglected). Returns None when no keyframe has
-    two frames. The result's ``chi2`` against :func:`chi2_quantile` (``dof``) is the caller's gate.
+    (``gyro_noise_rad_s_rthz**2 * dt``; the shared path's correlation is neglected). Frames with a non-finite value or
+    a variance that is not > 0 are not used. Returns None when no keyframe has two usable frames, for a prior that is
+    not finite and > 0, for non-finite rates, or when the fit is not finite. The result's ``chi2`` against
+    :func:`chi2_quantile` (``dof``) is the caller's gate.
     """
     t = np.asarray(t_s, float)
     w = np.asarray(rate_rad_s, float)
-    if len(t) < 2 or len(t) != len(w):
+    if (len(t) < 2 or len(t) != len(w) or not (math.isfinite(prior_sigma_rad_s) and prior_sigma_rad_s > 0.0)
+            or not np.all(np.isfinite(w))):
         return None
     G = np.concatenate(([0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * np.diff(t))))  # trapezoid integral from t[0]
     vt = np.asarray(vis_t_s, float)
-    inside = (vt >= t[0]) & (vt <= t[-1])
+    v_all = np.asarray(vis_roll_rad, float)
+    var_all = np.asarray(vis_var_rad2, float)
+    inside = (vt >= t[0]) & (vt <= t[-1]) & np.isfinite(v_all) & np.isfinite(var_all) & (var_all > 0.0)
     vt = vt[inside]
-    v = np.asarray(vis_roll_rad, float)[inside]
-    var = np.asarray(vis_var_rad2, float)[inside]
+    v = v_all[inside]
+    var = var_all[inside]
     key = np.asarray(vis_keyframe)[inside]
     keys, counts = np.unique(key, return_counts=True)
     keys = keys[counts >= 2]
@@ -91,11 +102,22 @@ def chain_gyro_bias(t_s: np.ndarray, rate_rad_s: np.ndarray, vis_t_s: np.ndarray
     A[np.arange(n), col] = 1.0
     A[:, nk] = vt - t[0]
     wt = 1.0 / var
-    J = A.T @ (A * wt[:, None])
+    J0 = A.T @ (A * wt[:, None])  # the frames' information (each keyframe's two frames make it regular)
+    rhs = A.T @ (wt * y)
+    J = J0.copy()
     J[nk, nk] += 1.0 / prior_sigma_rad_s**2
-    sol = np.linalg.solve(J, A.T @ (wt * y))
+    try:
+        sol = np.linalg.solve(J, rhs)
+        sol0 = np.linalg.solve(J0, rhs)
+        var_b = float(np.linalg.inv(J)[nk, nk])
+        var_b0 = float(np.linalg.inv(J0)[nk, nk])
+    except np.linalg.LinAlgError:
+        return None
     r = y - A @ sol
     b = float(sol[nk])
     chi2 = float(np.sum(wt * r * r) + b * b / prior_sigma_rad_s**2)
-    var_b = float(np.linalg.inv(J)[nk, nk])
-    return ChainBias(bias_rad_s=b, var_rad2_s2=var_b, n=n, keyframes=nk, chi2=chi2, dof=n - nk)
+    out = (b, var_b, float(sol0[nk]), var_b0, chi2)
+    if not all(math.isfinite(x) for x in out) or var_b <= 0.0 or var_b0 <= 0.0:
+        return None
+    return ChainBias(bias_rad_s=b, var_rad2_s2=var_b, bias_frames_rad_s=out[2], var_frames_rad2_s2=var_b0, n=n,
+                     keyframes=nk, chi2=chi2, dof=n - nk)

@@ -70,6 +70,7 @@ def _start(cfg: EstimatorConfig, bias_x_rad_s: float, frames: bool, seed: int = 
     t0 = 1_000_000_000
     first = None
     next_frame = 0.0
+    roll_kf = None
     k = 0
     while first is None:
         ts = k * 0.005
@@ -79,9 +80,13 @@ def _start(cfg: EstimatorConfig, bias_x_rad_s: float, frames: bool, seed: int = 
         acc = (0.0, g * math.sin(roll), g * math.cos(roll))
         out = est.feed_imu(t0 + round(ts * 1e9), gyro, acc)
         if frames and ts >= next_frame - 1e-9 and out is None:
-            est.feed_roll(RollMeasurement(t_ns=t0 + round(ts * 1e9), ok=True, roll_rad=roll + 0.01
-                                          + rng_f.normal(0, math.radians(0.01)), pitch_rad=0.0, yaw_rad=0.0,
-                                          var_rad2=FRAME_SIGMA_RAD**2, keyframe_id=0))
+            if roll_kf is None:
+                roll_kf = roll
+            # the chain's rotation from its keyframe (the tracker's delta_*), roll and chain roll with an offset
+            d = roll - roll_kf + rng_f.normal(0, math.radians(0.01))
+            est.feed_roll(RollMeasurement(t_ns=t0 + round(ts * 1e9), ok=True, roll_rad=roll_kf + 0.01 + d,
+                                          pitch_rad=0.0, yaw_rad=0.0, delta_roll_rad=d, delta_pitch_rad=0.0,
+                                          delta_yaw_rad=0.0, var_rad2=FRAME_SIGMA_RAD**2, keyframe_id=0))
             next_frame += 0.2
         if out is not None:
             first = out
@@ -114,7 +119,57 @@ def test_a_levelling_fit_failing_its_gate_is_not_used() -> None:
         for k in range(40):
             est.feed_imu(t0 + i * 200_000_000 + k * 5_000_000, (0.0, 0.0, 0.0), (0.0, 0.0, 9.80665))
         est.feed_roll(RollMeasurement(t_ns=t0 + i * 200_000_000, ok=True, roll_rad=r, pitch_rad=0.0, yaw_rad=0.0,
+                                      delta_roll_rad=r, delta_pitch_rad=0.0, delta_yaw_rad=0.0,
                                       var_rad2=FRAME_SIGMA_RAD**2, keyframe_id=0))
     est.feed_imu(t0 + 1_000_000_000, (0.0, 0.0, 0.0), (0.0, 0.0, 9.80665))
     assert est.counters.levelling_bias_rejected == 1 and est.counters.levelling_bias_fits == 0
     assert est.state.gyro_bias_rad_s[0] == 0.0
+
+
+def test_degenerate_levelling_inputs_never_reach_the_state() -> None:
+    """A frame variance of 0 with a zero sigma floor, or a zero bias prior ("bias known"): no fit, no NaN, no raise."""
+    for vision_kw, imu_kw in (({"sigma_min_rad": 0.0}, {}), ({}, {"gyro_bias_sigma0_rad_s": 0.0})):
+        base = EstimatorConfig()
+        cfg = dataclasses.replace(base, vision=dataclasses.replace(base.vision, **vision_kw),
+                                  imu=dataclasses.replace(base.imu, **imu_kw))
+        est = Estimator(cfg)
+        t0 = 1_000_000_000
+        first = None
+        for k in range(201):
+            t = t0 + k * 5_000_000
+            out = est.feed_imu(t, (0.001, 0.0, 0.0), (0.0, 0.0, 9.80665))
+            first = first or out
+            if k % 40 == 0 and out is None:
+                est.feed_roll(RollMeasurement(t_ns=t, ok=True, roll_rad=0.0, pitch_rad=0.0, yaw_rad=0.0,
+                                              delta_roll_rad=0.0, delta_pitch_rad=0.0, delta_yaw_rad=0.0,
+                                              var_rad2=0.0, keyframe_id=0))
+        assert first is not None
+        assert math.isfinite(first.roll_rad) and all(math.isfinite(b) for b in first.gyro_bias_rad_s)
+        assert est.counters.levelling_bias_fits == 0
+
+
+def test_pitched_start_the_fit_is_the_euler_rate_bias() -> None:
+    """At 10 deg of pitch a vertical gyro bias moves the Euler roll rate by tan(pitch) b_z: the fit measures that
+    combination, and the roll's move to the end uses it, so the first output is as good as with no bias at all."""
+    g = 9.80665
+    pitch = math.radians(10.0)
+    b_z = math.radians(0.6)
+    cfg = EstimatorConfig(imu=dataclasses.replace(EstimatorConfig().imu, gyro_noise_rad_s_rthz=0.0))
+    errs = {}
+    for name, bias in (("b_z", (0.0, 0.0, b_z)), ("none", (0.0, 0.0, 0.0))):
+        est = Estimator(cfg)
+        t0 = 1_000_000_000
+        first = None
+        k = 0
+        while first is None:
+            t = t0 + k * 5_000_000
+            acc = (-g * math.sin(pitch), 0.0, g * math.cos(pitch))
+            first = est.feed_imu(t, bias, acc)
+            if k % 40 == 0 and first is None:
+                est.feed_roll(RollMeasurement(t_ns=t, ok=True, roll_rad=0.0, pitch_rad=pitch, yaw_rad=0.0,
+                                              delta_roll_rad=0.0, delta_pitch_rad=0.0, delta_yaw_rad=0.0,
+                                              var_rad2=FRAME_SIGMA_RAD**2, keyframe_id=0))
+            k += 1
+        assert est.counters.levelling_bias_fits == 1
+        errs[name] = math.degrees(first.roll_rad)
+    assert abs(errs["b_z"] - errs["none"]) < 0.01

@@ -354,3 +354,17 @@ def test_replay_speed_parts_cover_a_replay(tmp_path: Path) -> None:
     assert all(v > 0.0 for k, v in parts.items() if k != "rest_s")
     assert parts["tracker_s"] < parts["replay_s"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["short.mcap"]
+
+
+def test_levelling_frames_only_in_keyframe_mode() -> None:
+    """The tracker starts during the levelling (its frames fit the gyro bias) only in keyframe mode: the paper mode's
+    rolls are not rotations from a keyframe. In keyframe mode the first fused output comes with a fit."""
+    import dataclasses
+
+    from vision.config import TrackerConfig
+
+    key = compute_estimates(str(SHORT_LOG), ReplayConfig())
+    paper = compute_estimates(str(SHORT_LOG), dataclasses.replace(ReplayConfig(), tracker=TrackerConfig(mode="paper")))
+    assert key.counters["vision_levelling"] >= 2 and key.counters["levelling_bias_fits"] == 1
+    assert paper.counters["vision_levelling"] == 0 and paper.counters["levelling_bias_fits"] == 0
+    assert any(m.reason == "before IMU levelling or camera_info" for m in paper.vision)

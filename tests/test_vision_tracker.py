@@ -310,3 +310,41 @@ def test_sky_mask_is_a_function_of_the_rounded_attitude(sim: tuple) -> None:
         tr = RollTracker(TrackerConfig(), K=CFG.K(), D=None, image_size=(640, 480), R_base_from_optical=R_bo)
         masks.append([tr._mask(r, 0.0).copy() for r in order])
     assert all(np.array_equal(masks[0][0], m) for pair in masks for m in pair)
+
+
+def test_first_keyframe_and_reanchor_take_the_hint_and_relevel_from_there(sim: tuple) -> None:
+    """A first frame that fails leaves the first keyframe to a later frame: it starts at that frame's hint, not the
+    constructor's older attitude. After a re-anchor ``relevel`` levels the new chain from its own keyframe."""
+    _, R_bo, frames = sim
+    rough, good = math.radians(3.0), math.radians(0.5)
+    tr = RollTracker(TrackerConfig(), K=CFG.K(), D=None, image_size=(640, 480), R_base_from_optical=R_bo,
+                     initial_roll_rad=rough)
+    assert not tr.feed(frames[0][0], np.full((480, 640), 128, np.uint8), attitude_hint=(rough, 0.0)).ok
+    assert tr.chain_t_ns is None and tr.relevel(good, 0.0) is None
+    m = tr.feed(frames[1][0], frames[1][1], attitude_hint=(good, 0.0))
+    assert m.ok and m.roll_rad == pytest.approx(good, abs=1e-9)
+
+    tr = RollTracker(TrackerConfig(max_failures_before_reset=1), K=CFG.K(), D=None, image_size=(640, 480),
+                     R_base_from_optical=R_bo, initial_roll_rad=rough)
+    for f in frames[:2]:
+        assert tr.feed(*f, attitude_hint=(rough, 0.0)).ok
+    other = np.ascontiguousarray(frames[5][1][::-1, ::-1])  # not this keyframe's ground: registration fails
+    lost = tr.feed(frames[2][0], other, attitude_hint=(math.radians(-2.0), 0.0))
+    assert not lost.ok and lost.extra.get("reanchored") and tr.chain_t_ns == frames[2][0]
+    assert tr.relevel(good, 0.0) is not None
+    from fusion.conventions import euler_from_R
+
+    assert euler_from_R(tr._kf.R_world_from_body)[0] == pytest.approx(good, abs=1e-9)
+
+
+def test_a_camera_clock_reset_is_registered(sim: tuple) -> None:
+    """Stamps more than CLOCK_RESET_NS before the last registered frame: a clock reset (a driver restart), not a
+    reordered message; the frames are registered."""
+    from vision.tracker import CLOCK_RESET_NS
+
+    _, R_bo, frames = sim
+    tr = RollTracker(TrackerConfig(), K=CFG.K(), D=None, image_size=(640, 480), R_base_from_optical=R_bo)
+    for f in frames[:3]:
+        assert tr.feed(*f).ok
+    back = 10 * CLOCK_RESET_NS
+    assert all(tr.feed(t - back, g).ok for t, g in frames[3:6])

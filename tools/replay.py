@@ -36,10 +36,10 @@ output at each step is what a controller had at that moment. The vision chain st
 levelled instantaneous attitude at the first frame after levelling (``estimator.timing.init_s``); earlier
 frames are reported as failed ("before IMU levelling"). With ``estimator.vision.levelling_bias`` (the default) it
 starts at the first frame after the first IMU sample instead, from the levelling's mean accelerometer attitude so
-far: the frames registered during the levelling fit the roll-axis gyro bias the levelling needs
-(:mod:`fusion.levelling`), and at the levelling's end the chain is tilted (``RollTracker.relevel``) to the levelled
-attitude at its last frame (extrapolated back with the rates), so that later frames start from the same level as
-before.
+far (keyframe mode only): the frames registered during the levelling fit the roll-axis gyro bias the levelling
+needs (:mod:`fusion.levelling`, from each frame's rotation from its keyframe), and at the levelling's end the chain
+is tilted (``RollTracker.relevel``) to the levelled attitude at its last frame (extrapolated back with the rates),
+its earlier measurements with it, so that the chain is levelled as when it started after the levelling.
 """
 
 from __future__ import annotations
@@ -382,21 +382,26 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
                 fused_states.append(st)
                 if len(fused_states) == 1 and tracker is not None and tracker.chain_t_ns is not None:
                     # the chain started during the levelling from a rough attitude: level it at its last frame,
-                    # and its measurements so far with it (the vision output is that one chain)
+                    # and its measurements so far with it, back to the chain's start (a re-anchor starts a new chain;
+                    # the vision output is the chains' measurements). Copies still queued for the estimator are
+                    # captured before the levelling's end: it rejects them as stale.
                     Rc = tracker.relevel(*hint_at(tracker.chain_t_ns))
                     if Rc is not None:
-                        for i, mv in enumerate(vision):
+                        for i in range(len(vision) - 1, -1, -1):
+                            mv = vision[i]
                             if mv.ok and math.isfinite(mv.roll_rad + mv.pitch_rad + mv.yaw_rad):
                                 r_, p_, y_ = euler_from_R(Rc @ R_world_from_body(mv.roll_rad, mv.pitch_rad,
                                                                                  mv.yaw_rad))
                                 vision[i] = dataclasses.replace(mv, roll_rad=r_, pitch_rad=p_, yaw_rad=y_)
+                            if mv.extra and mv.extra.get("reanchored"):
+                                break
         elif topic in (tp.image_compressed, tp.image_raw):
             n_img += 1
             if not run_vision:
                 continue
             fr = rec.value
             if tracker is None:
-                early = (ecfg.vision.levelling_bias and fused_est is not None
+                early = (ecfg.vision.levelling_bias and cfg.tracker.mode == "keyframe" and fused_est is not None
                          and math.isfinite(fused_est.state.roll_inst_rad))
                 if not (fused_states or early) or cam_info is None:
                     m = RollMeasurement(t_ns=fr.t_ns, ok=False, reason="before IMU levelling or camera_info")

@@ -86,6 +86,10 @@ class _LazyMask:
         return self._mask
 
 
+CLOCK_RESET_NS = 1_000_000_000
+"""A frame stamped more than this before the last registered one is a camera clock reset (registered), not a
+reordered message (dropped), ns."""
+
 MASK_STEP_RAD = 0.005
 """The sky mask is computed for the attitude hint rounded to this step, rad (see ``RollTracker._mask``)."""
 
@@ -228,7 +232,8 @@ class RollTracker:
         """Tilt the whole chain (keyframe, promotion candidate, last attitude) by the world-frame rotation that makes
         its attitude at :attr:`chain_t_ns` the body's ``(roll_rad, pitch_rad)``, heading kept: for a chain anchored
         from a rough guess (e.g. the accelerometer attitude of the first IMU samples) once a levelled attitude at
-        that time is known. Only the level of later measurements changes, not their differences within a keyframe.
+        that time is known (after a re-anchor: the new keyframe's). Only the level of later measurements changes, not
+        their differences within a keyframe.
         Returns that rotation ``R_new_from_old`` of the world frame (3x3: earlier measurements of the chain can be
         re-expressed with it), or None (nothing changed) in paper mode, before the first keyframe, or for a
         non-finite attitude."""
@@ -253,10 +258,11 @@ class RollTracker:
         ``attitude_hint`` = (roll, pitch) rad of the body from the fused estimator, when available: it
         positions the sky mask and the expected ground normal, and re-anchors a lost keyframe.
         A frame whose stamp is not after the last registered frame's (a duplicated or reordered message) is not
-        registered: a failed measurement, the tracker's state unchanged (as for a frame without ground in view).
+        registered: a failed measurement, the tracker's state unchanged (as for a frame without ground in view). A
+        stamp more than ``CLOCK_RESET_NS`` before it is a camera clock reset, and is registered.
         """
         t_start = time.perf_counter()
-        if self._t_fed_ns is not None and t_ns <= self._t_fed_ns:
+        if self._t_fed_ns is not None and self._t_fed_ns - CLOCK_RESET_NS < t_ns <= self._t_fed_ns:
             # a duplicated or reordered message: registering it again would reset the constant-velocity prediction
             return self._fail(t_ns, f"stamp not after the previous frame's ({self._t_fed_ns} ns): duplicate or out "
                                     "of order, not registered")
@@ -304,8 +310,10 @@ class RollTracker:
                 m0 = self._fail(t_ns, f"first keyframe: too few features ({len(f0)} < {need})")
                 m0.extra["features"] = float(len(f0))
                 return m0
-            self._new_keyframe(t_ns, f0, g, self._R_wb_last, rp, mask)
-            self._t_wb_last_ns = int(t_ns)
+            # the first keyframe at the frame's hint (the constructor's attitude may be older: a failed first frame)
+            R0 = R_world_from_body(rp[0], rp[1], 0.0) if hinted else self._R_wb_last
+            self._new_keyframe(t_ns, f0, g, R0, rp, mask)
+            self._R_wb_last, self._t_wb_last_ns = R0, int(t_ns)
             self._H_last, self._H_step = np.eye(3), np.eye(3)
             kf = self._kf
             assert kf is not None
@@ -358,6 +366,7 @@ class RollTracker:
                 _, _, yaw_last = euler_from_R(self._R_wb_last)
                 R_wb = R_world_from_body(rp[0], rp[1], yaw_last) if hinted else self._R_wb_last
                 self._new_keyframe(t_ns, detected(), g, R_wb, rp, mask)
+                self._R_wb_last, self._t_wb_last_ns = R_wb, int(t_ns)  # the new chain's attitude (relevel, hint)
                 self._candidate = None
                 self._failures = 0
                 self._H_last, self._H_step = np.eye(3), np.eye(3)
