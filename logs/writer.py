@@ -21,6 +21,7 @@ from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from logs import contract as c
+from logs.abort import abort_requested
 from logs.errors import LogWriteError
 
 DEFAULT_CHUNK_BYTES = 512 * 1024
@@ -238,11 +239,11 @@ class LogWriter:
     ) -> None:
         done = False
         try:
-            if exc_type is None and self._w is not None:
+            if exc_type is None and self._w is not None and not abort_requested():
                 self._w.finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())  # the renamed file must be complete on disk, not just in cache
-                done = True
+                done = not abort_requested()  # (logs.abort: an interrupt discards the output)
         finally:
             if self._file is not None:
                 self._file.close()

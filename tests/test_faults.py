@@ -366,7 +366,14 @@ def test_interrupted_replay_leaves_no_file_under_the_output_name(sim, sig):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert not out.exists()
+    if out.exists():
+        # the signal came after the output was renamed (a loaded machine can starve this poll loop for the whole
+        # replay): then it is the complete log, never a part of one
+        from mcap.reader import make_reader
+
+        with open(out, "rb") as fh:
+            assert make_reader(fh).get_summary() is not None
+        out.unlink()
     tmps = list(work.glob(f"{out.name}.tmp-*"))
     if sig == signal.SIGINT:
         assert proc.returncode == 130 and tmps == []
@@ -381,3 +388,23 @@ def test_doctor_accepts_our_clean_output(sim):
     rep = diagnose(str(clean_out), config=DoctorConfig(check_images=False))
     assert rep.is_output and rep.replayable, rep.reason
     assert not [p for p in rep.problems if p.severity == "error"]
+
+
+def test_an_interrupt_swallowed_on_its_way_up_still_discards_the_output(tmp_path):
+    """The CLI's SIGINT handler also sets logs.abort: a writer whose block then ends without an exception (the
+    KeyboardInterrupt was raised in a finaliser, where Python only prints it) removes its temporary file instead of
+    publishing the output."""
+    from logs.abort import clear_abort, request_abort
+    from logs.writer import LogWriter
+
+    out = tmp_path / "o.mcap"
+    try:
+        with LogWriter(out) as w:
+            w.write_vector3("/x", 1, (0.0, 0.0, 0.0))
+            request_abort()
+    finally:
+        clear_abort()
+    assert not out.exists() and not list(tmp_path.glob("o.mcap.tmp-*"))
+    with LogWriter(out):  # the switch cleared: the next writer publishes
+        pass
+    assert out.exists()

@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 import traceback
 import warnings
 from collections.abc import Sequence
@@ -107,18 +109,33 @@ def main(argv: Sequence[str] | None = None) -> int:
     verbose = bool(getattr(args, "verbose", False))
     if not verbose:
         warnings.formatwarning = _format_warning  # type: ignore[assignment]
+    from logs.abort import abort_requested, clear_abort, request_abort
     from logs.errors import LogError
 
+    def on_sigint(signum: int, frame: object) -> None:
+        request_abort()  # outputs are discarded even if the KeyboardInterrupt below gets swallowed somewhere
+        raise KeyboardInterrupt
+
+    clear_abort()
+    in_main = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGINT, on_sigint) if in_main else None
     try:
-        return int(args._run(args))
+        rc = int(args._run(args))
     except KeyboardInterrupt:
-        print("fieldroll: interrupted", file=sys.stderr)
-        return 130
+        rc = 130
     except (CliError, LogError, ValueError, OSError) as e:
         if verbose:
             traceback.print_exc()
         print(f"fieldroll: error: {e}", file=sys.stderr)
-        return 1
+        rc = 1
+    finally:
+        if in_main:
+            signal.signal(signal.SIGINT, old)
+    if rc == 130 or abort_requested():
+        clear_abort()
+        print("fieldroll: interrupted", file=sys.stderr)
+        return 130
+    return rc
 
 
 if __name__ == "__main__":  # pragma: no cover
