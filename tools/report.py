@@ -240,7 +240,7 @@ def figures(d: LogData) -> dict[str, bytes]:
                 ax.set_title("Estimator counters (cumulative)", fontsize=9)
             elif kind == "bias" and d.diag is not None:
                 for key, v in d.diag.cols.items():
-                    if "bias" in key:
+                    if key.startswith("gyro_bias"):  # not the counters that name the bias (levelling_bias_fits)
                         scale = 180 / math.pi if "_rad_s" in key else 1.0
                         ax.plot(d.diag.t_s, v * scale, lw=1, label=key.replace("_rad_s", "_deg_s"))
                 ax.set_ylabel("gyro bias [deg/s]")
