@@ -289,6 +289,10 @@ def test_relevel_tilts_the_chain_and_keeps_its_differences(sim: tuple) -> None:
     assert b.chain_t_ns == frames[2][0]
     Rc = b.relevel(mb.roll_rad + 0.02, mb.pitch_rad - 0.01)
     assert Rc is not None and np.allclose(Rc @ Rc.T, np.eye(3))
+    # every part of the chain moved by the same world rotation: keyframe, promotion candidate, last attitude
+    assert a._candidate is not None and b._candidate is not None and b._candidate is not b._kf
+    for x, y in ((a._kf, b._kf), (a._candidate, b._candidate)):
+        assert np.allclose(Rc @ x.R_world_from_body, y.R_world_from_body, atol=1e-12)
     na, nb = a.feed(*frames[3]), b.feed(*frames[3])
     assert na.ok and nb.ok
     assert (nb.roll_rad - 0.02) == pytest.approx(na.roll_rad, abs=1e-4)
