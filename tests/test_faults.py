@@ -349,36 +349,43 @@ def test_existing_output_is_kept_without_force(sim, capsys):
     assert "exists" in capsys.readouterr().err and clean_out.read_bytes() == before
 
 
+INTERRUPT_ATTEMPTS = 5  # replays started until one is signalled before its output was renamed
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_interrupted_replay_leaves_no_file_under_the_output_name(sim, sig):
+    """A replay signalled while its temporary file still exists (so before the rename) leaves no output. The
+    temporary file seen right after the signal was sent proves the order; a run where the poll loop was starved
+    until after the rename proves nothing and is repeated (up to INTERRUPT_ATTEMPTS)."""
     work, clean, _, _ = sim
-    out = work / f"killed{int(sig)}.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "replay", str(clean), "-o", str(out)], cwd=PROJECT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 120
-        while not list(work.glob(f"{out.name}.tmp-*")) and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert proc.poll() is None, "replay finished before it could be interrupted"
-        proc.send_signal(sig)
-        proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    if out.exists():
-        # the signal came after the output was renamed (a loaded machine can starve this poll loop for the whole
-        # replay): then it is the complete log, never a part of one
-        from mcap.reader import make_reader
-
-        with open(out, "rb") as fh:
-            assert make_reader(fh).get_summary() is not None
-        out.unlink()
-    tmps = list(work.glob(f"{out.name}.tmp-*"))
-    if sig == signal.SIGINT:
-        assert proc.returncode == 130 and tmps == []
-    for t in tmps:  # kill -9 cannot clean up; the leftover is a temporary name, never the output's
-        t.unlink()
+    for attempt in range(INTERRUPT_ATTEMPTS):
+        out = work / f"killed{int(sig)}-{attempt}.mcap"
+        proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "replay", str(clean), "-o", str(out)],
+                                cwd=PROJECT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        try:
+            deadline = time.monotonic() + 120
+            while not list(work.glob(f"{out.name}.tmp-*")) and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert proc.poll() is None, "replay finished before it could be interrupted"
+            proc.send_signal(sig)
+            before_rename = bool(list(work.glob(f"{out.name}.tmp-*")))
+            proc.wait(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        tmps = list(work.glob(f"{out.name}.tmp-*"))
+        if before_rename:
+            assert not out.exists()
+            if sig == signal.SIGINT:
+                assert proc.returncode == 130 and tmps == []
+        for t in tmps:  # kill -9 cannot clean up; the leftover is a temporary name, never the output's
+            t.unlink()
+        if out.exists():
+            out.unlink()
+        if before_rename:
+            return
+    pytest.fail(f"no replay was signalled before its rename in {INTERRUPT_ATTEMPTS} attempts")
 
 
 def test_doctor_accepts_our_clean_output(sim):
