@@ -70,7 +70,7 @@ from fusion.conventions import (
     roll_pitch_from_accel,
     wrap_angle_rad,
 )
-from fusion.levelling import chain_gyro_bias, chi2_quantile, euler_roll_rate
+from fusion.levelling import chain_gyro_bias, chi2_quantile, euler_roll_rate, move_to_end_rad
 from fusion.models import (
     BAY,
     BX,
@@ -1059,7 +1059,7 @@ class Estimator:
         self._x, self._P = initial_state(roll0, pitch0, self.cfg)
         if lev is not None:
             # the move to the end with the Euler roll rate the fit used, minus its bias (h . b over the fitted biases)
-            move_rad, h, b, Pb = lev
+            move_rad, b, Pb = lev
             self._x[ROLL] += move_rad
             self._x[BX:BZ + 1] = b
             self._P[BX:BZ + 1, BX:BZ + 1] = Pb
@@ -1076,11 +1076,11 @@ class Estimator:
         return self._emit_initial(t_ns)
 
     def _levelling_bias(self, roll_rad: float, pitch_rad: float
-                        ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray] | None:
+                        ) -> tuple[float, np.ndarray, np.ndarray] | None:
         """The levelling frames' gyro-bias fit at the levelling's mean attitude ``(roll_rad, pitch_rad)``, when there
-        is one and it passes its gate (counted): (the roll's move from the mean attitude to the end, rad; ``h``, the
-        Euler roll rate's sensitivity to the body biases; the biases and their 3x3 covariance after the fit as a
-        measurement of ``h . b`` over the prior). The frames' rolls are their rotations from their keyframes composed
+        is one and it passes its gate (counted): (the roll's move from the mean attitude to the end, rad; the body
+        biases and their 3x3 covariance after the fit as a measurement of the Euler roll rate's bias ``h . b`` over
+        the prior). The frames' rolls are their rotations from their keyframes composed
         onto the mean attitude (a chain anchored a few degrees off would mix its heading change into the roll)."""
         tg = self._init_tg
         t_ns0 = tg[0][0]
@@ -1099,23 +1099,16 @@ class Estimator:
         if not fit.chi2 <= chi2_quantile(fit.dof):
             self._count["levelling_bias_rejected"] += 1
             return None
-        # the fit measures h . b (the Euler roll rate's bias): a scalar update of the three body biases' prior
+        # the fit measures h . b (the Euler roll rate's bias): an update of the three body biases' prior
         tp = math.tan(pitch_rad)
         h = np.array([1.0, tp * math.sin(roll_rad), tp * math.cos(roll_rad)])
-        Pb = np.eye(3) * s0 * s0
-        Ph = Pb @ h
-        S = float(h @ Ph) + fit.var_frames_rad2_s2
-        K = Ph / S
-        b = K * fit.bias_frames_rad_s
-        Pb = Pb - np.outer(K, Ph)
-        Pb = 0.5 * (Pb + Pb.T)
-        G = np.concatenate(([0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * np.diff(t_s))))
-        lag_s = float(t_s[-1] - t_s.mean())  # mean time from each sample to the end
-        move = float(G[-1] - G.mean()) - float(h @ b) * lag_s
-        if not (math.isfinite(move) and np.all(np.isfinite(b)) and np.all(np.isfinite(Pb))):
+        b, Pb, nis = ekf.update(np.zeros(3), np.eye(3) * s0 * s0, np.array([fit.bias_frames_rad_s]), h[None, :],
+                                np.array([[fit.var_frames_rad2_s2]]))
+        move = move_to_end_rad(t_s, w, float(h @ b))
+        if not (math.isfinite(nis) and math.isfinite(move)):
             return None
         self._count["levelling_bias_fits"] += 1
-        return move, h, b, Pb
+        return move, b, Pb
 
     def _emit_initial(self, t_ns: int) -> EstimatorState:
         assert self._x is not None and self._P is not None

@@ -59,6 +59,21 @@ def euler_roll_rate(gyro_rad_s: np.ndarray, roll_rad: float, pitch_rad: float) -
     return g[:, 0] + math.tan(pitch_rad) * (g[:, 1] * math.sin(roll_rad) + g[:, 2] * math.cos(roll_rad))
 
 
+def rate_integral(t_s: np.ndarray, rate_rad_s: np.ndarray) -> np.ndarray:
+    """Trapezoid integral (N,) of a rate from the first sample on (0 there), rad."""
+    t = np.asarray(t_s, float)
+    w = np.asarray(rate_rad_s, float)
+    return np.concatenate(([0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * np.diff(t))))
+
+
+def move_to_end_rad(t_s: np.ndarray, rate_rad_s: np.ndarray, bias_rad_s: float) -> float:
+    """The levelling's move from its mean attitude to its end: the mean over samples of the rate (less
+    ``bias_rad_s``) integrated from each sample to the last, rad."""
+    t = np.asarray(t_s, float)
+    G = rate_integral(t, rate_rad_s)
+    return float(G[-1] - G.mean()) - bias_rad_s * float(t[-1] - t.mean())
+
+
 def chain_gyro_bias(t_s: np.ndarray, rate_rad_s: np.ndarray, vis_t_s: np.ndarray, vis_roll_rad: np.ndarray,
                     vis_var_rad2: np.ndarray, vis_keyframe: np.ndarray, *, prior_sigma_rad_s: float,
                     gyro_noise_rad_s_rthz: float = 0.0) -> ChainBias | None:
@@ -78,7 +93,7 @@ def chain_gyro_bias(t_s: np.ndarray, rate_rad_s: np.ndarray, vis_t_s: np.ndarray
     if (len(t) < 2 or len(t) != len(w) or not (math.isfinite(prior_sigma_rad_s) and prior_sigma_rad_s > 0.0)
             or not np.all(np.isfinite(w))):
         return None
-    G = np.concatenate(([0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * np.diff(t))))  # trapezoid integral from t[0]
+    G = rate_integral(t, w)
     vt = np.asarray(vis_t_s, float)
     v_all = np.asarray(vis_roll_rad, float)
     var_all = np.asarray(vis_var_rad2, float)
