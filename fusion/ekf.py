@@ -351,11 +351,9 @@ def _predict_step(x: np.ndarray, P: np.ndarray, gyro_rad_s: tuple[float, float, 
                         cfg.imu.gyro_bias_rw_rad_s2_rthz**2, cfg.imu.gyro_scale_noise_rthz**2,
                         cfg.nhc.accel_noise_m_s2_rthz**2, cfg.nhc.velocity_sigma0_m_s**2,
                         cfg.nhc.accel_bias_rw_m_s2_rts**2)
-    if vel is None:
-        return _predict_kernel(x, P, gyro_rad_s[0], gyro_rad_s[1], gyro_rad_s[2], dt_s, q[1], q[2], q[3], 0.0, 0.0,
-                               False, q[4], q[5], q[6])
-    return _predict_kernel(x, P, gyro_rad_s[0], gyro_rad_s[1], gyro_rad_s[2], dt_s, q[1], q[2], q[3], vel[0], vel[1],
-                           True, q[4], q[5], q[6])
+    fy, u = (0.0, 0.0) if vel is None else vel
+    return _predict_kernel(x, P, gyro_rad_s[0], gyro_rad_s[1], gyro_rad_s[2], dt_s, q[1], q[2], q[3], fy, u,
+                           vel is not None, q[4], q[5], q[6])
 
 
 def update(x: np.ndarray, P: np.ndarray, innov: np.ndarray, H: np.ndarray, R: np.ndarray,

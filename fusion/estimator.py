@@ -704,23 +704,21 @@ class Estimator:
         mode = cfg.accel.lowpass_mode
         if mode not in ("auto", "always", "never"):
             raise ValueError(f"estimator.accel.lowpass_mode: {mode!r} is not one of auto, always, never")
-        for key, val in (("accel.sigma_rad", cfg.accel.sigma_rad),
-                         ("accel.norm_weight_per_m_s2", cfg.accel.norm_weight_per_m_s2),
-                         ("accel.lowpass_norm_weight_per_m_s2", cfg.accel.lowpass_norm_weight_per_m_s2),
-                         ("vision.yaw_sigma_rad", cfg.vision.yaw_sigma_rad)):
-            if not (math.isfinite(val) and val >= 0.0):  # (a negative weight can make a sigma 0 or negative)
-                raise ValueError(f"estimator.{key}: {val!r} is not a finite number >= 0")
-        for key, val in (("nhc.sigma_m_s", cfg.nhc.sigma_m_s), ("nhc.velocity_sigma0_m_s", cfg.nhc.velocity_sigma0_m_s),
-                         ("nhc.accel_bias_sigma0_m_s2", cfg.nhc.accel_bias_sigma0_m_s2),
-                         ("nhc.accel_bias_calibrated_sigma_m_s2", cfg.nhc.accel_bias_calibrated_sigma_m_s2)):
-            if not (math.isfinite(val) and val > 0.0):
-                raise ValueError(f"estimator.{key}: {val!r} is not a finite number > 0")
-        if not (math.isfinite(cfg.nhc.gate_chi2) and cfg.nhc.gate_chi2 > 0.0):
-            raise ValueError(f"estimator.nhc.gate_chi2: {cfg.nhc.gate_chi2!r} is not a finite number > 0")
-        for key, val in (("nhc.accel_noise_m_s2_rthz", cfg.nhc.accel_noise_m_s2_rthz),
-                         ("nhc.accel_bias_rw_m_s2_rts", cfg.nhc.accel_bias_rw_m_s2_rts)):
-            if not (math.isfinite(val) and val >= 0.0):
-                raise ValueError(f"estimator.{key}: {val!r} is not a finite number >= 0")
+        # (key, value, strict: > 0 instead of >= 0; a negative weight can make a sigma 0 or negative)
+        for key, val, strict in (("accel.sigma_rad", cfg.accel.sigma_rad, False),
+                                 ("accel.norm_weight_per_m_s2", cfg.accel.norm_weight_per_m_s2, False),
+                                 ("accel.lowpass_norm_weight_per_m_s2", cfg.accel.lowpass_norm_weight_per_m_s2, False),
+                                 ("vision.yaw_sigma_rad", cfg.vision.yaw_sigma_rad, False),
+                                 ("nhc.sigma_m_s", cfg.nhc.sigma_m_s, True),
+                                 ("nhc.velocity_sigma0_m_s", cfg.nhc.velocity_sigma0_m_s, True),
+                                 ("nhc.accel_bias_sigma0_m_s2", cfg.nhc.accel_bias_sigma0_m_s2, True),
+                                 ("nhc.accel_bias_calibrated_sigma_m_s2", cfg.nhc.accel_bias_calibrated_sigma_m_s2,
+                                  True),
+                                 ("nhc.gate_chi2", cfg.nhc.gate_chi2, True),
+                                 ("nhc.accel_noise_m_s2_rthz", cfg.nhc.accel_noise_m_s2_rthz, False),
+                                 ("nhc.accel_bias_rw_m_s2_rts", cfg.nhc.accel_bias_rw_m_s2_rts, False)):
+            if not (math.isfinite(val) and (val > 0.0 if strict else val >= 0.0)):
+                raise ValueError(f"estimator.{key}: {val!r} is not a finite number {'>' if strict else '>='} 0")
         self._nhc_on = self.use_accel and cfg.nhc.enabled
         self._odom_age_ns = int(round(cfg.accel.odom_max_age_s * NS_PER_S))
         self._lp_on = cfg.accel.lowpass_tau_s > 0.0 and mode != "never"
@@ -1338,7 +1336,7 @@ class Estimator:
             fz = (Q[2] * w[0] + Q[5] * w[1] + Q[8] * w[2]) / T
         R_win = f_lp = None
         if self._lp_warm:
-            R_win = self._lp_window_rotation(w, Q)
+            R_win = _window_rotation(w[9], w[10], w[11], Q)
             f_lp = self._lp_bartlett(w, Q, T, R_win)
         f0 = (fx, fy, fz)
         ox, oy, oz = w[3] / T - b[0], w[4] / T - b[1], w[5] / T - b[2]
@@ -1470,7 +1468,7 @@ class Estimator:
         IMU shaken at tens of m/s^2 then leaks tenths of a m/s^2 into the low-passed gravity. The triangle (two
         boxcars convolved) squares that gain. Weights are per filter step (its mid-time in the window); the
         rising half is kept in the window's end frame (``_lp_tri``) and rotated on with the next window by its
-        rotation ``R`` (start <- end, :meth:`_lp_window_rotation`)."""
+        rotation ``R`` (start <- end, :func:`_window_rotation`)."""
         # plain sum S and the sum U weighted by (mid-time in the window) / T, both in the window's end frame
         S = self._lp_window_sum(w, Q, 12, 15)
         U = self._lp_window_sum(w, Q, 18, 21)
@@ -1485,11 +1483,6 @@ class Estimator:
         return ((R[0] * ux + R[3] * uy + R[6] * uz + S[0] - U[0]) * k,
                 (R[1] * ux + R[4] * uy + R[7] * uz + S[1] - U[1]) * k,
                 (R[2] * ux + R[5] * uy + R[8] * uz + S[2] - U[2]) * k)
-
-    @staticmethod
-    def _lp_window_rotation(w: list[float], Q: tuple[float, ...] | None) -> tuple[float, ...]:
-        """The window's rotation (start <- end): the small-rotation start exp(theta0) times Q."""
-        return _window_rotation(w[9], w[10], w[11], Q)
 
     def _lp_update(self, f: tuple[float, float, float], R: tuple[float, ...], T: float,
                    b: tuple[float, float, float], ox: float, oy: float, oz: float) -> None:
