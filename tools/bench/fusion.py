@@ -243,6 +243,29 @@ def offline_levelled(path: str, cfg: Any) -> dict[str, Any]:
     return out
 
 
+def _imu_only_run(path: str, rc: Any, truth_topics: list[str], estimator_cls: Any, *, until_first: bool = False,
+                  ) -> tuple[list[Any], Any, Any, Any, list[int]]:
+    """The records of ``path`` (IMU, odometry, tf_static and ``truth_topics``) fed in arrival order to an
+    ``estimator_cls`` without vision (``rc.estimator``, the log's mounts); with ``until_first`` the IMU stops at the
+    first output. Returns (records, estimator, R_body_from_imu, first output, stamps of the IMU samples fed)."""
+    from logs.reader import read_records
+    from tools.replay import _mounts
+
+    recs = read_records(path, ["/imu/data_raw", "/odom", "/tf_static", *truth_topics])
+    R, lever, _ = _mounts([x for r in recs if r.topic == "/tf_static" for x in r.value])
+    est = estimator_cls(rc.estimator, R_body_from_imu=R, p_imu_in_body_m=lever, use_vision=False)
+    first = None
+    t_imu: list[int] = []
+    for r in recs:
+        if r.topic == "/odom":
+            est.feed_odom(r.t_ns, r.value.speed_m_s)
+        elif r.topic == "/imu/data_raw" and not (until_first and first is not None):
+            t_imu.append(r.t_ns)
+            out = est.feed_imu(r.t_ns, r.value.gyro_rad_s, r.value.accel_m_s2)
+            first = first or out
+    return recs, est, R, first, t_imu
+
+
 def window_errors(workdir: str, duration_s: float, cases: list[dict[str, Any]],
                   skip_s: float = 5.0) -> dict[str, Any]:
     """The accelerometer window path's measurement error: the roll of each fused window's compensated mean
@@ -258,8 +281,6 @@ def window_errors(workdir: str, duration_s: float, cases: list[dict[str, Any]],
     from fusion.conventions import GRAVITY_M_S2, roll_pitch_from_accel
     from fusion.estimator import Estimator
     from fusion.offline import interp_at
-    from logs.reader import read_records
-    from tools.replay import _mounts
 
     class _Recording(Estimator):
         """Records (t_ns, compensated window mean, sigma) of every window-path measurement."""
@@ -277,14 +298,7 @@ def window_errors(workdir: str, duration_s: float, cases: list[dict[str, Any]],
     for case in cases:
         p = ensure_sim(workdir, case, duration_s)
         rc, _ = calibrated_config(case, duration_s)
-        recs = read_records(p, ["/imu/data_raw", "/odom", "/tf_static", "/truth/attitude_instantaneous"])
-        R, lever, _ = _mounts([x for r in recs if r.topic == "/tf_static" for x in r.value])
-        est = _Recording(rc.estimator, R_body_from_imu=R, p_imu_in_body_m=lever, use_vision=False)
-        for r in recs:  # arrival order, as recorded
-            if r.topic == "/odom":
-                est.feed_odom(r.t_ns, r.value.speed_m_s)
-            elif r.topic == "/imu/data_raw":
-                est.feed_imu(r.t_ns, r.value.gyro_rad_s, r.value.accel_m_s2)
+        recs, est, _, _, _ = _imu_only_run(p, rc, ["/truth/attitude_instantaneous"], _Recording)
         inst = np.array([(r.t_ns, r.value.x) for r in recs if r.topic == "/truth/attitude_instantaneous"])
         w = [x for x in est.windows if x[0] >= inst[0, 0] + skip_s * 1e9]
         t = np.array([x[0] for x in w], dtype=np.int64)
@@ -331,8 +345,7 @@ def first_output(workdir: str, duration_s: float, cases: list[dict[str, Any]]) -
     import numpy as np
 
     from fusion.estimator import Estimator
-    from logs.reader import read_records
-    from tools.replay import _mounts, compute_estimates
+    from tools.replay import compute_estimates
     from tools.simulator import SimConfig, draw_imu_errors
 
     rows = []
@@ -341,18 +354,8 @@ def first_output(workdir: str, duration_s: float, cases: list[dict[str, Any]]) -
         rc, _ = calibrated_config(case, duration_s)
         sc = SimConfig(duration_s=duration_s, **case)
         bias = draw_imu_errors(sc, int(duration_s * sc.imu_hz)).gyro_bias_rad_s
-        recs = read_records(p, ["/imu/data_raw", "/odom", "/tf_static", "/truth/attitude",
-                                "/truth/attitude_instantaneous"])
-        R, lever, _ = _mounts([x for r in recs if r.topic == "/tf_static" for x in r.value])
-        est = Estimator(rc.estimator, R_body_from_imu=R, p_imu_in_body_m=lever, use_vision=False)
-        first = None
-        t_imu = []
-        for r in recs:
-            if r.topic == "/odom":
-                est.feed_odom(r.t_ns, r.value.speed_m_s)
-            elif r.topic == "/imu/data_raw" and first is None:
-                t_imu.append(r.t_ns)
-                first = est.feed_imu(r.t_ns, r.value.gyro_rad_s, r.value.accel_m_s2)
+        recs, _, R, first, t_imu = _imu_only_run(p, rc, ["/truth/attitude", "/truth/attitude_instantaneous"],
+                                                 Estimator, until_first=True)
         assert first is not None and first.initialising
         veh = np.array([(r.t_ns, r.value.x) for r in recs if r.topic == "/truth/attitude"])
         inst = np.array([(r.t_ns, r.value.x) for r in recs if r.topic == "/truth/attitude_instantaneous"])
