@@ -85,6 +85,7 @@ from fusion.models import (
     accel_pitch,
     accel_tilt,
     accel_tilt_lowpassed,
+    lever_arm_accel_m_s2,
     tilt_jacobian,
     vision_pitch,
     vision_roll,
@@ -665,6 +666,7 @@ class Estimator:
             self._R = tuple(float(v) for v in np.asarray(R_body_from_imu, dtype=float).reshape(9))
         self._lever = (np.zeros(3) if p_imu_in_body_m is None else np.asarray(p_imu_in_body_m, dtype=float))
         self._has_lever = bool(np.any(self._lever))
+        self._lever3 = (float(self._lever[0]), float(self._lever[1]), float(self._lever[2]))
         self.use_vision = use_vision and cfg.vision.enabled
         self.use_accel = use_accel and cfg.accel.enabled
         self.store_history = store_history
@@ -1043,10 +1045,10 @@ class Estimator:
             # lever arm, as in the accelerometer windows: the mean angular acceleration over the window is the
             # rate difference of its ends over its length (the bias cancels); centripetal from the mean rate
             # (its bias enters only times the rate: small on a vehicle)
-            r = self._lever
-            alpha = (np.array(self._g_last) - np.array(self._init_g0)) / T_s
-            omega = np.array([th[0], th[1], self._init_thz]) / T_s
-            f_mean = f_mean - np.cross(alpha, r) - np.cross(omega, np.cross(omega, r))
+            g1, g0 = self._g_last, self._init_g0
+            alpha = ((g1[0] - g0[0]) / T_s, (g1[1] - g0[1]) / T_s, (g1[2] - g0[2]) / T_s)
+            f_mean = f_mean - np.array(lever_arm_accel_m_s2(alpha, (th[0] / T_s, th[1] / T_s, self._init_thz / T_s),
+                                                            self._lever3))
         roll0, pitch0 = roll_pitch_from_accel(f_mean)
         # the mean specific force gives the mean attitude over the window; move it to the window's end with
         # the gyro (small-angle: the mean over samples of the rate integral from each sample to the end)
@@ -1277,12 +1279,10 @@ class Estimator:
         bias-corrected mean rate), and the speed ``u``."""
         fy = self._say * inv
         if self._has_lever:
-            rx, ry, rz = self._lever
             g0, g1 = self._g_step_end, gyro
-            ax, az = (g1[0] - g0[0]) * inv, (g1[2] - g0[2]) * inv
             b = self._bias
-            ox, oy, oz = gyro[0] - b[0], gyro[1] - b[1], gyro[2] - b[2]
-            fy -= az * rx - ax * rz + oy * (ox * rx + oy * ry + oz * rz) - ry * (ox * ox + oy * oy + oz * oz)
+            fy -= lever_arm_accel_m_s2(((g1[0] - g0[0]) * inv, (g1[1] - g0[1]) * inv, (g1[2] - g0[2]) * inv),
+                                       (gyro[0] - b[0], gyro[1] - b[1], gyro[2] - b[2]), self._lever3)[1]
         return fy, u
 
     def _lp_start(self, f: tuple[float, float, float]) -> list[tuple[tuple[float, float, float], tuple[float, ...]]]:
@@ -1343,10 +1343,10 @@ class Estimator:
         # lever arm: the mean angular acceleration over the window is exactly the difference of the rates at
         # its ends over its length (bias cancels); plus the centripetal omega x (omega x r)
         if self._has_lever:
-            r = self._lever
-            omega = np.array([ox, oy, oz])
-            alpha = (np.array(self._g_last) - np.array(self._acc_g_start)) / T
-            fx, fy, fz = (np.array([fx, fy, fz]) - np.cross(alpha, r) - np.cross(omega, np.cross(omega, r))).tolist()
+            g1, g0 = self._g_last, self._acc_g_start
+            lx, ly, lz = lever_arm_accel_m_s2(((g1[0] - g0[0]) / T, (g1[1] - g0[1]) / T, (g1[2] - g0[2]) / T),
+                                              (ox, oy, oz), self._lever3)
+            fx, fy, fz = fx - lx, fy - ly, fz - lz
         speed_known = False
         od = self._odom
         if od is not None and abs(t_ns - od[0]) * 1e-9 <= cfg.odom_max_age_s:

@@ -98,6 +98,22 @@ def nhc(x: np.ndarray, v_y_meas_m_s: float = 0.0) -> tuple[np.ndarray, np.ndarra
     return np.array([v_y_meas_m_s - x[VY]]), _H_NHC
 
 
+def lever_arm_accel_m_s2(alpha_rad_s2: tuple[float, float, float], omega_rad_s: tuple[float, float, float],
+                         r_m: tuple[float, float, float]) -> tuple[float, float, float]:
+    """Acceleration of a point at ``r_m`` from the body origin due to the body's rotation alone,
+    ``alpha x r + omega x (omega x r)`` (body frame, m/s^2): what an IMU mounted at ``r_m`` measures on top of the
+    origin's specific force. Plain floats (called at the accelerometer rate; ``np.cross`` of 3-vectors costs ~20x
+    the arithmetic)."""
+    ax, ay, az = alpha_rad_s2
+    ox, oy, oz = omega_rad_s
+    rx, ry, rz = r_m
+    od = ox * rx + oy * ry + oz * rz  # omega x (omega x r) = omega (omega . r) - r |omega|^2
+    o2 = ox * ox + oy * oy + oz * oz
+    return (ay * rz - az * ry + ox * od - rx * o2,
+            az * rx - ax * rz + oy * od - ry * o2,
+            ax * ry - ay * rx + oz * od - rz * o2)
+
+
 def tilt_jacobian(f_body_m_s2: tuple[float, float, float]) -> tuple[tuple[float, float, float],
                                                                        tuple[float, float, float]]:
     """Rows ``d roll / d f`` and ``d pitch / d f`` of :func:`fusion.conventions.roll_pitch_from_accel`, 1/(m/s^2)."""

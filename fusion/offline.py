@@ -48,7 +48,7 @@ from fusion.conventions import (
     wrap_angle_rad,
 )
 from fusion.estimator import FLAG_GAP, FLAG_INITIALISING, FLAG_STANDSTILL, Estimator, EstimatorState
-from fusion.models import PITCH, ROLL
+from fusion.models import PITCH, ROLL, lever_arm_accel_m_s2
 from fusion.smoother import rts_smooth
 from fusion.types import RollMeasurement
 
@@ -275,7 +275,7 @@ def accel_gravity_windows(imu: ImuArrays, *, R_body_from_imu: np.ndarray | None 
         if np.linalg.norm(wk) > max_rate_rad_s or (not len(od) and abs(wk[2]) > max_yaw_rate_no_speed_rad_s):
             continue
         alpha = (w[sl][-1] - w[sl][0]) / T
-        fk = fk - np.cross(alpha, r) - np.cross(wk, np.cross(wk, r))
+        fk = fk - np.array(lever_arm_accel_m_s2(tuple(alpha.tolist()), tuple(wk.tolist()), tuple(r.tolist())))
         t_mid = int(tk[0] + (tk[-1] - tk[0]) // 2)
         if len(od):
             u0 = float(np.interp(tk[0], od[:, 0], od[:, 1]))

@@ -120,6 +120,18 @@ def test_measurement_jacobians_match_finite_differences(model, arg) -> None:  # 
             assert np.max(np.abs(-dy - H[:, j])) < JAC_TOL
 
 
+def test_lever_arm_acceleration_is_alpha_cross_r_plus_centripetal() -> None:
+    """The float form used at the accelerometer rate equals the vector formula alpha x r + omega x (omega x r)."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        alpha, omega, r = rng.normal(size=3), rng.normal(size=3), rng.normal(size=3)
+        want = np.cross(alpha, r) + np.cross(omega, np.cross(omega, r))
+        got = models.lever_arm_accel_m_s2(tuple(alpha), tuple(omega), tuple(r))
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    # a pure yaw rate about an IMU 1 m forward: centripetal -omega^2 r towards the axis, no tangential part
+    assert models.lever_arm_accel_m_s2((0.0, 0.0, 0.0), (0.0, 0.0, 0.5), (1.0, 0.0, 0.0)) == (-0.25, 0.0, 0.0)
+
+
 def test_kinematics_headland_turn_matches_euler_rates() -> None:
     """At 25 deg/s of yaw rate with roll and pitch, the rotation-based transition equals a fine RK4
     integration of fusion.conventions.euler_rates over the step (constant body rate)."""
@@ -292,6 +304,26 @@ def test_rts_with_control_input_equals_batch_solution_and_filterpy_does_not() ->
     F, Q = sysm[0], sysm[1]
     xs_fp, _, _, _ = rts_smoother(xf[:, :, None], Pf, np.array([F] * len(xf)), np.array([Q] * len(xf)))
     assert np.max(np.abs(xs_fp[:, :, 0] - xb)) > 100 * SMOOTH_TOL
+
+
+def test_rts_batched_gains_equal_the_per_step_recursion_and_the_floor_still_applies() -> None:
+    """rts_smooth solves all gains at once and floors eigenvalues only when one would fall below the floor: on a
+    consistent system it gives the per-step recursion's numbers exactly; where the difference form goes negative
+    (a prediction covariance smaller than the propagated one, as cancellation does after a gap's inflation) the
+    floored per-step recursion runs and no smoothed variance is negative."""
+    from fusion import smoother
+
+    rng = np.random.default_rng(RNG_SEED + 2)
+    xf, Pf, xp, Pp, Fs = _forward(*_linear_system(rng, 40, with_control=True))
+    xs, Ps = rts_smooth(xf, Pf, xp, Pp, Fs)
+    xr, Pr = smoother._backward(xf, Pf, xp, Pp, None, floor=True, F=Fs)
+    assert np.linalg.eigvalsh(Pr[:-1]).min() >= smoother._VAR_FLOOR  # so rts_smooth kept its batched result
+    assert np.array_equal(xs, xr) and np.array_equal(Ps, Pr)
+    # 1-D: C = P0/Pp = 2, P_0|N = 1 + 4 (0.01 - 0.5) = -0.96 without the floor
+    one = np.ones((2, 1, 1))
+    xs1, Ps1 = rts_smooth(np.zeros((2, 1)), np.array([[[1.0]], [[0.01]]]), np.zeros((2, 1)),
+                          np.array([[[1.0]], [[0.5]]]), one)
+    assert Ps1[0, 0, 0] == pytest.approx(smoother._VAR_FLOOR) and Ps1[1, 0, 0] == 0.01
 
 
 def test_rts_without_control_equals_filterpy() -> None:
