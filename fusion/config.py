@@ -325,7 +325,15 @@ class Timing:
     """Delayed-horizon length, s: vision measurements older than this are rejected as stale."""
     init_s: float = 1.0
     """Accelerometer averaging before the first attitude is output, s (flag ``initialising``); lever-arm
-    compensated with the gyro, long enough to average out the chassis vibration (1.5-3 Hz)."""
+    compensated with the gyro, weighted by ``levelling_window`` to average out the chassis vibration (1.5-3 Hz)."""
+    levelling_window: str = "hann"
+    """Weights of the levelling's samples over ``init_s``: ``hann`` (default; ``sin^2(pi t / init_s)``) or ``boxcar``
+    (the plain mean, before). A 1 s mean passes a 1.5-3 Hz chassis sway's acceleration with the sinc's side lobes
+    (0.21 of its amplitude at 1.5 Hz, 0.13 at 2.5 Hz, 0 at 2 and 3 Hz): on the simulated logs its mean lateral
+    acceleration over the levelling tilted the first output by up to 0.78 deg (held-out seed 6). The Hann window's
+    side lobes fall as 1/f^3 (0.02 at 2.5 Hz; but 0.17 at 1.5 Hz, inside its main lobe: little gain there); its
+    centroid stays at the window's middle, so the gyro bias enters the move to the end as before. Measured:
+    ``fieldroll bench fusion --first-output``."""
 
 
 @dataclass(frozen=True, slots=True)

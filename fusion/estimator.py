@@ -70,7 +70,14 @@ from fusion.conventions import (
     roll_pitch_from_accel,
     wrap_angle_rad,
 )
-from fusion.levelling import chain_gyro_bias, chi2_quantile, euler_roll_rate, move_to_end_rad
+from fusion.levelling import (
+    LEVELLING_WINDOWS,
+    chain_gyro_bias,
+    chi2_quantile,
+    euler_roll_rate,
+    levelling_weight,
+    move_to_end_rad,
+)
 from fusion.models import (
     BAY,
     BX,
@@ -706,6 +713,9 @@ class Estimator:
         mode = cfg.accel.lowpass_mode
         if mode not in ("auto", "always", "never"):
             raise ValueError(f"estimator.accel.lowpass_mode: {mode!r} is not one of auto, always, never")
+        if cfg.timing.levelling_window not in LEVELLING_WINDOWS:
+            raise ValueError(f"estimator.timing.levelling_window: {cfg.timing.levelling_window!r} is not one of "
+                             + ", ".join(LEVELLING_WINDOWS))
         # (key, value, strict: > 0 instead of >= 0; a negative weight can make a sigma 0 or negative)
         for key, val, strict in (("accel.sigma_rad", cfg.accel.sigma_rad, False),
                                  ("accel.norm_weight_per_m_s2", cfg.accel.norm_weight_per_m_s2, False),
@@ -758,12 +768,16 @@ class Estimator:
     def _reset(self) -> None:
         self._t_last_ns: int | None = None
         self._initialising = True
-        self._init_sum = [0.0, 0.0, 0.0]
+        self._init_sum = [0.0, 0.0, 0.0]  # plain sum of the levelling's specific force (the snapshot's attitude)
         self._init_n = 0
+        self._init_wsum = [0.0, 0.0, 0.0, 0.0]  # weighted (timing.levelling_window) sum of the specific force, weights
+        self._init_walpha = [0.0, 0.0, 0.0, 0.0]  # sum of w * rate change (3), of w * dt: the mean angular acceleration
+        self._init_wom = [0.0, 0.0, 0.0]  # sum of w * rate * dt: the weighted mean rate (centripetal)
         self._init_thz = 0.0  # integral of the z rate over the levelling, rad
         self._init_g0 = (0.0, 0.0, 0.0)  # rate of the first levelling sample, rad/s
         self._init_t0: int | None = None
-        self._init_tg: list[tuple[int, float, float, float]] = []  # levelling samples (t_ns, body rates), with vision
+        self._init_tg: list[tuple[int, float, float, float, float]] = []  # with vision: levelling samples (t_ns, body
+        # rates, weight)
         # levelling frames (t_ns, delta roll, delta pitch, delta yaw from their keyframe, variance, keyframe id)
         self._init_vis: list[tuple[int, float, float, float, float, int]] = []
         self._x: np.ndarray | None = None
@@ -1016,46 +1030,64 @@ class Estimator:
             return None
         self._count["imu_accepted"] += 1
         th = self._init_theta
+        tcfg = self.cfg.timing
         if self._init_t0 is None:
             self._init_t0 = t_ns
             self._init_g0 = (gx, gy, gz)
+            wt = levelling_weight(tcfg.levelling_window, 0.0, tcfg.init_s)
         else:
             dt = (t_ns - self._t_last_ns) * 1e-9  # type: ignore[operator]
             th[0] += gx * dt
             th[1] += gy * dt
             self._init_thz += gz * dt
-        th[2] += th[0]
-        th[3] += th[1]
+            wt = levelling_weight(tcfg.levelling_window, (t_ns - self._init_t0) * 1e-9, tcfg.init_s)
+            g0, wa, wo = self._g_last, self._init_walpha, self._init_wom
+            wa[0] += wt * (gx - g0[0])
+            wa[1] += wt * (gy - g0[1])
+            wa[2] += wt * (gz - g0[2])
+            wa[3] += wt * dt
+            wo[0] += wt * gx * dt
+            wo[1] += wt * gy * dt
+            wo[2] += wt * gz * dt
+        # weighted sums of the rate integrals (the mean attitude's move to the end)
+        th[2] += wt * th[0]
+        th[3] += wt * th[1]
         self._t_last_ns = t_ns
         self._raw_last = self._raw_in
         self._g_last = (gx, gy, gz)
         if self._lvl_on:
-            self._init_tg.append((t_ns, gx, gy, gz))
+            self._init_tg.append((t_ns, gx, gy, gz, wt))
         s = self._init_sum
         s[0] += ax
         s[1] += ay
         s[2] += az
+        ws = self._init_wsum
+        ws[0] += wt * ax
+        ws[1] += wt * ay
+        ws[2] += wt * az
+        ws[3] += wt
         self._init_n += 1
-        if t_ns - self._init_t0 < int(self.cfg.timing.init_s * NS_PER_S):
+        if t_ns - self._init_t0 < int(tcfg.init_s * NS_PER_S):
             return None
-        n = self._init_n
-        f_mean = np.array(s) / n
+        W = ws[3]
+        f_mean = np.array(ws[:3]) / W
         T_s = (t_ns - self._init_t0) * 1e-9
-        if self._has_lever and T_s > 0.0:
-            # lever arm, as in the accelerometer windows: the mean angular acceleration over the window is the
-            # rate difference of its ends over its length (the bias cancels); centripetal from the mean rate
-            # (its bias enters only times the rate: small on a vehicle)
-            g1, g0 = self._g_last, self._init_g0
-            alpha = ((g1[0] - g0[0]) / T_s, (g1[1] - g0[1]) / T_s, (g1[2] - g0[2]) / T_s)
-            f_mean = f_mean - np.array(lever_arm_accel_m_s2(alpha, (th[0] / T_s, th[1] / T_s, self._init_thz / T_s),
-                                                            self._lever3))
+        wa, wo = self._init_walpha, self._init_wom
+        if self._has_lever and wa[3] > 0.0:
+            # lever arm, as in the accelerometer windows: the weighted mean angular acceleration over the window is
+            # the weighted sum of the rate changes over the weighted time (boxcar: the rate difference of its ends over
+            # its length; the bias cancels either way); centripetal from the weighted mean rate (its bias enters only
+            # times the rate: small on a vehicle)
+            wdt = wa[3]
+            f_mean = f_mean - np.array(lever_arm_accel_m_s2((wa[0] / wdt, wa[1] / wdt, wa[2] / wdt),
+                                                            (wo[0] / wdt, wo[1] / wdt, wo[2] / wdt), self._lever3))
         roll0, pitch0 = roll_pitch_from_accel(f_mean)
-        # the mean specific force gives the mean attitude over the window; move it to the window's end with
-        # the gyro (small-angle: the mean over samples of the rate integral from each sample to the end)
+        # the (weighted) mean specific force gives the mean attitude over the window; move it to the window's end
+        # with the gyro (small-angle: the weighted mean over samples of the rate integral from each sample to the end)
         lev = self._levelling_bias(roll0, pitch0) if self._init_vis else None
         if lev is None:
-            roll0 += th[0] - th[2] / n
-        pitch0 += th[1] - th[3] / n
+            roll0 += th[0] - th[2] / W
+        pitch0 += th[1] - th[3] / W
         self._x, self._P = initial_state(roll0, pitch0, self.cfg)
         if lev is not None:
             # the move to the end with the Euler roll rate the fit used, minus its bias (h . b over the fitted biases)
@@ -1085,7 +1117,8 @@ class Estimator:
         tg = self._init_tg
         t_ns0 = tg[0][0]
         t_s = np.array([r[0] - t_ns0 for r in tg], float) * 1e-9  # integer differences: ns exact
-        rates = np.array([r[1:] for r in tg], float)
+        rates = np.array([r[1:4] for r in tg], float)
+        weights = np.array([r[4] for r in tg], float)
         w = euler_roll_rate(rates, roll_rad, pitch_rad)
         R0 = R_world_from_body(roll_rad, pitch_rad, 0.0)
         vis = self._init_vis
@@ -1104,7 +1137,7 @@ class Estimator:
         h = np.array([1.0, tp * math.sin(roll_rad), tp * math.cos(roll_rad)])
         b, Pb, nis = ekf.update(np.zeros(3), np.eye(3) * s0 * s0, np.array([fit.bias_frames_rad_s]), h[None, :],
                                 np.array([[fit.var_frames_rad2_s2]]))
-        move = move_to_end_rad(t_s, w, float(h @ b))
+        move = move_to_end_rad(t_s, w, float(h @ b), weights)
         if not (math.isfinite(nis) and math.isfinite(move)):
             return None
         self._count["levelling_bias_fits"] += 1

@@ -66,12 +66,31 @@ def rate_integral(t_s: np.ndarray, rate_rad_s: np.ndarray) -> np.ndarray:
     return np.concatenate(([0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * np.diff(t))))
 
 
-def move_to_end_rad(t_s: np.ndarray, rate_rad_s: np.ndarray, bias_rad_s: float) -> float:
-    """The levelling's move from its mean attitude to its end: the mean over samples of the rate (less
-    ``bias_rad_s``) integrated from each sample to the last, rad."""
+LEVELLING_WINDOWS = ("hann", "boxcar")
+"""The levelling's sample weightings (``Timing.levelling_window``)."""
+
+
+def levelling_weight(window: str, t_s: float, T_s: float) -> float:
+    """Weight of a levelling sample ``t_s`` after the first of a levelling of nominal length ``T_s``: ``hann``
+    ``sin^2(pi t / T)`` (0 at both ends), ``boxcar`` 1."""
+    if window == "boxcar":
+        return 1.0
+    x = math.sin(math.pi * t_s / T_s)
+    return x * x
+
+
+def move_to_end_rad(t_s: np.ndarray, rate_rad_s: np.ndarray, bias_rad_s: float,
+                    weights: np.ndarray | None = None) -> float:
+    """The levelling's move from its (weighted) mean attitude to its end: the mean over samples, with the
+    levelling's ``weights`` (None: equal), of the rate (less ``bias_rad_s``) integrated from each sample to the
+    last, rad."""
     t = np.asarray(t_s, float)
     G = rate_integral(t, rate_rad_s)
-    return float(G[-1] - G.mean()) - bias_rad_s * float(t[-1] - t.mean())
+    if weights is None:
+        return float(G[-1] - G.mean()) - bias_rad_s * float(t[-1] - t.mean())
+    w = np.asarray(weights, float)
+    W = float(w.sum())
+    return float(G[-1] - (w @ G) / W) - bias_rad_s * float(t[-1] - (w @ t) / W)
 
 
 def chain_gyro_bias(t_s: np.ndarray, rate_rad_s: np.ndarray, vis_t_s: np.ndarray, vis_roll_rad: np.ndarray,

@@ -73,14 +73,17 @@ def _truth_errors(sc, series, every: int = 200) -> tuple[float, float, float]:  
     return float(floor.mean()), float(np.nanmean(e)), float(np.nanmax(e))
 
 
-def test_shell_equals_pure_functions() -> None:
+@pytest.mark.parametrize("window", ["hann", "boxcar"])
+def test_shell_equals_pure_functions(window: str) -> None:
     """IMU + one (delayed) vision measurement, no accelerometer, no vibration model: every output of the
-    streaming shell equals ekf.predict / models.vision_roll / ekf.update called by hand on block-mean rates."""
+    streaming shell equals ekf.predict / models.vision_roll / ekf.update called by hand on block-mean rates,
+    after the levelling's (Hann-weighted or plain) mean by hand."""
     from fusion.conventions import roll_pitch_from_accel
     from fusion.estimator import initial_state
 
     cfg = EstimatorConfig(accel=AccelUpdate(enabled=False), vibration=Vibration(enabled=False),
-                          vision=VisionUpdate(use_pitch=True))
+                          vision=VisionUpdate(use_pitch=True),
+                          timing=dataclasses.replace(EstimatorConfig().timing, levelling_window=window))
     sc = synthetic_scenario(seed=3, duration_s=4.0)
     t, g, a = sc.imu.t_ns, sc.imu.gyro_rad_s, sc.imu.accel_m_s2
     est = Estimator(cfg)
@@ -95,10 +98,11 @@ def test_shell_equals_pure_functions() -> None:
             assert est.feed_roll(dataclasses.replace(sc.rolls[0], t_ns=int(t[i_meas])))
     # by hand: levelling over init_s (moved to the window end with the gyro), then 4 samples per 20 ms step
     n0 = int(round(cfg.timing.init_s * 200)) + 1
-    r0, p0 = roll_pitch_from_accel(a[:n0].mean(axis=0))
+    w = np.sin(np.pi * (t[:n0] - t[0]) * 1e-9 / cfg.timing.init_s) ** 2 if window == "hann" else np.ones(n0)
+    r0, p0 = roll_pitch_from_accel((w[:, None] * a[:n0]).sum(axis=0) / w.sum())
     th = np.cumsum(np.vstack([[0.0, 0.0, 0.0], g[1:n0] * 0.005]), axis=0)
-    r0 += th[-1, 0] - th[:, 0].mean()
-    p0 += th[-1, 1] - th[:, 1].mean()
+    r0 += th[-1, 0] - (w @ th[:, 0]) / w.sum()
+    p0 += th[-1, 1] - (w @ th[:, 1]) / w.sum()
     x, P = initial_state(r0, p0, cfg)
     assert outs[0].flags & FLAG_INITIALISING
     assert outs[0].roll_inst_rad == pytest.approx(r0, abs=SHELL_TOL)
@@ -140,10 +144,12 @@ def test_shell_equals_pure_functions() -> None:
     assert est.counters.vision_delayed == 1 and est.counters.vision_fused == 1
 
 
-# levelling of a noise-free rocking IMU on a mast, compensated: measured 0.021 deg (what is left is the gyro
-# integral's sample-and-hold at 200 Hz in the move to the window's end, not the lever arm)
+# levelling of a noise-free rocking IMU on a mast, compensated: measured 0.021 deg with the plain mean (what is left
+# is the gyro integral's sample-and-hold at 200 Hz in the move to the window's end, not the lever arm), 0.005 deg
+# with the Hann window
 LEVER_LEVEL_TOL_DEG = 0.05
-LEVER_EFFECT_MIN_DEG = 0.3  # ... the same window's error without the lever arm (measured 0.60 deg)
+LEVER_EFFECT_MIN_DEG = {"boxcar": 0.3, "hann": 0.1}  # ... the same window's error without the lever arm (measured
+# 0.60 deg with the plain mean; 0.15 deg with the Hann window, whose side lobes pass less of the 2.2 Hz rocking)
 
 
 def _rocking_imu(r_m: np.ndarray, duration_s: float = 1.5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -162,22 +168,58 @@ def _rocking_imu(r_m: np.ndarray, duration_s: float = 1.5) -> tuple[np.ndarray, 
     return (t_s * 1e9).astype(np.int64) + 10**18, gyro, f, roll
 
 
-def test_levelling_compensates_the_lever_arm() -> None:
+@pytest.mark.parametrize("window", ["hann", "boxcar"])
+def test_levelling_compensates_the_lever_arm(window: str) -> None:
     """The accelerometer on a 1.2 m mast of a rocking chassis sees the tangential acceleration of the roll
-    oscillation; its mean over the levelling window is (rate at the end - rate at the start) / window x lever
-    arm, which the levelling removes (as the accelerometer windows do)."""
+    oscillation; its (weighted) mean over the levelling window is the weighted sum of the rate changes over the
+    weighted time (plain mean: (rate at the end - rate at the start) / window) x lever arm, which the levelling
+    removes (as the accelerometer windows do)."""
     r_m = np.array([0.0, 0.0, 1.2])
     t, g, f, roll = _rocking_imu(r_m)
     errs = {}
+    cfg = EstimatorConfig(timing=dataclasses.replace(EstimatorConfig().timing, levelling_window=window))
     for name, lever in (("with", r_m), ("without", None)):
-        est = Estimator(EstimatorConfig(), p_imu_in_body_m=lever, use_vision=False)
+        est = Estimator(cfg, p_imu_in_body_m=lever, use_vision=False)
         for i in range(len(t)):
             st = est.feed_imu(int(t[i]), g[i].tolist(), f[i].tolist())
             if st is not None and st.flags & FLAG_INITIALISING:
                 errs[name] = math.degrees(st.roll_inst_rad - roll[i])
                 break
     assert abs(errs["with"]) < LEVER_LEVEL_TOL_DEG
-    assert abs(errs["without"]) > LEVER_EFFECT_MIN_DEG  # the compensation matters on this motion
+    assert abs(errs["without"]) > LEVER_EFFECT_MIN_DEG[window]  # the compensation matters on this motion
+
+
+# levelling of a level-mounted IMU on a chassis swaying sideways (3 mm at 2.5 Hz, a chassis mode), worst of three
+# phases: measured 0.547 deg with the plain mean, 0.105 deg with the Hann window (its side lobe at 2.5 cycles per
+# window is 0.024 against the sinc's 0.127; at 1.5 Hz it would be 0.17 against 0.21: little gain there)
+SWAY_HANN_TOL_DEG = 0.15
+SWAY_HANN_GAIN = 0.3  # Hann's error at most this fraction of the plain mean's
+
+
+def test_hann_levelling_rejects_a_lateral_chassis_sway() -> None:
+    """The seed paper names the machine's vibration as its main error; at start-up a chassis mode's lateral
+    acceleration, averaged over the one-second levelling, tilts the first attitude. The Hann-weighted levelling
+    (``timing.levelling_window``) passes a 2.5 Hz sway's mean acceleration at a fifth of the plain mean's."""
+    t_s = np.arange(0.0, 1.5, 0.005)
+    t = (t_s * 1e9).astype(np.int64) + 10**18
+    roll = math.radians(2.0)
+    w = 2 * math.pi * 2.5
+    worst = {}
+    for window in ("boxcar", "hann"):
+        cfg = EstimatorConfig(timing=dataclasses.replace(EstimatorConfig().timing, levelling_window=window))
+        errs = []
+        for phase in (0.0, 0.7, 1.9):
+            f = np.tile(9.80665 * gravity_dir_body(roll, 0.0), (len(t_s), 1))
+            f[:, 1] += -0.003 * w * w * np.sin(w * t_s + phase)  # the sway's lateral acceleration
+            est = Estimator(cfg, use_vision=False)
+            for i in range(len(t)):
+                st = est.feed_imu(int(t[i]), [0.0, 0.0, 0.0], f[i].tolist())
+                if st is not None and st.flags & FLAG_INITIALISING:
+                    errs.append(abs(math.degrees(st.roll_inst_rad - roll)))
+                    break
+        worst[window] = max(errs)
+    assert worst["hann"] < SWAY_HANN_TOL_DEG
+    assert worst["hann"] < SWAY_HANN_GAIN * worst["boxcar"]
 
 
 BRIDGE_TOL_RAD = 1e-12  # rounding only
