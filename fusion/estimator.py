@@ -728,7 +728,8 @@ class Estimator:
                                   True),
                                  ("nhc.gate_chi2", cfg.nhc.gate_chi2, True),
                                  ("nhc.accel_noise_m_s2_rthz", cfg.nhc.accel_noise_m_s2_rthz, False),
-                                 ("nhc.accel_bias_rw_m_s2_rts", cfg.nhc.accel_bias_rw_m_s2_rts, False)):
+                                 ("nhc.accel_bias_rw_m_s2_rts", cfg.nhc.accel_bias_rw_m_s2_rts, False),
+                                 ("timing.init_s", cfg.timing.init_s, True)):
             if not (math.isfinite(val) and (val > 0.0 if strict else val >= 0.0)):
                 raise ValueError(f"estimator.{key}: {val!r} is not a finite number {'>' if strict else '>='} 0")
         self._nhc_on = self.use_accel and cfg.nhc.enabled

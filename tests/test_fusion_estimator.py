@@ -543,10 +543,12 @@ def test_lowpass_auto_mode_keeps_the_window_path_on_a_vehicle_log() -> None:
 @pytest.mark.parametrize(("section", "key", "value"), [
     ("accel", "sigma_rad", -0.01), ("accel", "norm_weight_per_m_s2", -0.5),
     ("accel", "lowpass_norm_weight_per_m_s2", math.nan), ("vision", "yaw_sigma_rad", -1e-4),
-    ("vision", "yaw_sigma_rad", math.inf)])
-def test_negative_or_nonfinite_sigmas_and_weights_rejected(section: str, key: str, value: float) -> None:
+    ("vision", "yaw_sigma_rad", math.inf), ("timing", "init_s", 0.0), ("timing", "init_s", math.nan),
+    ("timing", "levelling_window", "triangle")])
+def test_negative_or_nonfinite_sigmas_and_weights_rejected(section: str, key: str, value: float | str) -> None:
     """A negative or non-finite measurement sigma / down-weighting slope is a configuration error naming the key
-    (a negative yaw sigma used to switch the heading update off silently, a negative weight to zero a sigma)."""
+    (a negative yaw sigma used to switch the heading update off silently, a negative weight to zero a sigma); so are
+    a levelling that is not > 0 s long (its Hann window has no length) and an unknown levelling window."""
     cfg = EstimatorConfig()
     cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **{key: value})})
     with pytest.raises(ValueError, match=rf"estimator\.{section}\.{key}"):
