@@ -214,27 +214,30 @@ def decompose_ground_homography(H_b_from_a: np.ndarray, K: np.ndarray, n_expecte
     rays = None
     if points_a_px is not None and len(points_a_px):
         pa = np.asarray(points_a_px, float).reshape(-1, 2)
-        rays = np.column_stack((pa, np.ones(len(pa)))) @ np.linalg.inv(K).T
+        ph = np.empty((len(pa), 3))
+        ph[:, :2] = pa
+        ph[:, 2] = 1.0
+        rays = ph @ np.linalg.inv(K).T
     best = None
     valid = 0
     for R, t, n in zip(Rs, ts, ns, strict=False):
         n = np.asarray(n, float).reshape(3)
         t = np.asarray(t, float).reshape(3)
-        nn = float(np.linalg.norm(n))
-        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        nn = math.sqrt(n.dot(n))  # np.linalg.norm(n)
+        if not (np.isfinite(R).all() and np.isfinite(t).all()):
             continue
-        if not (nn > 0 and np.isfinite(nn)):
-            if float(np.linalg.norm(t)) < 1e-9:  # pure rotation: the plane is unobservable, R is unique
+        if not (nn > 0 and math.isfinite(nn)):
+            if math.sqrt(t.dot(t)) < 1e-9:  # pure rotation: the plane is unobservable, R is unique
                 return PlaneRotation(True, "", np.asarray(R, float), t, n_exp.copy(), 0.0, 1)
             continue
-        c = float(np.dot(n, n_exp) / nn)
-        visible = float(np.mean(rays @ n > 0)) > 0.9 if rays is not None else c > 0
+        c = float(n.dot(n_exp) / nn)
+        visible = np.count_nonzero(rays @ n > 0) / len(rays) > 0.9 if rays is not None else c > 0
         if not visible:
             continue
         valid += 1
         err = math.acos(max(-1.0, min(1.0, c)))
         if best is None or err < best[0]:
-            best = (err, np.asarray(R, float), np.asarray(t, float).reshape(3), n / np.linalg.norm(n))
+            best = (err, np.asarray(R, float), t, n / nn)
     if best is None:
         return PlaneRotation(False, "homography decomposition: no solution with the ground in front",
                              np.full((3, 3), np.nan), nan3, nan3, math.nan, 0)

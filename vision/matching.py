@@ -112,11 +112,14 @@ def _fail(n: int, reason: str) -> RobustFit:
 
 def transfer_errors_px(H_b_from_a: np.ndarray, xy_a_px: np.ndarray, xy_b_px: np.ndarray) -> np.ndarray:
     """Forward transfer error ``|H(a) - b|`` (N,) px."""
-    a = np.asarray(xy_a_px, float)
-    p = np.column_stack((a, np.ones(len(a)))) @ np.asarray(H_b_from_a, float).T
+    a = np.asarray(xy_a_px).reshape(-1, 2)
+    ah = np.empty((len(a), 3))
+    ah[:, :2] = a
+    ah[:, 2] = 1.0
+    p = ah @ np.asarray(H_b_from_a, float).T
     with np.errstate(divide="ignore", invalid="ignore"):
-        q = p[:, :2] / p[:, 2:3]
-    e = np.linalg.norm(q - np.asarray(xy_b_px, float), axis=1)
+        d = p[:, :2] / p[:, 2:3] - np.asarray(xy_b_px, float)
+    e = np.sqrt(np.add.reduce(d * d, axis=1))  # np.linalg.norm(..., axis=1)
     return np.where(np.isfinite(e), e, np.inf)
 
 
@@ -128,11 +131,40 @@ def _finish(H: np.ndarray, xy_a: np.ndarray, xy_b: np.ndarray, mask: np.ndarray,
     if abs(H[2, 2]) > 1e-12:
         H = H / H[2, 2]
     mask = np.asarray(mask, bool).reshape(-1)
-    k = int(mask.sum())
+    k = int(np.count_nonzero(mask))
     if k < min_inliers:
         return RobustFit(False, f"too few inliers ({k} < {min_inliers})", _ro(H), _ro(mask), k, math.nan)
     e = transfer_errors_px(H, xy_a[mask], xy_b[mask])
-    return RobustFit(True, "", _ro(H), _ro(mask), k, float(np.sqrt(np.mean(e * e))))
+    return RobustFit(True, "", _ro(H), _ro(mask), k, math.sqrt(float(np.add.reduce(e * e)) / k))
+
+
+_USAC: dict[tuple[str, float, float, int, int], cv2.UsacParams] = {}
+
+
+def _usac_params(estimator: str, threshold_px: float, confidence: float, max_iterations: int,
+                 seed: int) -> cv2.UsacParams:
+    """The ``cv2.UsacParams`` of :func:`estimate_homography` (made once per setting: a fit only reads them)."""
+    key = (estimator, threshold_px, confidence, max_iterations, seed)
+    p = _USAC.get(key)
+    if p is None:
+        p = cv2.UsacParams()
+        p.threshold = threshold_px
+        p.confidence = confidence
+        p.maxIterations = max_iterations
+        p.randomGeneratorState = seed & 0x7FFFFFFF
+        p.isParallel = False
+        p.sampler = cv2.SAMPLING_UNIFORM
+        if estimator == "msac":
+            p.score = cv2.SCORE_METHOD_MSAC
+            p.loMethod = cv2.LOCAL_OPTIM_INNER_AND_ITER_LO
+        else:
+            p.score = cv2.SCORE_METHOD_MAGSAC
+            p.loMethod = cv2.LOCAL_OPTIM_SIGMA
+            p.loSampleSize = 75
+            p.loIterations = 15
+        if len(_USAC) < 64:
+            _USAC[key] = p
+    return p
 
 
 def estimate_homography(xy_a_px: np.ndarray, xy_b_px: np.ndarray, *, estimator: str = "msac",
@@ -149,21 +181,7 @@ def estimate_homography(xy_a_px: np.ndarray, xy_b_px: np.ndarray, *, estimator: 
         H, mask = cv2.findHomography(a, b, cv2.RANSAC, float(threshold_px), maxIters=int(max_iterations),
                                      confidence=float(confidence))
     elif estimator in ("msac", "magsac"):
-        p = cv2.UsacParams()
-        p.threshold = float(threshold_px)
-        p.confidence = float(confidence)
-        p.maxIterations = int(max_iterations)
-        p.randomGeneratorState = int(seed) & 0x7FFFFFFF
-        p.isParallel = False
-        p.sampler = cv2.SAMPLING_UNIFORM
-        if estimator == "msac":
-            p.score = cv2.SCORE_METHOD_MSAC
-            p.loMethod = cv2.LOCAL_OPTIM_INNER_AND_ITER_LO
-        else:
-            p.score = cv2.SCORE_METHOD_MAGSAC
-            p.loMethod = cv2.LOCAL_OPTIM_SIGMA
-            p.loSampleSize = 75
-            p.loIterations = 15
+        p = _usac_params(estimator, float(threshold_px), float(confidence), int(max_iterations), int(seed))
         try:
             H, mask = cv2.findHomography(a, b, p)
         except cv2.error as e:  # degenerate input (e.g. all points collinear) -> a failed fit, not a crash
@@ -281,7 +299,7 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
     b = np.asarray(gray_b)
     H = np.asarray(H_b_from_a, float)
     h, w = a.shape[:2]
-    pts = np.asarray(xy_a_px, np.float64).reshape(-1, 2)
+    pts = np.asarray(xy_a_px).reshape(-1, 2)
     if len(pts) == 0:
         return _fail(0, "refinement: no points")
     (lo_x, lo_y), (hi_x, hi_y) = pts.min(0).tolist(), pts.max(0).tolist()
@@ -305,14 +323,14 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
     sel = sb_ > 0
     va, vb = sa_[sel], sb_[sel]
     if va.size < 100:
-        return _fail(len(xy_a_px), "refinement: no overlap")
-    ma, sa = float(va.mean()), float(va.std())
-    mb, sb = float(vb.mean()), float(vb.std())
+        return _fail(len(pts), "refinement: no overlap")
+    ma, sa = _mean_std(va)
+    mb, sb = _mean_std(vb)
     if sb < 1e-3 or sa < 1e-3:
-        return _fail(len(xy_a_px), "refinement: flat image")
+        return _fail(len(pts), "refinement: flat image")
     gain = sa / sb
     comp = cv2.addWeighted(warped, gain, warped, 0.0, ma - gain * mb)  # saturating gain/offset match
-    p0 = np.ascontiguousarray(xy_a_px, np.float32).reshape(-1, 1, 2)
+    p0 = np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2)
     origin = np.array([rx0, ry0], np.float32)
     q0 = p0 - origin  # exact: integer shifts of float32 pixel coordinates
     q1, st, _ = cv2.calcOpticalFlowPyrLK(
@@ -320,13 +338,27 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
         criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, int(max_iterations), 0.01),
         flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     if q1 is None:
-        return _fail(len(xy_a_px), "refinement: tracking failed")
+        return _fail(len(pts), "refinement: tracking failed")
     p0, p1, st = p0.reshape(-1, 2), (q1 + origin).reshape(-1, 2), st.reshape(-1).astype(bool)
-    d = np.linalg.norm(p1 - p0, axis=1)
-    keep = st & (d < max_shift_px) & np.all(np.isfinite(p1), axis=1)
-    if keep.sum() < min_inliers:
-        return _fail(len(xy_a_px), f"refinement: too few tracked points ({int(keep.sum())})")
-    q = np.column_stack((p1[keep], np.ones(int(keep.sum())))) @ H.T
+    dd = p1 - p0
+    d = np.sqrt(np.add.reduce(dd * dd, axis=1))  # np.linalg.norm(p1 - p0, axis=1)
+    keep = st & (d < max_shift_px) & np.isfinite(p1).all(1)
+    k = int(np.count_nonzero(keep))
+    if k < min_inliers:
+        return _fail(len(pts), f"refinement: too few tracked points ({k})")
+    ph = np.empty((k, 3))
+    ph[:, :2] = p1[keep]
+    ph[:, 2] = 1.0
+    q = ph @ H.T
     xy_b = (q[:, :2] / q[:, 2:3]).astype(np.float32)
     return estimate_transform(p0[keep], xy_b, model=model, estimator="msac", threshold_px=threshold_px, seed=seed,
                               min_inliers=min_inliers)
+
+
+def _mean_std(v: np.ndarray) -> tuple[float, float]:
+    """``(v.mean(), v.std())`` of a 1-D array, the same float64 arithmetic as numpy's (pairwise sums), in fewer
+    calls."""
+    n = v.size
+    m = np.add.reduce(v, dtype=np.float64) / n
+    e = v - m
+    return float(m), math.sqrt(float(np.add.reduce(e * e)) / n)
