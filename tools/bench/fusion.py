@@ -341,7 +341,10 @@ def first_output(workdir: str, duration_s: float, cases: list[dict[str, Any]]) -
     the mean of the time from each sample to the end, ~T/2), and the rest (lateral vibration translation, lever arm,
     gyro noise). A causal estimator has only the levelling's data at that time. ``fused_error_deg``: the fused
     estimator's first output of a replay with the same configuration (whose frames during the levelling fit the
-    gyro bias, ``vision.levelling_bias``)."""
+    gyro bias, ``vision.levelling_bias``); ``fused_error_boxcar_deg`` the same with the plain mean as the levelling
+    (``timing.levelling_window = "boxcar"``, the default before the Hann window)."""
+    import dataclasses
+
     import numpy as np
 
     from fusion.estimator import Estimator
@@ -368,8 +371,12 @@ def first_output(workdir: str, duration_s: float, cases: list[dict[str, Any]]) -
         # the fused estimator's first output (vision during the levelling: vision.levelling_bias), same config
         fused0 = compute_estimates(p, rc).fused_states[0]
         e_fused = fused0.roll_rad - float(np.interp(fused0.t_ns, veh[:, 0], veh[:, 1]))
+        est_box = dataclasses.replace(rc.estimator, timing=dataclasses.replace(rc.estimator.timing,
+                                                                               levelling_window="boxcar"))
+        box0 = compute_estimates(p, dataclasses.replace(rc, estimator=est_box)).fused_states[0]
+        e_box = box0.roll_rad - float(np.interp(box0.t_ns, veh[:, 0], veh[:, 1]))
         rows.append({"case": case, "t_s": (first.t_ns - t[0]) * 1e-9, "error_deg": math.degrees(e),
-                     "fused_error_deg": math.degrees(e_fused),
+                     "fused_error_deg": math.degrees(e_fused), "fused_error_boxcar_deg": math.degrees(e_box),
                      "vibration_angle_deg": math.degrees(vib), "gyro_bias_part_deg": math.degrees(gb),
                      "rest_deg": math.degrees(e - vib - gb), "sigma_deg": math.degrees(first.sigma_roll_rad)})
     return rows
@@ -555,7 +562,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"seed {row['case']['seed']}: first output at {row['t_s']:.2f} s errs {row['error_deg']:+.3f} deg "
                   f"(sigma {row['sigma_deg']:.3f}): vibration angle {row['vibration_angle_deg']:+.3f}, gyro x bias "
                   f"{row['gyro_bias_part_deg']:+.3f}, rest {row['rest_deg']:+.3f}; fused first output "
-                  f"{row['fused_error_deg']:+.3f}")
+                  f"{row['fused_error_deg']:+.3f} (plain-mean levelling {row['fused_error_boxcar_deg']:+.3f})")
         return 0
     res: dict[str, Any] = {"note": "timings are CPU time of this process; the machine may be shared"}
     res["throughput"] = [throughput(imu_hz=200.0), throughput(imu_hz=400.0)]
