@@ -354,8 +354,11 @@ class EstimatorConfig:
     = 3 deg in the filter's model when this was set: 3 / sqrt(5) = 1.34 deg (2 deg before: the levelling then
     counted for less than the windows it averages, and the first accelerometer updates moved the attitude by up
     to 0.5 deg). Kept with the window sigma's 1.86 deg: it also covers the gyro bias over the levelling and the
-    accelerometer bias. When the non-holonomic constraint is active at the start (odometry), the roll's variance and
-    its correlations come from the levelling's physics instead (:func:`fusion.estimator.levelled_covariance`,
-    0.56 deg at the defaults)."""
+    accelerometer bias. The Hann-weighted levelling (``timing.levelling_window``) averages fewer windows' worth of
+    white noise (its equivalent noise bandwidth is 1.5x the plain mean's: 3 / sqrt(5 / 1.5) = 1.64 deg by that
+    argument), but rejects the chassis sway that the plain mean passed; the value is kept (the first outputs' errors
+    on the simulated logs are 0.1 deg and below, ``fieldroll bench fusion --first-output``). When the non-holonomic
+    constraint is active at the start (odometry), the roll's variance and its correlations come from the levelling's
+    physics instead (:func:`fusion.estimator.levelled_covariance`, 0.56 deg at the defaults)."""
     attitude_process_rad_s_rthz: float = math.radians(0.02)
     """Extra attitude process noise for unmodelled kinematics (coning, scale factor), rad/s/sqrt(Hz)."""

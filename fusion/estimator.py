@@ -459,14 +459,19 @@ def initial_state(roll_rad: float, pitch_rad: float, cfg: EstimatorConfig) -> tu
     return x, P
 
 
-def levelled_covariance(P: np.ndarray, T_s: float, cfg: EstimatorConfig) -> np.ndarray:
+def levelled_covariance(P: np.ndarray, T_s: float, cfg: EstimatorConfig, *, weighted: bool = True) -> np.ndarray:
     """The levelling's roll covariance from its physics, for a start with the non-holonomic constraint active (a copy
     of ``P`` from :func:`initial_state`). The levelled roll errs by ``b_x T/2`` (the raw gyro, bias unknown, moves the
-    mean attitude to the end), ``b_ay / g`` (the accelerometer's y bias) and ``(v_y(T) - v_y(0)) / (g T)`` (the mean
-    specific force of a chassis whose lateral vibration velocity changed), each a known function of a state's error
-    at the start (``v_y = 0`` at ``T``): roll variance ``(s_bg T/2)^2 + (s_ba/g)^2 + 2 (s_v/(g T))^2`` with
-    ``cov(roll, b_x) = -s_bg^2 T/2``, ``cov(roll, b_ay) = -s_ba^2/g``, ``cov(roll, v_y) = -s_v^2/(g T)`` (``s_bg``
-    ``imu.gyro_bias_sigma0_rad_s``, ``s_ba`` the bias state's prior, ``s_v`` ``nhc.sigma_m_s``). The generic
+    mean attitude to the end; the Hann window's centroid is the middle too), ``b_ay / g`` (the accelerometer's y bias)
+    and the mean lateral acceleration of a chassis whose vibration velocity changed over the window, divided by ``g``:
+    with the plain mean (``timing.levelling_window = "boxcar"``, or ``weighted`` False: the estimator's fallback to it)
+    exactly ``(v_y(T) - v_y(0)) / (g T)``, a known function of the velocity state's error at the end (``v_y = 0`` at
+    ``T``): roll variance ``(s_bg T/2)^2 + (s_ba/g)^2 + 2 (s_v/(g T))^2`` with ``cov(roll, b_x) = -s_bg^2 T/2``,
+    ``cov(roll, b_ay) = -s_ba^2/g``, ``cov(roll, v_y) = -s_v^2/(g T)`` (``s_bg`` ``imu.gyro_bias_sigma0_rad_s``,
+    ``s_ba`` the bias state's prior, ``s_v`` ``nhc.sigma_m_s``). The Hann-weighted mean's part is
+    ``-(1 / (g W)) int w'(t) v_y(t) dt`` (``W`` the weights' integral): its weight and slope vanish at ``T``, so it does
+    not depend on ``v_y(T)``: ``cov(roll, v_y) = 0``, and the plain mean's ``2 (s_v/(g T))^2`` is kept as a
+    conservative variance (a Monte Carlo of a 1.5-3 Hz sway gave the Hann part 0.39 of that sigma). The generic
     ``attitude_sigma0_rad`` (1.34 deg) is wider than this (0.56 deg at the defaults, ``timing.init_s`` 1 s): with it the
     constraint's first updates took the first fractions of a second's velocity as the roll, so a single sample mattered
     twice as much as in the levelling. Pitch keeps ``attitude_sigma0_rad`` (the x bias is not a state)."""
@@ -482,7 +487,8 @@ def levelled_covariance(P: np.ndarray, T_s: float, cfg: EstimatorConfig) -> np.n
     P[ROLL, ROLL] = sbg2 * half * half + sba2 / (g * g) + 2.0 * sv2 / (g * g * T * T)
     P[ROLL, BX] = P[BX, ROLL] = -sbg2 * half
     P[ROLL, BAY] = P[BAY, ROLL] = -sba2 / g
-    P[ROLL, VY] = P[VY, ROLL] = -sv2 / (g * T)
+    if not weighted or cfg.timing.levelling_window == "boxcar":
+        P[ROLL, VY] = P[VY, ROLL] = -sv2 / (g * T)
     return P
 
 
@@ -775,7 +781,7 @@ class Estimator:
         self._init_walpha = [0.0, 0.0, 0.0, 0.0]  # sum of w * rate change (3), of w * dt: the mean angular acceleration
         self._init_wom = [0.0, 0.0, 0.0]  # sum of w * rate * dt: the weighted mean rate (centripetal)
         self._init_thz = 0.0  # integral of the z rate over the levelling, rad
-        self._init_g0 = (0.0, 0.0, 0.0)  # rate of the first levelling sample, rad/s
+        self._init_g0 = (0.0, 0.0, 0.0)  # rate of the first levelling sample, rad/s (the plain mean's lever arm)
         self._init_t0: int | None = None
         self._init_tg: list[tuple[int, float, float, float, float]] = []  # with vision: levelling samples (t_ns, body
         # rates, weight)
@@ -803,7 +809,7 @@ class Estimator:
         self._bridge_n = 0  # samples rejected since the last accepted one (see _bridge)
         self._acc_g_start = (0.0, 0.0, 0.0)
         self._g_step_end = (0.0, 0.0, 0.0)  # mean gyro rate of the last step (the lateral velocity's lever arm)
-        self._init_theta = [0.0, 0.0, 0.0, 0.0]  # integral of p, q; sums of those integrals
+        self._init_theta = [0.0] * 6  # integral of p, q; weighted sums of those integrals; their plain sums
         self._acc_t_ns = 0
         self._lp_reset()
         # automatic low-pass mode (kept across IMU gaps, which only restart the low-pass itself)
@@ -1041,18 +1047,23 @@ class Estimator:
             th[0] += gx * dt
             th[1] += gy * dt
             self._init_thz += gz * dt
-            wt = levelling_weight(tcfg.levelling_window, (t_ns - self._init_t0) * 1e-9, tcfg.init_s)
+            t_rel_s = (t_ns - self._init_t0) * 1e-9
+            wt = levelling_weight(tcfg.levelling_window, t_rel_s, tcfg.init_s)
+            # the rate change over this sample interval and the rate held over it, weighted at the interval's middle
+            wm = levelling_weight(tcfg.levelling_window, t_rel_s - 0.5 * dt, tcfg.init_s)
             g0, wa, wo = self._g_last, self._init_walpha, self._init_wom
-            wa[0] += wt * (gx - g0[0])
-            wa[1] += wt * (gy - g0[1])
-            wa[2] += wt * (gz - g0[2])
-            wa[3] += wt * dt
-            wo[0] += wt * gx * dt
-            wo[1] += wt * gy * dt
-            wo[2] += wt * gz * dt
-        # weighted sums of the rate integrals (the mean attitude's move to the end)
+            wa[0] += wm * (gx - g0[0])
+            wa[1] += wm * (gy - g0[1])
+            wa[2] += wm * (gz - g0[2])
+            wa[3] += wm * dt
+            wo[0] += wm * gx * dt
+            wo[1] += wm * gy * dt
+            wo[2] += wm * gz * dt
+        # weighted and plain sums of the rate integrals (the mean attitude's move to the end)
         th[2] += wt * th[0]
         th[3] += wt * th[1]
+        th[4] += th[0]
+        th[5] += th[1]
         self._t_last_ns = t_ns
         self._raw_last = self._raw_in
         self._g_last = (gx, gy, gz)
@@ -1070,25 +1081,38 @@ class Estimator:
         self._init_n += 1
         if t_ns - self._init_t0 < int(tcfg.init_s * NS_PER_S):
             return None
-        W = ws[3]
-        f_mean = np.array(ws[:3]) / W
         T_s = (t_ns - self._init_t0) * 1e-9
         wa, wo = self._init_walpha, self._init_wom
-        if self._has_lever and wa[3] > 0.0:
+        W = ws[3]
+        # no sample inside the window (the first sample and one after a gap over the whole levelling, both of weight
+        # 0; or a levelling shorter than a sample interval): the plain mean
+        weighted = W > 0.0 and wa[3] > 0.0
+        if weighted:
+            f_mean = np.array(ws[:3]) / W
+            alpha = (wa[0] / wa[3], wa[1] / wa[3], wa[2] / wa[3])
+            omega = (wo[0] / wa[3], wo[1] / wa[3], wo[2] / wa[3])
+            move_r, move_p = th[0] - th[2] / W, th[1] - th[3] / W
+        else:
+            n = self._init_n
+            f_mean = np.array(s) / n
+            g1, g0 = self._g_last, self._init_g0
+            Ti = 1.0 / T_s if T_s > 0.0 else 0.0
+            alpha = ((g1[0] - g0[0]) * Ti, (g1[1] - g0[1]) * Ti, (g1[2] - g0[2]) * Ti)
+            omega = (th[0] * Ti, th[1] * Ti, self._init_thz * Ti)
+            move_r, move_p = th[0] - th[4] / n, th[1] - th[5] / n
+        if self._has_lever:
             # lever arm, as in the accelerometer windows: the weighted mean angular acceleration over the window is
-            # the weighted sum of the rate changes over the weighted time (boxcar: the rate difference of its ends over
-            # its length; the bias cancels either way); centripetal from the weighted mean rate (its bias enters only
-            # times the rate: small on a vehicle)
-            wdt = wa[3]
-            f_mean = f_mean - np.array(lever_arm_accel_m_s2((wa[0] / wdt, wa[1] / wdt, wa[2] / wdt),
-                                                            (wo[0] / wdt, wo[1] / wdt, wo[2] / wdt), self._lever3))
+            # the weighted sum of the rate changes over the weighted time (plain mean: the rate difference of its
+            # ends over its length; the bias cancels either way); centripetal from the weighted mean rate (its bias
+            # enters only times the rate: small on a vehicle)
+            f_mean = f_mean - np.array(lever_arm_accel_m_s2(alpha, omega, self._lever3))
         roll0, pitch0 = roll_pitch_from_accel(f_mean)
         # the (weighted) mean specific force gives the mean attitude over the window; move it to the window's end
         # with the gyro (small-angle: the weighted mean over samples of the rate integral from each sample to the end)
-        lev = self._levelling_bias(roll0, pitch0) if self._init_vis else None
+        lev = self._levelling_bias(roll0, pitch0, weighted) if self._init_vis else None
         if lev is None:
-            roll0 += th[0] - th[2] / W
-        pitch0 += th[1] - th[3] / W
+            roll0 += move_r
+        pitch0 += move_p
         self._x, self._P = initial_state(roll0, pitch0, self.cfg)
         if lev is not None:
             # the move to the end with the Euler roll rate the fit used, minus its bias (h . b over the fitted biases)
@@ -1100,7 +1124,7 @@ class Estimator:
         self._init_vis = []
         od = self._odom
         if self._nhc_on and not self._lp_always and od is not None and abs(t_ns - od[0]) <= self._odom_age_ns:
-            self._P = levelled_covariance(self._P, T_s, self.cfg)
+            self._P = levelled_covariance(self._P, T_s, self.cfg, weighted=weighted)
         self._initialising = False
         self._t_step_start_ns = t_ns
         self._t_step_end_ns = t_ns + self._period_ns
@@ -1108,7 +1132,7 @@ class Estimator:
         self._acc_g_start = self._g_step_end = self._g_last
         return self._emit_initial(t_ns)
 
-    def _levelling_bias(self, roll_rad: float, pitch_rad: float
+    def _levelling_bias(self, roll_rad: float, pitch_rad: float, weighted: bool = True,
                         ) -> tuple[float, np.ndarray, np.ndarray] | None:
         """The levelling frames' gyro-bias fit at the levelling's mean attitude ``(roll_rad, pitch_rad)``, when there
         is one and it passes its gate (counted): (the roll's move from the mean attitude to the end, rad; the body
@@ -1119,7 +1143,7 @@ class Estimator:
         t_ns0 = tg[0][0]
         t_s = np.array([r[0] - t_ns0 for r in tg], float) * 1e-9  # integer differences: ns exact
         rates = np.array([r[1:4] for r in tg], float)
-        weights = np.array([r[4] for r in tg], float)
+        weights = np.array([r[4] for r in tg], float) if weighted else None
         w = euler_roll_rate(rates, roll_rad, pitch_rad)
         R0 = R_world_from_body(roll_rad, pitch_rad, 0.0)
         vis = self._init_vis

@@ -1,7 +1,8 @@
 """The start-up levelling's roll-axis gyro bias from the vision chain (pure math, no state).
 
 The levelling (``timing.init_s`` of IMU samples, :meth:`fusion.estimator.Estimator._feed_init`) takes the mean
-specific force as the mean attitude over its window and moves it to the window's end with the raw gyro. With the
+specific force (Hann-weighted by default, :func:`levelling_weight`) as the mean attitude over its window and moves it
+to the window's end with the raw gyro. With the
 roll-axis bias ``b`` unknown that move errs by ``b`` times the mean time from each sample to the end (about ``T/2``:
 0.3 deg 1-sigma at the 0.6 deg/s prior and 1 s; ``fieldroll bench fusion --first-output`` measured 0.13-0.24 deg of
 the first output's error on the simulated logs).
@@ -72,9 +73,12 @@ LEVELLING_WINDOWS = ("hann", "boxcar")
 
 def levelling_weight(window: str, t_s: float, T_s: float) -> float:
     """Weight of a levelling sample ``t_s`` after the first of a levelling of nominal length ``T_s``: ``hann``
-    ``sin^2(pi t / T)`` (0 at both ends), ``boxcar`` 1."""
+    ``sin^2(pi t / T)`` inside ``(0, T)`` and 0 outside it (the sample that ends the levelling at or after ``T``, e.g.
+    after a gap, gets none), ``boxcar`` 1."""
     if window == "boxcar":
         return 1.0
+    if not 0.0 < t_s < T_s:
+        return 0.0
     x = math.sin(math.pi * t_s / T_s)
     return x * x
 

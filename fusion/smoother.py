@@ -51,8 +51,8 @@ def rts_smooth(x_post: np.ndarray, P_post: np.ndarray, x_pred: np.ndarray, P_pre
                 low = float(np.linalg.eigvalsh(Ps[:-1]).min())  # the last row is P_post[-1] as it is
             except np.linalg.LinAlgError:
                 low = -math.inf  # non-finite values: the per-step path (as before this shortcut)
-            if low >= _VAR_FLOOR:
-                return xs, Ps
+            if low >= _VAR_FLOOR * (1.0 + 1e-6):  # (eigvalsh and the per-step eigh differ in the last bits: at the
+                return xs, Ps  # floor itself the per-step path decides, as before this shortcut)
     return _backward(x_post, P_post, x_pred, P_pred, None, floor=True, F=F)
 
 

@@ -323,7 +323,7 @@ def test_rts_batched_gains_equal_the_per_step_recursion_and_the_floor_still_appl
     one = np.ones((2, 1, 1))
     xs1, Ps1 = rts_smooth(np.zeros((2, 1)), np.array([[[1.0]], [[0.01]]]), np.zeros((2, 1)),
                           np.array([[[1.0]], [[0.5]]]), one)
-    assert Ps1[0, 0, 0] == pytest.approx(smoother._VAR_FLOOR) and Ps1[1, 0, 0] == 0.01
+    assert Ps1[0, 0, 0] == smoother._VAR_FLOOR and Ps1[1, 0, 0] == 0.01  # (V floor V^T with V = +-1: exact)
 
 
 def test_rts_without_control_equals_filterpy() -> None:

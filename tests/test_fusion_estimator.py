@@ -222,6 +222,18 @@ def test_hann_levelling_rejects_a_lateral_chassis_sway() -> None:
     assert worst["hann"] < SWAY_HANN_GAIN * worst["boxcar"]
 
 
+def test_levelling_without_a_sample_inside_its_window_is_the_plain_mean() -> None:
+    """A levelling whose only samples are its first one and one after a gap past its end (both weight 0 in the Hann
+    window) falls back to the plain mean: a finite attitude, no division by a zero weight."""
+    roll = math.radians(3.0)
+    f = (9.80665 * gravity_dir_body(roll, 0.0)).tolist()
+    est = Estimator(EstimatorConfig(), use_vision=False, p_imu_in_body_m=np.array([0.0, 0.0, 1.2]))
+    assert est.feed_imu(10**18, [0.0, 0.0, 0.0], f) is None
+    st = est.feed_imu(10**18 + 1_200_000_000, [0.0, 0.0, 0.0], f)
+    assert st is not None and st.flags & FLAG_INITIALISING
+    assert st.roll_inst_rad == pytest.approx(roll, abs=1e-12)
+
+
 BRIDGE_TOL_RAD = 1e-12  # rounding only
 
 

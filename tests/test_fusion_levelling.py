@@ -11,7 +11,7 @@ import pytest
 
 from fusion.config import EstimatorConfig
 from fusion.estimator import Estimator
-from fusion.levelling import chain_gyro_bias, chi2_quantile
+from fusion.levelling import chain_gyro_bias, chi2_quantile, levelling_weight, move_to_end_rad
 from fusion.types import RollMeasurement
 
 BIAS_TOL_RAD_S = math.radians(0.005)  # noise-free lines, frames at EXACT_SIGMA_RAD: the bias is recovered to this
@@ -173,3 +173,20 @@ def test_pitched_start_the_fit_is_the_euler_rate_bias() -> None:
         assert est.counters.levelling_bias_fits == 1
         errs[name] = math.degrees(first.roll_rad)
     assert abs(errs["b_z"] - errs["none"]) < 0.01
+
+
+def test_weighted_move_to_the_end() -> None:
+    """The move of the levelling's weighted mean attitude to its end: a constant rate w moves it by w times the
+    weighted mean time to the end (T/2 for the symmetric Hann window, as for equal weights), less the bias's part;
+    equal weights give the unweighted move."""
+    t = np.arange(0.0, 1.0 + 1e-9, 0.005)
+    rate = np.full(len(t), 0.02)
+    hann = np.array([levelling_weight("hann", x, 1.0) for x in t])
+    assert hann[0] == 0.0 and hann[-1] == 0.0 and levelling_weight("hann", 0.5, 1.0) == pytest.approx(1.0)
+    assert levelling_weight("hann", 1.5, 1.0) == 0.0 and levelling_weight("boxcar", 1.5, 1.0) == 1.0
+    assert move_to_end_rad(t, rate, 0.0, hann) == pytest.approx(0.02 * 0.5, abs=1e-12)
+    assert move_to_end_rad(t, rate, 0.02, hann) == pytest.approx(0.0, abs=1e-12)
+    assert move_to_end_rad(t, rate, 0.0, np.ones(len(t))) == pytest.approx(move_to_end_rad(t, rate, 0.0), abs=1e-15)
+    # weights on the second half only: mean time to the end 0.25 s
+    half = (t >= 0.5).astype(float)
+    assert move_to_end_rad(t, rate, 0.0, half) == pytest.approx(0.02 * 0.25, abs=1e-12)

@@ -80,12 +80,15 @@ def test_straight_drive_keeps_the_bias_prior_and_an_honest_roll_sigma() -> None:
     assert math.degrees(out[-1].sigma_roll_rad) > 0.7 * math.degrees(prior / GRAVITY_M_S2)
 
 
+@pytest.mark.parametrize("window", ["boxcar", "hann"])
 @pytest.mark.parametrize("T_s", [0.5, 1.0, 2.0])
-def test_levelled_covariance_is_the_levelling_error_model(T_s: float) -> None:
+def test_levelled_covariance_is_the_levelling_error_model(T_s: float, window: str) -> None:
     """The levelled covariance equals the sample covariance of the levelling's error model (gyro x bias times T/2,
-    accelerometer y bias over g, lateral vibration velocity change over g T) drawn from the states' priors, and it
-    is symmetric positive definite."""
+    accelerometer y bias over g, lateral vibration velocity change over g T; with the Hann window that last part's
+    bound, independent of the velocity at the window's end, where the weights vanish) drawn from the states' priors,
+    and it is symmetric positive definite."""
     cfg = EstimatorConfig()
+    cfg = dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing, levelling_window=window))
     _, P0 = initial_state(0.0, 0.0, cfg)
     P = levelled_covariance(P0, T_s, cfg)
     assert np.allclose(P, P.T) and np.linalg.eigvalsh(P).min() > 0.0
@@ -93,8 +96,8 @@ def test_levelled_covariance_is_the_levelling_error_model(T_s: float) -> None:
     n = 400_000
     b = rng.normal(0.0, math.sqrt(P0[models.BX, models.BX]), n)
     a = rng.normal(0.0, math.sqrt(P0[models.BAY, models.BAY]), n)
-    v0, vT = rng.normal(0.0, cfg.nhc.sigma_m_s, (2, n))
-    e_roll = b * T_s / 2 + a / GRAVITY_M_S2 + (vT - v0) / (GRAVITY_M_S2 * T_s)
+    v0, vT, u = rng.normal(0.0, cfg.nhc.sigma_m_s, (3, n))
+    e_roll = b * T_s / 2 + a / GRAVITY_M_S2 + ((vT if window == "boxcar" else u) - v0) / (GRAVITY_M_S2 * T_s)
     C = np.cov(np.stack([e_roll, -b, -a, -vT]))
     idx = [models.ROLL, models.BX, models.BAY, models.VY]
     got = P[np.ix_(idx, idx)].copy()

@@ -143,7 +143,8 @@ _USAC: dict[tuple[str, float, float, int, int], cv2.UsacParams] = {}
 
 def _usac_params(estimator: str, threshold_px: float, confidence: float, max_iterations: int,
                  seed: int) -> cv2.UsacParams:
-    """The ``cv2.UsacParams`` of :func:`estimate_homography` (made once per setting: a fit only reads them)."""
+    """The ``cv2.UsacParams`` of :func:`estimate_homography` (made once per setting: OpenCV takes them by value). The
+    object is shared by every fit with these settings: callers must not modify it."""
     key = (estimator, threshold_px, confidence, max_iterations, seed)
     p = _USAC.get(key)
     if p is None:
@@ -356,8 +357,8 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
 
 
 def _mean_std(v: np.ndarray) -> tuple[float, float]:
-    """``(v.mean(), v.std())`` of a 1-D array, the same float64 arithmetic as numpy's (pairwise sums), in fewer
-    calls."""
+    """``(v.mean(), v.std())`` of a 1-D integer or float64 array (the uint8 image samples here), the same float64
+    arithmetic as numpy's (pairwise sums), in fewer calls; not for float32, which numpy accumulates in float32."""
     n = v.size
     m = np.add.reduce(v, dtype=np.float64) / n
     e = v - m

@@ -363,7 +363,8 @@ def first_output(workdir: str, duration_s: float, cases: list[dict[str, Any]]) -
         veh = np.array([(r.t_ns, r.value.x) for r in recs if r.topic == "/truth/attitude"])
         inst = np.array([(r.t_ns, r.value.x) for r in recs if r.topic == "/truth/attitude_instantaneous"])
         t = np.array(t_imu, dtype=np.int64)
-        lag_s = float(np.mean((t[-1] - t) * 1e-9))  # mean time from each levelling sample to its end
+        # mean time from each levelling sample to its end (the Hann-weighted mean is the same: the window is symmetric)
+        lag_s = float(np.mean((t[-1] - t) * 1e-9))
         b_body = (R @ bias[: len(t)].mean(axis=0)) if R is not None else bias[: len(t)].mean(axis=0)
         e = first.roll_rad - float(np.interp(first.t_ns, veh[:, 0], veh[:, 1]))
         vib = float(np.interp(first.t_ns, inst[:, 0], inst[:, 1]) - np.interp(first.t_ns, veh[:, 0], veh[:, 1]))
