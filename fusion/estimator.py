@@ -41,6 +41,8 @@ Rules for bad input (each counted in :class:`Counters` and flagged in the step's
   unknown), roll/pitch variance grows by ``(timing.gap_rate_sigma_rad_s * gap)^2``, the vibration model
   restarts; above ``timing.reset_gap_s`` the filter re-initialises. Vision frames captured inside a gap
   (more than ``max_gap_s`` before its end) are stale: the attitude at their capture time is not modelled.
+  During the start-up levelling both are handled alike (dropped and flagged; a run of backwards stamps levels
+  again), and a gap starts the levelling again from the sample after it (flag ``gap`` on the first output).
 * The streaming estimator never raises on numbers and never emits NaN: an update whose innovation covariance
   is not positive definite is skipped (``numeric_rejected``), P is kept symmetric positive definite
   (``covariance_repairs``), and ``accel.relevel_after_rejections`` consecutive gated-out accelerometer
@@ -1032,9 +1034,23 @@ class Estimator:
     # -- internals ---------------------------------------------------------------------------------------
     def _feed_init(self, t_ns: int, gx: float, gy: float, gz: float, ax: float, ay: float, az: float,
                    ) -> EstimatorState | None:
-        if self._t_last_ns is not None and t_ns <= self._t_last_ns:
+        last = self._t_last_ns
+        if last is not None and t_ns <= last:
+            # as after the levelling: dropped and flagged; a run of them is a clock reset: level again
             self._count["imu_backwards"] += 1
+            self._pending_flags |= FLAG_INPUT_REJECTED
+            self._backwards_run += 1
+            if self._backwards_run >= self.cfg.timing.backwards_reset_count:
+                self._count["resets"] += 1
+                self._reset()
             return None
+        self._backwards_run = 0
+        if last is not None and t_ns - last > self._gap_ns:
+            # a gap inside the levelling: the rotation across it is unknown, so the samples before it cannot be moved
+            # to the end; level again from this sample (flagged on the first output)
+            self._count["gaps"] += 1
+            self._pending_flags |= FLAG_GAP
+            self._reset()
         self._count["imu_accepted"] += 1
         th = self._init_theta
         tcfg = self.cfg.timing

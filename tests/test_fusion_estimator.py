@@ -223,15 +223,42 @@ def test_hann_levelling_rejects_a_lateral_chassis_sway() -> None:
 
 
 def test_levelling_without_a_sample_inside_its_window_is_the_plain_mean() -> None:
-    """A levelling whose only samples are its first one and one after a gap past its end (both weight 0 in the Hann
-    window) falls back to the plain mean: a finite attitude, no division by a zero weight."""
+    """A levelling shorter than the sample interval has only its first sample and one past its end (both weight 0
+    in the Hann window): it falls back to the plain mean, a finite attitude, no division by a zero weight."""
     roll = math.radians(3.0)
     f = (9.80665 * gravity_dir_body(roll, 0.0)).tolist()
-    est = Estimator(EstimatorConfig(), use_vision=False, p_imu_in_body_m=np.array([0.0, 0.0, 1.2]))
+    cfg = EstimatorConfig(timing=dataclasses.replace(EstimatorConfig().timing, init_s=0.003))
+    est = Estimator(cfg, use_vision=False, p_imu_in_body_m=np.array([0.0, 0.0, 1.2]))
     assert est.feed_imu(10**18, [0.0, 0.0, 0.0], f) is None
-    st = est.feed_imu(10**18 + 1_200_000_000, [0.0, 0.0, 0.0], f)
+    st = est.feed_imu(10**18 + 5_000_000, [0.0, 0.0, 0.0], f)
     assert st is not None and st.flags & FLAG_INITIALISING
     assert st.roll_inst_rad == pytest.approx(roll, abs=1e-12)
+
+
+def test_gaps_and_backwards_stamps_during_the_levelling() -> None:
+    """During the start-up levelling a backwards stamp is dropped and flagged as after it, and a gap starts the
+    levelling again (the rotation across it is unknown): the first output comes init_s after the gap, flagged."""
+    roll = math.radians(2.0)
+    f = (9.80665 * gravity_dir_body(roll, 0.0)).tolist()
+    g = [0.01, 0.0, 0.0]  # a rate the gap would have hidden
+    t0 = 10**18
+    est = Estimator(EstimatorConfig(), use_vision=False)
+    for i in range(40):  # 0.2 s at 200 Hz
+        assert est.feed_imu(t0 + i * 5_000_000, g, f) is None
+    assert est.feed_imu(t0 + 10 * 5_000_000, g, f) is None  # backwards: dropped
+    assert est.counters.imu_backwards == 1
+    t_gap = t0 + 39 * 5_000_000 + 500_000_000  # 0.5 s without samples
+    first = None
+    for i in range(400):
+        st = est.feed_imu(t_gap + i * 5_000_000, g, f)
+        if st is not None:
+            first = st
+            break
+    assert first is not None and first.flags & FLAG_INITIALISING
+    assert first.flags & FLAG_GAP and first.flags & FLAG_INPUT_REJECTED
+    assert est.counters.gaps == 1
+    assert first.t_ns - t_gap == int(EstimatorConfig().timing.init_s * 1e9)  # levelled from the sample after the gap
+    assert math.isfinite(first.roll_rad)
 
 
 BRIDGE_TOL_RAD = 1e-12  # rounding only
