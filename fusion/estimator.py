@@ -679,9 +679,9 @@ class Estimator:
             self._R: tuple[float, ...] | None = None
         else:
             self._R = tuple(float(v) for v in np.asarray(R_body_from_imu, dtype=float).reshape(9))
-        self._lever = (np.zeros(3) if p_imu_in_body_m is None else np.asarray(p_imu_in_body_m, dtype=float))
-        self._has_lever = bool(np.any(self._lever))
-        self._lever3 = (float(self._lever[0]), float(self._lever[1]), float(self._lever[2]))
+        r = (0.0, 0.0, 0.0) if p_imu_in_body_m is None else np.asarray(p_imu_in_body_m, dtype=float).reshape(3)
+        self._lever = (float(r[0]), float(r[1]), float(r[2]))  # IMU position in base_link, m
+        self._has_lever = any(self._lever)
         self.use_vision = use_vision and cfg.vision.enabled
         self.use_accel = use_accel and cfg.accel.enabled
         self.store_history = store_history
@@ -700,10 +700,25 @@ class Estimator:
         self._band_M = self._band.M_step if self._band is not None else np.zeros((1, 1))
         self._band_M.setflags(write=False)  # (M_step is read-only: one compiled signature)
         vb = cfg.vibration
-        for key, val in (("validity_tau_s", vb.validity_tau_s), ("validity_off_nis", vb.validity_off_nis),
-                         ("validity_on_nis", vb.validity_on_nis)):
-            if not (math.isfinite(val) and val > 0.0):
-                raise ValueError(f"estimator.vibration.{key}: {val!r} is not a finite number > 0")
+        # (key, value, strict: > 0 instead of >= 0; a negative weight can make a sigma 0 or negative)
+        for key, val, strict in (("vibration.validity_tau_s", vb.validity_tau_s, True),
+                                 ("vibration.validity_off_nis", vb.validity_off_nis, True),
+                                 ("vibration.validity_on_nis", vb.validity_on_nis, True),
+                                 ("accel.sigma_rad", cfg.accel.sigma_rad, False),
+                                 ("accel.norm_weight_per_m_s2", cfg.accel.norm_weight_per_m_s2, False),
+                                 ("accel.lowpass_norm_weight_per_m_s2", cfg.accel.lowpass_norm_weight_per_m_s2, False),
+                                 ("vision.yaw_sigma_rad", cfg.vision.yaw_sigma_rad, False),
+                                 ("nhc.sigma_m_s", cfg.nhc.sigma_m_s, True),
+                                 ("nhc.velocity_sigma0_m_s", cfg.nhc.velocity_sigma0_m_s, True),
+                                 ("nhc.accel_bias_sigma0_m_s2", cfg.nhc.accel_bias_sigma0_m_s2, True),
+                                 ("nhc.accel_bias_calibrated_sigma_m_s2", cfg.nhc.accel_bias_calibrated_sigma_m_s2,
+                                  True),
+                                 ("nhc.gate_chi2", cfg.nhc.gate_chi2, True),
+                                 ("nhc.accel_noise_m_s2_rthz", cfg.nhc.accel_noise_m_s2_rthz, False),
+                                 ("nhc.accel_bias_rw_m_s2_rts", cfg.nhc.accel_bias_rw_m_s2_rts, False),
+                                 ("timing.init_s", cfg.timing.init_s, True)):
+            if not (math.isfinite(val) and (val > 0.0 if strict else val >= 0.0)):
+                raise ValueError(f"estimator.{key}: {val!r} is not a finite number {'>' if strict else '>='} 0")
         if vb.validity_on_nis > vb.validity_off_nis:
             raise ValueError(f"estimator.vibration.validity_on_nis: {vb.validity_on_nis!r} is above validity_off_nis "
                              f"{vb.validity_off_nis!r}")
@@ -724,22 +739,6 @@ class Estimator:
         if cfg.timing.levelling_window not in LEVELLING_WINDOWS:
             raise ValueError(f"estimator.timing.levelling_window: {cfg.timing.levelling_window!r} is not one of "
                              + ", ".join(LEVELLING_WINDOWS))
-        # (key, value, strict: > 0 instead of >= 0; a negative weight can make a sigma 0 or negative)
-        for key, val, strict in (("accel.sigma_rad", cfg.accel.sigma_rad, False),
-                                 ("accel.norm_weight_per_m_s2", cfg.accel.norm_weight_per_m_s2, False),
-                                 ("accel.lowpass_norm_weight_per_m_s2", cfg.accel.lowpass_norm_weight_per_m_s2, False),
-                                 ("vision.yaw_sigma_rad", cfg.vision.yaw_sigma_rad, False),
-                                 ("nhc.sigma_m_s", cfg.nhc.sigma_m_s, True),
-                                 ("nhc.velocity_sigma0_m_s", cfg.nhc.velocity_sigma0_m_s, True),
-                                 ("nhc.accel_bias_sigma0_m_s2", cfg.nhc.accel_bias_sigma0_m_s2, True),
-                                 ("nhc.accel_bias_calibrated_sigma_m_s2", cfg.nhc.accel_bias_calibrated_sigma_m_s2,
-                                  True),
-                                 ("nhc.gate_chi2", cfg.nhc.gate_chi2, True),
-                                 ("nhc.accel_noise_m_s2_rthz", cfg.nhc.accel_noise_m_s2_rthz, False),
-                                 ("nhc.accel_bias_rw_m_s2_rts", cfg.nhc.accel_bias_rw_m_s2_rts, False),
-                                 ("timing.init_s", cfg.timing.init_s, True)):
-            if not (math.isfinite(val) and (val > 0.0 if strict else val >= 0.0)):
-                raise ValueError(f"estimator.{key}: {val!r} is not a finite number {'>' if strict else '>='} 0")
         self._nhc_on = self.use_accel and cfg.nhc.enabled
         self._odom_age_ns = int(round(cfg.accel.odom_max_age_s * NS_PER_S))
         self._lp_on = cfg.accel.lowpass_tau_s > 0.0 and mode != "never"
@@ -1100,8 +1099,8 @@ class Estimator:
         T_s = (t_ns - self._init_t0) * 1e-9
         wa, wo = self._init_walpha, self._init_wom
         W = ws[3]
-        # no sample inside the window (the first sample and one after a gap over the whole levelling, both of weight
-        # 0; or a levelling shorter than a sample interval): the plain mean
+        # no sample inside the window (a levelling shorter than a sample interval: its first sample and the one that
+        # ends it both have weight 0; a gap restarts the levelling above): the plain mean
         weighted = W > 0.0 and wa[3] > 0.0
         if weighted:
             f_mean = np.array(ws[:3]) / W
@@ -1121,7 +1120,7 @@ class Estimator:
             # the weighted sum of the rate changes over the weighted time (plain mean: the rate difference of its
             # ends over its length; the bias cancels either way); centripetal from the weighted mean rate (its bias
             # enters only times the rate: small on a vehicle)
-            f_mean = f_mean - np.array(lever_arm_accel_m_s2(alpha, omega, self._lever3))
+            f_mean = f_mean - np.array(lever_arm_accel_m_s2(alpha, omega, self._lever))
         roll0, pitch0 = roll_pitch_from_accel(f_mean)
         # the (weighted) mean specific force gives the mean attitude over the window; move it to the window's end
         # with the gyro (small-angle: the weighted mean over samples of the rate integral from each sample to the end)
@@ -1356,7 +1355,7 @@ class Estimator:
             g0, g1 = self._g_step_end, gyro
             b = self._bias
             fy -= lever_arm_accel_m_s2(((g1[0] - g0[0]) * inv, (g1[1] - g0[1]) * inv, (g1[2] - g0[2]) * inv),
-                                       (gyro[0] - b[0], gyro[1] - b[1], gyro[2] - b[2]), self._lever3)[1]
+                                       (gyro[0] - b[0], gyro[1] - b[1], gyro[2] - b[2]), self._lever)[1]
         return fy, u
 
     def _lp_start(self, f: tuple[float, float, float]) -> list[tuple[tuple[float, float, float], tuple[float, ...]]]:
@@ -1419,7 +1418,7 @@ class Estimator:
         if self._has_lever:
             g1, g0 = self._g_last, self._acc_g_start
             lx, ly, lz = lever_arm_accel_m_s2(((g1[0] - g0[0]) / T, (g1[1] - g0[1]) / T, (g1[2] - g0[2]) / T),
-                                              (ox, oy, oz), self._lever3)
+                                              (ox, oy, oz), self._lever)
             fx, fy, fz = fx - lx, fy - ly, fz - lz
         speed_known = False
         od = self._odom

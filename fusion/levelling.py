@@ -90,9 +90,7 @@ def move_to_end_rad(t_s: np.ndarray, rate_rad_s: np.ndarray, bias_rad_s: float,
     last, rad."""
     t = np.asarray(t_s, float)
     G = rate_integral(t, rate_rad_s)
-    if weights is None:
-        return float(G[-1] - G.mean()) - bias_rad_s * float(t[-1] - t.mean())
-    w = np.asarray(weights, float)
+    w = np.ones(len(t)) if weights is None else np.asarray(weights, float)
     W = float(w.sum())
     return float(G[-1] - (w @ G) / W) - bias_rad_s * float(t[-1] - (w @ t) / W)
 

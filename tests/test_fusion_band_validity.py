@@ -46,7 +46,7 @@ def test_validity_step_switches_off_above_the_off_level_and_on_below_the_on_leve
     for _ in range(10):  # back to consistent: stays off between the levels (hysteresis), on below the on level
         m_r, m_p, off = ekf.band_validity_step(m_r, m_p, off, 1.0, 1.0, a, cfg.validity_off_nis, cfg.validity_on_nis)
         seen.append((max(m_r, m_p), off))
-    assert all(off_k == (m > cfg.validity_on_nis) or (m > cfg.validity_on_nis and off_k) for m, off_k in seen)
+    assert all(off_k == (m > cfg.validity_on_nis) for m, off_k in seen)  # falling from off: off while above on
     assert any(cfg.validity_on_nis < m < cfg.validity_off_nis and off_k for m, off_k in seen)
     assert not seen[-1][1]
 

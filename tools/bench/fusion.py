@@ -366,16 +366,19 @@ def first_output(workdir: str, duration_s: float, cases: list[dict[str, Any]]) -
         # mean time from each levelling sample to its end (the Hann-weighted mean is the same: the window is symmetric)
         lag_s = float(np.mean((t[-1] - t) * 1e-9))
         b_body = (R @ bias[: len(t)].mean(axis=0)) if R is not None else bias[: len(t)].mean(axis=0)
-        e = first.roll_rad - float(np.interp(first.t_ns, veh[:, 0], veh[:, 1]))
+
+        def err(st: Any, veh: np.ndarray = veh) -> float:  # roll error of a state against the vehicle roll, rad
+            return st.roll_rad - float(np.interp(st.t_ns, veh[:, 0], veh[:, 1]))
+
+        e = err(first)
         vib = float(np.interp(first.t_ns, inst[:, 0], inst[:, 1]) - np.interp(first.t_ns, veh[:, 0], veh[:, 1]))
         gb = float(b_body[0]) * lag_s
-        # the fused estimator's first output (vision during the levelling: vision.levelling_bias), same config
-        fused0 = compute_estimates(p, rc).fused_states[0]
-        e_fused = fused0.roll_rad - float(np.interp(fused0.t_ns, veh[:, 0], veh[:, 1]))
+        # the fused estimator's first output (vision during the levelling: vision.levelling_bias), same config, and
+        # with the plain-mean levelling
+        e_fused = err(compute_estimates(p, rc).fused_states[0])
         est_box = dataclasses.replace(rc.estimator, timing=dataclasses.replace(rc.estimator.timing,
                                                                                levelling_window="boxcar"))
-        box0 = compute_estimates(p, dataclasses.replace(rc, estimator=est_box)).fused_states[0]
-        e_box = box0.roll_rad - float(np.interp(box0.t_ns, veh[:, 0], veh[:, 1]))
+        e_box = err(compute_estimates(p, dataclasses.replace(rc, estimator=est_box)).fused_states[0])
         rows.append({"case": case, "t_s": (first.t_ns - t[0]) * 1e-9, "error_deg": math.degrees(e),
                      "fused_error_deg": math.degrees(e_fused), "fused_error_boxcar_deg": math.degrees(e_box),
                      "vibration_angle_deg": math.degrees(vib), "gyro_bias_part_deg": math.degrees(gb),

@@ -55,7 +55,8 @@ def bare_opencv_loop(path: str) -> dict[str, Any]:
 def replay_parts(path: str, repeats: int = 3) -> dict[str, float]:
     """CPU time (best of ``repeats``) of each part of a replay of ``path``, measured on its own in this (warm)
     process: reading and decoding the input records, the raw copy of the input (a separate pass here; the replay
-    copies while it reads), the two IMU estimators (imu and fused, every IMU sample), the RTS smoother, writing the
+    copies while it reads), the two IMU estimators (imu and fused, every IMU sample and the odometry, with the log's
+    IMU mount), the RTS smoother, writing the
     estimate topics, and from one full replay the image decoding and the tracker; ``replay_s`` is that full (warm)
     replay and ``rest_s`` what the parts leave of it (the fused filter's vision updates with their re-propagation
     over the latency, levelling the chain, the replay loop's own dispatch and its re-ordering merge)."""
@@ -84,15 +85,22 @@ def replay_parts(path: str, repeats: int = 3) -> dict[str, float]:
             for _ in LogReader(path).iter_raw(set(), copy_to=rp._InputCopy(w)):
                 pass
 
-    imu = [r for r in LogReader(path).records({tp.imu}, imu_tuples=True)]
+    recs = list(LogReader(path).records({tp.imu, tp.odom, tp.tf_static}, imu_tuples=True))
+    R_imu, p_imu, _ = rp._mounts([x for r in recs if r.topic == tp.tf_static for x in r.value])
+    feed = [r for r in recs if r.topic != tp.tf_static]
 
     def estimators() -> Any:
-        a = Estimator(cfg.estimator, use_vision=False)
-        b = Estimator(cfg.estimator, store_history=True)
-        for r in imu:
+        # as the replay runs them: the log's IMU mount and lever arm, the odometry (the constraint) fed in order
+        a = Estimator(cfg.estimator, R_body_from_imu=R_imu, p_imu_in_body_m=p_imu, use_vision=False)
+        b = Estimator(cfg.estimator, R_body_from_imu=R_imu, p_imu_in_body_m=p_imu, store_history=True)
+        for r in feed:
             s = r.value
-            a.feed_imu(r.t_ns, s.gyro_rad_s, s.accel_m_s2)
-            b.feed_imu(r.t_ns, s.gyro_rad_s, s.accel_m_s2)
+            if r.topic == tp.imu:
+                a.feed_imu(r.t_ns, s.gyro_rad_s, s.accel_m_s2)
+                b.feed_imu(r.t_ns, s.gyro_rad_s, s.accel_m_s2)
+            else:
+                a.feed_odom(r.t_ns, s.speed_m_s)
+                b.feed_odom(r.t_ns, s.speed_m_s)
         return b
 
     fused = estimators()
