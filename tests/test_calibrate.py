@@ -210,6 +210,12 @@ def test_real_outdoor_drive_is_refused_not_miscalibrated(tmp_path: Path) -> None
     assert not out.exists()
     with pytest.raises(ValueError, match="found 0 stand"):  # hand-moved sensor: never still for 5 s
         calibrate.calibrate_log(str(REAL / "sparkfun_razor" / "sparkfun_razor.mcap"))
+    from logs.errors import LogFormatError
+
+    with pytest.raises(LogFormatError, match=r"ardrone_imu\.mcap, topic /imu/data_raw: no IMU samples; the log's "
+                                         r"sensor_msgs/msg/Imu topic is /ardrone/imu: use --remap "
+                                         r"/ardrone/imu:=/imu/data_raw$"):
+        calibrate.calibrate_log(str(REAL / "ardrone_imu" / "ardrone_imu.mcap"))
 
 
 def test_up_axis_is_refused_when_the_log_has_the_imu_mount(cal_logs: dict) -> None:

@@ -150,6 +150,28 @@ def test_replay_cli_errors(tmp_path: Path, capsys) -> None:  # type: ignore[no-u
     assert main(["evaluate", str(tmp_path / "missing.mcap")]) == 1
 
 
+SAMPLES = HERE.parent.parent / "shared" / "data" / "mcap_samples"
+
+
+def test_replay_error_names_the_remap_for_a_real_log_with_another_imu_topic(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """Logs written by other tools: an EuRoC bag (IMU on /imu0) gets the exact --remap that replays it, which then
+    works; a rosbag2 test bag without any Imu topic lists what it has. One line each, no output left behind."""
+    euroc = SAMPLES / "euroc_v1_01_easy_first5s" / "bag" / "bag.mcap"
+    out = tmp_path / "o.mcap"
+    assert main(["replay", str(euroc), "-o", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].endswith("topic /imu/data_raw: no IMU samples; the log's sensor_msgs/msg/Imu "
+                                             "topic is /imu0: use --remap /imu0:=/imu/data_raw"), err
+    assert not out.exists()
+    assert main(["replay", str(euroc), "-o", str(out), "--remap", "/imu0:=/imu/data_raw"]) == 0
+    assert out.exists()
+    talker = SAMPLES / "rosbag2_test_resources" / "talker" / "talker.mcap"
+    assert main(["replay", str(talker), "-o", str(tmp_path / "t.mcap")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].endswith("no IMU samples (topics in the log: /parameter_events, /rosout, /topic; "
+                                             "none is a sensor_msgs/msg/Imu); use --remap OLD:=NEW"), err
+
+
 def test_config_round_trip_and_type_errors() -> None:
     cfg = ReplayConfig()
     assert loads_config(to_toml(cfg), ReplayConfig) == cfg

@@ -211,14 +211,15 @@ def calibrate_log(path: str, *, remap: dict[str, str] | None = None, cfg: Calibr
     from fusion.conventions import R_from_quat_xyzw
     from logs import contract as c
     from logs.errors import LogFormatError
-    from logs.reader import LogReader
+    from logs.reader import LogReader, remap_hint
 
     tp = c.InputTopics()
     topic = tp.imu
     rows = []
     axis = np.array([0.0, 0.0, 1.0])
     from_tf = False
-    for r in LogReader(path, remap=remap).records([topic, tp.tf_static]):
+    reader = LogReader(path, remap=remap)
+    for r in reader.records([topic, tp.tf_static]):
         if r.topic == topic:
             rows.append(r.value)
             continue
@@ -227,7 +228,8 @@ def calibrate_log(path: str, *, remap: dict[str, str] | None = None, cfg: Calibr
                 axis = R_from_quat_xyzw(np.asarray(tr.quat_xyzw, dtype=float)).T @ np.array([0.0, 0.0, 1.0])
                 from_tf = True
     if not rows:
-        raise LogFormatError("no IMU samples; use --remap OLD:=NEW", path=path, topic=topic)
+        raise LogFormatError("no IMU samples" + remap_hint(topic, reader.stats.topic_types, c.TYPE_IMU), path=path,
+                             topic=topic)
     if axis_imu is not None and from_tf:
         raise ValueError(f"{path}: --up-axis given, but {tp.tf_static} has the IMU mount (the up axis comes from it); "
                          "drop --up-axis")

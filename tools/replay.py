@@ -424,7 +424,10 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
                 imu_est.feed_odom(rec.t_ns, rec.value.speed_m_s)
                 fused_est.feed_odom(rec.t_ns, rec.value.speed_m_s)
     if imu_est is None or fused_est is None:
-        raise LogFormatError("no IMU samples; use --remap OLD:=NEW", path=in_path, topic=tp.imu)
+        from logs.reader import remap_hint
+
+        raise LogFormatError("no IMU samples" + remap_hint(tp.imu, reader.stats.topic_types, c.TYPE_IMU),
+                             path=in_path, topic=tp.imu)
     for t_step, step in clock.steps:
         warnings_.append(f"{tp.imu}: clock stepped {step / NS_PER_S:+.3f} s at stamp {t_step} ns (against the log "
                          "time): later IMU stamps re-mapped by the opposite amount")
