@@ -92,11 +92,14 @@ def test_output_contract(replayed) -> None:  # type: ignore[no-untyped-def]
     assert cfg == ReplayConfig()
     assert meta["fieldroll.version"]["version"]
     # the fused Imu orientation is a unit quaternion with a positive covariance, frame base_link
-    from mcap_ros2.reader import read_ros2_messages
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
 
     n = 0
-    for m in read_ros2_messages(str(out), topics=["/fieldroll/fused/imu"]):
-        msg = m.ros_msg
+    with open(out, "rb") as f:  # mcap's own reader with the ROS 2 decoder (Foxglove's and robot_localization's view)
+        decoded = [m for _s, _c, _m, m in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+            topics=["/fieldroll/fused/imu"])]
+    for msg in decoded:
         q = msg.orientation
         assert abs(math.sqrt(q.x**2 + q.y**2 + q.z**2 + q.w**2) - 1.0) < 1e-9
         assert msg.orientation_covariance[0] > 0 and msg.orientation_covariance[4] > 0

@@ -11,7 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from mcap_ros2.reader import read_ros2_messages
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
 
 from fusion import conventions as cv
@@ -294,11 +295,12 @@ def test_log_has_the_contract_topics_counts_and_rates(sim_log) -> None:
     np.testing.assert_allclose(cam.translation_m, p_cb)
     np.testing.assert_allclose(tfs[c.FRAME_IMU].translation_m, [0, 0, 1.2])
     # raw message fields the typed samples do not carry
-    for m in read_ros2_messages(summary.path, topics=[c.TOPIC_IMU]):
-        assert m.ros_msg.orientation_covariance[0] == -1.0
-        assert m.ros_msg.header.frame_id == c.FRAME_IMU
-        assert m.channel.message_encoding == "cdr"
-        break
+    with open(summary.path, "rb") as f:
+        _sch, ch, _msg, ros_msg = next(make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+            topics=[c.TOPIC_IMU]))
+    assert ros_msg.orientation_covariance[0] == -1.0
+    assert ros_msg.header.frame_id == c.FRAME_IMU
+    assert ch.message_encoding == "cdr"
 
 
 def test_logged_frames_register_to_the_exact_homography(sim_log) -> None:
