@@ -423,7 +423,7 @@ def test_cli_import_json_and_refuses_to_overwrite(data_dir, tmp_path, capsys):
                                          ("csv", ["--no-images"]), ("euroc", ["--mount-rpy-deg", "0", "0", "90"])])
 def test_cli_import_rejects_an_option_of_another_format(tmp_path, capsys, fmt, option):
     out = tmp_path / "never.mcap"
-    assert main(["import", fmt, str(tmp_path / "missing"), "-o", str(out), *option]) == 1
+    assert main(["import", fmt, str(tmp_path / "missing"), "-o", str(out), *option]) == 2  # bad usage (issue 2: exit 2)
     err = capsys.readouterr().err.strip()
     assert option[0] in err and f"not {fmt}" in err and "\n" not in err
     assert not out.exists()

@@ -151,6 +151,13 @@ def test_replay_cli_errors(tmp_path: Path, capsys) -> None:  # type: ignore[no-u
     assert len(err) == 1 and "unknown key estimator.accel.sigma_degrees" in err[0]
     assert not (tmp_path / "p.mcap").exists()
     assert main(["evaluate", str(tmp_path / "missing.mcap")]) == 1
+    # a malformed option value is bad usage (issue 2: exit 2), for every command that reads a log
+    for cmd in ("replay", "evaluate", "doctor", "calibrate"):
+        extra = ["-o", str(tmp_path / "r.mcap")] if cmd in ("replay", "calibrate") else []
+        with pytest.raises(SystemExit) as e:
+            main([cmd, str(SHORT_LOG), *extra, "--remap", "/a=/b"])
+        assert e.value.code == 2
+        assert "argument --remap: bad remap '/a=/b': expected OLD:=NEW" in capsys.readouterr().err
 
 
 SAMPLES = HERE.parent.parent / "shared" / "data" / "mcap_samples"

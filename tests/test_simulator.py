@@ -420,8 +420,11 @@ def test_cli_writes_json_and_refuses_to_overwrite(tmp_path: Path, capsys: pytest
         pass
     cfg = sim.SimConfig.from_metadata(rd.stats.metadata[sim.METADATA_NAME])
     assert (cfg.haze_m, cfg.gyro_scale_error, cfg.odom, cfg.imu_hz) == (300.0, 0.0, False, 100.0)
-    assert main(["simulate", str(tmp_path / "x.mcap"), "--set", "haze=300"]) == 1
+    assert main(["simulate", str(tmp_path / "x.mcap"), "--set", "haze=300"]) == 2  # bad usage (issue 2: exit 2)
     assert "unknown SimConfig parameter 'haze'" in capsys.readouterr().err
+    assert main(["simulate", str(tmp_path / "x.mcap"), "--imu-hz", "50"]) == 2
+    assert "imu_hz = 50.0: must be within 100..400 Hz" in capsys.readouterr().err
+    assert not (tmp_path / "x.mcap").exists()
     assert main(args) == 1
     err = capsys.readouterr().err
     assert err.startswith("fieldroll: error:") and str(out) in err and len(err.strip().splitlines()) == 1

@@ -75,8 +75,12 @@ def test_register_bad_inputs(pair: tuple[Path, Path, Path], capsys: pytest.Captu
     pa, pb, _ = pair
     assert main(["register", str(pa), str(tmp_path / "missing.png")]) == 1
     assert "missing.png" in capsys.readouterr().err
-    assert main(["register", str(pa), str(pb), "--detector", "nope"]) == 1
+    assert main(["register", str(pa), str(pb), "--detector", "nope"]) == 2  # bad usage (issue 2: exit 2)
     assert "nope" in capsys.readouterr().err
+    for opt in (["--ratio", "5"], ["--max-features", "-3"]):
+        assert main(["register", str(pa), str(pb), *opt]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("fieldroll: error:") and opt[0][2:].replace("-", "_") in err[0]
     bad = tmp_path / "cam.json"
     bad.write_text('{"K": [1, 2, 3]}')
     assert main(["register", str(pa), str(pb), "--camera-info", str(bad)]) == 1

@@ -679,13 +679,13 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tools.cli import CliError
+    from tools.cli import CliError, UsageError
     from tools.common import print_json
 
     if args.workers is not None and args.workers < 1:
-        raise CliError(f"--workers {args.workers}: must be >= 1")
+        raise UsageError(f"--workers {args.workers}: must be >= 1")
     if args.workers is not None and args.scheduler is None:
-        raise CliError("--workers needs --scheduler local or an address")
+        raise UsageError("--workers needs --scheduler local or an address")
     doc = run_batch(args.inputs, args.out, scheduler=args.scheduler, workers=args.workers, config_path=args.config,
                     force=args.force, pages=args.pages, show_progress=not args.json)
     res, rn = doc["results"], doc["run"]

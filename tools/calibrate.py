@@ -272,7 +272,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", metavar="OUT.toml", required=True,
                    help="replay configuration to write (use with fieldroll replay --config)")
     p.add_argument("--base", metavar="BASE.toml", help="replay configuration to start from (written out whole)")
-    p.add_argument("--remap", action="append", default=[], metavar="OLD:=NEW", help="rename an input topic")
+    from tools.common import add_remap_option
+
+    add_remap_option(p)
     p.add_argument("--up-axis", nargs=3, type=float, metavar=("X", "Y", "Z"), default=None,
                    help="base_link z (up) in the IMU frame when the log has no /tf_static IMU mount (default 0 0 1)")
     p.add_argument("--force", action="store_true", help="overwrite OUT.toml")

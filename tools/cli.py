@@ -12,13 +12,14 @@ Exit codes: 0 success, 1 failure (bad input, failed registration, not replayable
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import signal
 import sys
 import threading
 import traceback
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from types import ModuleType
 
 from tools import __version__
@@ -51,6 +52,24 @@ BENCHES: list[tuple[str, str]] = [
 
 class CliError(Exception):
     """A one-line user-facing error (exit 1)."""
+
+
+class UsageError(CliError):
+    """A bad option value found after parsing (exit 2, as argparse's own usage errors): a value out of range,
+    an unknown choice checked at run time, an option of another mode. Bad *input* (files, logs, configuration
+    files) stays a :class:`CliError` or ``ValueError`` (exit 1)."""
+
+
+@contextlib.contextmanager
+def usage_errors() -> Iterator[None]:
+    """Turn the ``ValueError`` of validating options (e.g. a configuration built from them) into a
+    :class:`UsageError`."""
+    try:
+        yield
+    except UsageError:
+        raise
+    except ValueError as e:
+        raise UsageError(str(e)) from e
 
 
 def _load(module: str) -> ModuleType | None:
@@ -127,7 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if verbose:
             traceback.print_exc()
         print(f"fieldroll: error: {e}", file=sys.stderr)
-        rc = 1
+        rc = 2 if isinstance(e, UsageError) else 1
     finally:
         if in_main:
             signal.signal(signal.SIGINT, old)

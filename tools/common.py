@@ -1,7 +1,8 @@
-"""Small helpers shared by subcommands: progress bars, JSON output, degree formatting."""
+"""Small helpers shared by subcommands: progress bars, JSON output, degree formatting, option types."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
@@ -20,6 +21,22 @@ def progress(it: Iterable[T], *, total: int | None = None, desc: str = "", enabl
     from tqdm import tqdm
 
     yield from tqdm(it, total=total, desc=desc, unit=unit, leave=False, file=sys.stderr)
+
+
+def add_remap_option(p: argparse.ArgumentParser) -> None:
+    """The ``--remap OLD:=NEW`` option (repeatable); a malformed item is a usage error (exit 2) at parsing."""
+    p.add_argument("--remap", action="append", default=[], metavar="OLD:=NEW", type=_remap_item,
+                   help="rename an input topic (repeatable)")
+
+
+def _remap_item(item: str) -> str:
+    from logs.reader import parse_remap
+
+    try:
+        parse_remap([item])
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from e
+    return item
 
 
 def _clean(obj: Any) -> Any:

@@ -443,8 +443,9 @@ def format_report(rep: DoctorReport) -> str:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", help="the .mcap file (a field log or a replay output)")
-    parser.add_argument("--remap", action="append", default=[], metavar="OLD:=NEW",
-                        help="rename a recorded topic to a contract topic (repeatable)")
+    from tools.common import add_remap_option
+
+    add_remap_option(parser)
     parser.add_argument("--gyro-range-dps", type=float, default=2000.0,
                         help="gyro full scale in deg/s; samples at it count as saturated (default 2000)")
     parser.add_argument("--accel-range-g", type=float, default=16.0,

@@ -180,7 +180,9 @@ def format_table(res: dict[str, Any]) -> str:
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", metavar="LOG.mcap", help="a log written by `fieldroll replay`")
     p.add_argument("--truth-topic", default=c.TOPIC_TRUTH, help="level-ruler topic (Vector3Stamped, x = roll rad)")
-    p.add_argument("--remap", action="append", default=[], metavar="OLD:=NEW", help="rename an input topic")
+    from tools.common import add_remap_option
+
+    add_remap_option(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 

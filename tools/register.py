@@ -133,7 +133,7 @@ def registration_json(r: Any) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     from fusion.conventions import R_CAMBODY_FROM_OPTICAL, rot_y
-    from tools.cli import CliError
+    from tools.cli import CliError, UsageError, usage_errors
     from tools.common import print_json
     from vision import detectors
     from vision.config import RegisterConfig
@@ -141,10 +141,11 @@ def run(args: argparse.Namespace) -> int:
     from vision.register import register_pair
 
     if args.detector not in detectors.available():
-        raise CliError(f"--detector {args.detector!r}: choose one of {', '.join(detectors.available())}")
-    cfg = RegisterConfig(detector=args.detector, model=args.model, estimator=args.estimator, ratio=args.ratio,
-                         threshold_px=args.threshold_px, max_features=args.max_features,
-                         median_prefilter=args.median)
+        raise UsageError(f"--detector {args.detector!r}: choose one of {', '.join(detectors.available())}")
+    with usage_errors():
+        cfg = RegisterConfig(detector=args.detector, model=args.model, estimator=args.estimator, ratio=args.ratio,
+                             threshold_px=args.threshold_px, max_features=args.max_features,
+                             median_prefilter=args.median)
     a, b = read_gray(args.image_a), read_gray(args.image_b)
     K = D = R_bo = None
     if args.camera_info:

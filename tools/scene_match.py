@@ -26,13 +26,14 @@ def configure(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import cv2
 
+    from tools.cli import UsageError
     from tools.common import print_json
     from vision.scene import METHODS, load_moving, load_reference, match_scene
 
     if args.method not in METHODS:
-        raise ValueError(f"--method: unknown {args.method!r}; choose one of {', '.join(METHODS)}")
+        raise UsageError(f"--method: unknown {args.method!r}; choose one of {', '.join(METHODS)}")
     if args.scale is not None and not (math.isfinite(args.scale) and args.scale > 0):
-        raise ValueError(f"--scale must be a positive number, got {args.scale}")
+        raise UsageError(f"--scale must be a positive number, got {args.scale}")
     cv2.setNumThreads(1)
     ref = load_reference(args.reference, world=args.world)
     moving = load_moving(args.image)

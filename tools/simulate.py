@@ -138,7 +138,10 @@ def run(args: argparse.Namespace) -> int:
     from tools.common import print_json
     from tools.simulator import simulate, simulate_calibration
 
-    cfg = config_from_args(args)
+    from tools.cli import usage_errors
+
+    with usage_errors():  # an option's value the simulator's configuration refuses (e.g. --imu-hz 50)
+        cfg = config_from_args(args)
     if getattr(args, "calibration", False):
         summary = simulate_calibration(cfg, args.out, force=args.force)
     else:

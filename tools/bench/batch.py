@@ -87,11 +87,11 @@ def timeline(doc: dict[str, Any]) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     from tools import batch as b
-    from tools.cli import CliError
+    from tools.cli import CliError, UsageError
     from tools.common import dumps_json, print_json
 
     if args.logs < 1 or args.workers < 1:
-        raise CliError("--logs and --workers must be >= 1")
+        raise UsageError("--logs and --workers must be >= 1")
     try:
         import distributed  # noqa: F401
     except ImportError as e:

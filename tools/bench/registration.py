@@ -559,7 +559,7 @@ def _plots(results: dict[str, Any], out: Path) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     import cv2
 
-    from tools.cli import CliError
+    from tools.cli import CliError, UsageError
     from tools.common import dumps_json, print_json
     from vision import detectors
     from vision.config import RegisterConfig
@@ -570,12 +570,12 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         raise CliError(f"--images: not found: {', '.join(missing)}")
     if args.runs < 1:
-        raise CliError("--runs must be >= 1")
+        raise UsageError("--runs must be >= 1")
     default = RegisterConfig().detector
     dets = args.detectors or detectors.available()
     unknown = [d for d in dets if d not in detectors.available()]
     if unknown:
-        raise CliError(f"--detectors: unknown {', '.join(unknown)}; choose from {', '.join(detectors.available())}")
+        raise UsageError(f"--detectors: unknown {', '.join(unknown)}; choose from {', '.join(detectors.available())}")
     skipped: dict[str, str] = {}
     usable = []
     for d in dets:

@@ -56,13 +56,13 @@ FORMAT_OPTIONS = {"gt": ("--gt", "euroc"), "no_images": ("--no-images", "euroc")
 
 
 def check_format_options(args: argparse.Namespace) -> None:
-    """Raise a one-line :class:`~tools.cli.CliError` when an option of another format was given."""
-    from tools.cli import CliError
+    """Raise a one-line :class:`~tools.cli.UsageError` (exit 2) when an option of another format was given."""
+    from tools.cli import UsageError
 
     for dest, (flag, fmt) in FORMAT_OPTIONS.items():
         value = getattr(args, dest)
         if fmt != args.format and value is not None and value is not False:  # 0 is a given value
-            raise CliError(f"{flag} applies to format {fmt} only, not {args.format}")
+            raise UsageError(f"{flag} applies to format {fmt} only, not {args.format}")
 
 
 def run(args: argparse.Namespace) -> int:
