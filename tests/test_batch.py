@@ -156,7 +156,8 @@ def test_cli_exit_code_with_failures(season: dict, tmp_path: Path, capsys: pytes
     err = capsys.readouterr().err
     assert err.startswith("fieldroll: error: 1 of 1 logs failed")
     assert main(["batch", str(tmp_path / "missing"), "-o", str(tmp_path / "o")]) == 1
-    assert main(["batch", str(season["bad"]), "-o", str(tmp_path / "o"), "--workers", "2"]) == 2  # bad usage: --workers needs a scheduler
+    # bad usage: --workers needs a scheduler
+    assert main(["batch", str(season["bad"]), "-o", str(tmp_path / "o"), "--workers", "2"]) == 2
 
 
 def test_discover_skips_our_outputs(tmp_path: Path) -> None:

@@ -135,10 +135,9 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tools.cli import usage_errors
     from tools.common import print_json
     from tools.simulator import simulate, simulate_calibration
-
-    from tools.cli import usage_errors
 
     with usage_errors():  # an option's value the simulator's configuration refuses (e.g. --imu-hz 50)
         cfg = config_from_args(args)
