@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/fieldroll demo -o demo_out
+	$(BIN)/fieldroll demo -o demo_out --force
 
 lint: $(STAMP)
 	$(BIN)/ruff check fusion vision logs tools tests

@@ -46,3 +46,32 @@ def test_table1_rows_match_truth_points(replayed, tmp_path):
     assert len(table) == ev["estimators"]["fused"]["n"]
     assert max(errs) == pytest.approx(ev["estimators"]["fused"]["max_abs_deg"], abs=1e-6)
     assert sum(errs) / len(errs) == pytest.approx(ev["estimators"]["fused"]["mean_abs_deg"], abs=1e-6)
+
+
+def test_report_folder_is_never_overwritten_without_force_and_appears_only_when_complete(replayed, tmp_path):
+    """Issue 8's output rules for the report folder: an existing one is kept unless --force; with --force it is
+    replaced as a whole (no stale figures of another log); a failure on any log leaves no folder at all; a folder
+    holding other files is never replaced."""
+    from logs.errors import LogError
+    from tools.cli import main
+
+    out = tmp_path / "r"
+    assert main(["report", str(replayed), "-o", str(out)]) == 0
+    stale = out / "other_roll.png"
+    stale.write_bytes(b"an earlier report's figure")
+    before = (out / "index.html").read_bytes()
+    assert main(["report", str(replayed), "-o", str(out)]) == 1  # exists, no --force
+    assert (out / "index.html").read_bytes() == before and stale.exists()
+    assert main(["report", str(replayed), "-o", str(out), "--force"]) == 0
+    assert not stale.exists() and (out / "index.html").is_file()
+    # a bad log among the inputs: no folder, no temporary folder
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap")
+    with pytest.raises(LogError, match="bad.mcap"):
+        write_report([str(replayed), str(bad)], str(tmp_path / "r2"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.mcap", "r"]
+    # --force replaces only a report's own files
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(LogError, match="not a fieldroll report \\(notes.txt\\)"):
+        write_report([str(replayed)], str(out), force=True)
+    assert (out / "notes.txt").read_text() == "mine" and (out / "index.html").is_file()

@@ -301,7 +301,7 @@ def process_log(job: LogJob) -> LogResult:
             if job.pages:
                 from tools.report import write_report
 
-                write_report([replayed], os.path.join(job.out_dir, REPORT_DIR), str(ev["truth_topic"]))
+                write_report([replayed], os.path.join(job.out_dir, REPORT_DIR), str(ev["truth_topic"]), force=True)
             timing["evaluate"] = time.perf_counter() - t2
         files = {}
         for root, _dirs, names in os.walk(job.out_dir):

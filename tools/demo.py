@@ -20,26 +20,36 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration-s", type=float, default=60.0, help="simulated duration, s (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="simulation seed (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--force", action="store_true", help="overwrite the outputs of an earlier demo in DIR")
 
 
 def run(args: argparse.Namespace) -> int:
+    import contextlib
+    import sys
+
     from tools.cli import CliError, main
     from tools.common import print_json
     from tools.report import write_report
-    from tools.simulator import SimConfig, simulate
+    from tools.simulator import SimConfig, simulate, truth_csv_path
 
-    os.makedirs(args.out, exist_ok=True)
     raw = os.path.join(args.out, "field.mcap")
     replayed = os.path.join(args.out, "field_replayed.mcap")
     report_dir = os.path.join(args.out, "report")
+    truth_csv = truth_csv_path(raw)
+    earlier = [p for p in (raw, truth_csv, replayed, report_dir) if os.path.lexists(p)]
+    if earlier and not args.force:  # checked before any work: nothing of an earlier demo is touched
+        raise CliError(f"{earlier[0]}: exists (an earlier demo in {args.out}); pass --force to overwrite")
+    os.makedirs(args.out, exist_ok=True)
     t0 = time.perf_counter()
     sim = simulate(SimConfig(duration_s=args.duration_s, seed=args.seed), raw, force=True)
     t_sim = time.perf_counter() - t0
-    rc = main(["replay", raw, "-o", replayed, "--force"] + (["--json"] if args.json else []))
+    # with --json, stdout carries only the demo's one JSON object: the replay's own lines go to stderr
+    with contextlib.redirect_stdout(sys.stderr) if args.json else contextlib.nullcontext():
+        rc = main(["replay", raw, "-o", replayed, "--force"])
     if rc != 0:
         raise CliError(f"replay of {raw} failed (exit {rc})")
     t_replay = time.perf_counter() - t0 - t_sim
-    rep = write_report([replayed], report_dir)
+    rep = write_report([replayed], report_dir, force=True)
     ev = rep["numbers"]["logs"][0]["evaluate"]  # the report evaluated the log: exactly `fieldroll evaluate --json`
     total = time.perf_counter() - t0
     summary = {

@@ -42,6 +42,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--out", required=True, metavar="DIR", help="output folder (created)")
     p.add_argument("--truth-topic", default="/truth/inclinometer", help="truth topic (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print a JSON summary of what was written")
+    p.add_argument("--force", action="store_true", help="replace an existing report folder")
 
 
 @dataclass
@@ -297,12 +298,64 @@ details{margin:6px 0}pre{background:#f7f7f7;padding:8px;font-size:11px;overflow:
 .grid{display:flex;flex-wrap:wrap;gap:16px}.grid>div{flex:1 1 260px}"""
 
 
-def write_report(log_paths: list[str], out_dir: str, truth_topic: str = "/truth/inclinometer") -> dict[str, Any]:
-    """Write the report for ``log_paths`` into ``out_dir``; return what was written and the numbers."""
+REPORT_FILES = ("index.html", "report.json")
+"""What every report folder holds (plus one ``<log stem>_<panel>.png`` per figure)."""
+
+
+def _check_out_dir(out_dir: str, force: bool) -> bool:
+    """Whether ``out_dir`` exists (an earlier report to replace); raises when it may not be replaced: it exists
+    without ``force``, it is not a folder, or it holds anything but a report's files (never deleted)."""
+    from logs.errors import LogWriteError
+
+    if not os.path.lexists(out_dir):
+        return False
+    if not os.path.isdir(out_dir) or os.path.islink(out_dir):
+        raise LogWriteError("exists and is not a folder", path=out_dir)
+    if not force:
+        raise LogWriteError("exists; pass --force to overwrite", path=out_dir)
+    foreign = sorted(n for n in os.listdir(out_dir) if n not in REPORT_FILES and not n.endswith(".png"))
+    if foreign:
+        raise LogWriteError(f"holds files that are not a fieldroll report ({', '.join(foreign[:3])}); "
+                            "choose another folder", path=out_dir)
+    return True
+
+
+def write_report(log_paths: list[str], out_dir: str, truth_topic: str = "/truth/inclinometer", *,
+                 force: bool = False) -> dict[str, Any]:
+    """Write the report for ``log_paths`` into the folder ``out_dir``; return what was written and the numbers.
+
+    The folder appears only when complete: the report is written into ``OUT.tmp-<pid>`` beside it and renamed
+    (a failure on any log leaves nothing, and removes the temporary folder). An existing ``out_dir`` is an error
+    unless ``force``; then it is replaced as a whole (no stale figures of other logs stay), provided it holds
+    only a report's files (``index.html``, ``report.json``, ``*.png``)."""
+    import shutil
+
+    replace = _check_out_dir(out_dir, force)
+    tmp = f"{os.path.normpath(out_dir)}.tmp-{os.getpid()}"
+    if os.path.lexists(tmp):  # left by a killed run of a process with this pid
+        shutil.rmtree(tmp)
+    os.makedirs(tmp)
+    try:
+        res = _write_report(log_paths, tmp, out_dir, truth_topic)
+        if replace:
+            old = f"{os.path.normpath(out_dir)}.old-{os.getpid()}"
+            os.replace(out_dir, old)
+            os.replace(tmp, out_dir)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # the temporary folder only; the error propagates
+        raise
+    return res
+
+
+def _write_report(log_paths: list[str], out_dir: str, final: str, truth_topic: str) -> dict[str, Any]:
+    """The report's files, written into ``out_dir`` and named (in the result) as in the folder ``final``, where
+    they will be."""
     from tools import __version__
     from tools.evaluate import evaluate_log
 
-    os.makedirs(out_dir, exist_ok=True)
     t_start = time.perf_counter()
     numbers: dict[str, Any] = {"version": __version__, "logs": []}
     sections = []
@@ -314,9 +367,8 @@ def write_report(log_paths: list[str], out_dir: str, truth_topic: str = "/truth/
         figs = figures(d)
         imgs = []
         for name, png in figs.items():
-            f = Path(out_dir) / f"{stem}_{name}.png"
-            f.write_bytes(png)
-            written.append(str(f))
+            (Path(out_dir) / f"{stem}_{name}.png").write_bytes(png)
+            written.append(str(Path(final) / f"{stem}_{name}.png"))
             imgs.append(f"<img alt='{name}' src='data:image/png;base64,{base64.b64encode(png).decode()}'>")
         tables = {e: truth_table(d, e) for e in ESTIMATORS if e in d.rpy}
         numbers["logs"].append({"log": path, "evaluate": ev, "table1": tables})
@@ -344,14 +396,14 @@ def write_report(log_paths: list[str], out_dir: str, truth_topic: str = "/truth/
     from tools.common import dumps_json
 
     (Path(out_dir) / "report.json").write_text(dumps_json(numbers), encoding="utf-8")
-    written = [str(index), str(Path(out_dir) / "report.json")] + written
-    return {"out": out_dir, "files": written, "numbers": numbers, "time_s": time.perf_counter() - t_start}
+    written = [str(Path(final) / "index.html"), str(Path(final) / "report.json")] + written
+    return {"out": final, "files": written, "numbers": numbers, "time_s": time.perf_counter() - t_start}
 
 
 def run(args: argparse.Namespace) -> int:
     from tools.common import print_json
 
-    res = write_report(list(args.logs), args.out, args.truth_topic)
+    res = write_report(list(args.logs), args.out, args.truth_topic, force=args.force)
     if args.json:
         print_json({"out": res["out"], "files": res["files"], "time_s": res["time_s"]})
     else:
