@@ -125,6 +125,35 @@ def test_evaluate_json_keys(replayed, capsys) -> None:  # type: ignore[no-untype
     assert "floor" in res  # the simulated log has /truth/attitude_instantaneous
 
 
+def test_evaluate_json_is_one_object_without_estimates_and_tilt_needs_truth_pitch(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """A log without estimates: stdout is still exactly one JSON object (``estimators`` empty), the error one
+    line on stderr, exit 1. Truth without pitch (NaN, e.g. a one-axis level ruler): no ``tilt`` key at all."""
+    from logs import contract as c
+    from logs.writer import LogWriter
+
+    log = tmp_path / "t.mcap"
+    t0 = 10**18
+    with LogWriter(log) as w:
+        for k in range(11):
+            t = t0 + k * 100_000_000
+            w.write_vector3(c.TOPIC_TRUTH, t, (0.02, math.nan, 0.0))
+    assert main(["evaluate", str(log), "--json"]) == 1
+    cap = capsys.readouterr()
+    res = json.loads(cap.out)
+    assert res["estimators"] == {} and res["n_truth"] == 11
+    err = cap.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"fieldroll: error: {log}: no estimator output")
+    with LogWriter(log, force=True) as w:
+        for k in range(11):
+            t = t0 + k * 100_000_000
+            w.write_vector3(c.TOPIC_TRUTH, t, (0.02, math.nan, 0.0))
+            w.write_vector3(topic_rpy("fused"), t, (0.03, 0.01, 0.0))
+            w.write_vector3(topic_sigma("fused"), t, (0.01, 0.01, 0.01))
+    assert main(["evaluate", str(log), "--json"]) == 0
+    fused = json.loads(capsys.readouterr().out)["estimators"]["fused"]
+    assert fused["mean_abs_deg"] == pytest.approx(math.degrees(0.01)) and "tilt" not in fused
+
+
 def test_evaluate_math_on_known_errors() -> None:
     from tools.evaluate import error_stats, tilt_stats
 
@@ -255,7 +284,7 @@ def test_evaluate_ignores_components_with_unknown_sigma(tmp_path: Path) -> None:
             w.write_vector3(topic_sigma("imu"), t, (UNKNOWN_SIGMA_RAD, 0.01, 0.01))
     res = evaluate_log(str(log))
     assert res["estimators"]["fused"]["mean_abs_deg"] == pytest.approx(0.0, abs=1e-9)
-    assert math.isnan(res["estimators"]["fused"]["tilt"]["rmse_deg"])  # pitch unknown: no tilt
+    assert "tilt" not in res["estimators"]["fused"]  # pitch unknown: no tilt (absent, not null)
     assert "imu" not in res["estimators"]
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from typing import Any
 
 import numpy as np
@@ -54,11 +55,13 @@ def error_stats(err_rad: np.ndarray) -> dict[str, Any]:
             "p95_abs_deg": float(np.percentile(d, 95))}
 
 
-def tilt_stats(roll_t: np.ndarray, pitch_t: np.ndarray, roll_e: np.ndarray, pitch_e: np.ndarray) -> dict[str, Any]:
-    """Tilt error statistics (deg) where truth pitch and estimates are finite."""
+def tilt_stats(roll_t: np.ndarray, pitch_t: np.ndarray, roll_e: np.ndarray,
+               pitch_e: np.ndarray) -> dict[str, Any] | None:
+    """Tilt error statistics (deg) where truth pitch and estimates are finite; None where there is no such point
+    (the ``tilt`` key is then absent: the truth has no pitch, or the estimator's pitch is unknown)."""
     ok = np.isfinite(roll_t) & np.isfinite(pitch_t) & np.isfinite(roll_e) & np.isfinite(pitch_e)
     if not np.any(ok):
-        return {"rmse_deg": math.nan, "mean_deg": math.nan, "max_deg": math.nan}
+        return None
     a, b = gravity_dir_body_batch(roll_t[ok], pitch_t[ok]), gravity_dir_body_batch(roll_e[ok], pitch_e[ok])
     ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.sum(a * b, axis=1)))
     return {"rmse_deg": float(math.sqrt(float(np.mean(ang * ang)))), "mean_deg": float(ang.mean()),
@@ -126,8 +129,9 @@ def evaluate_log(path: str, *, truth_topic: str = c.TOPIC_TRUTH, remap: dict[str
         st = error_stats(r_i - roll_t)
         if st["n"] == 0:
             continue
-        st["tilt"] = tilt_stats(roll_t, pitch_t, r_i, p_i) if has_pitch else {
-            "rmse_deg": math.nan, "mean_deg": math.nan, "max_deg": math.nan}
+        tilt = tilt_stats(roll_t, pitch_t, r_i, p_i) if has_pitch else None
+        if tilt is not None:
+            st["tilt"] = tilt
         result["estimators"][e] = st
         rows[f"{e}_roll_rad"] = r_i.tolist()
         ts, sr, _ = data[f"/fieldroll/{e}/sigma"]
@@ -136,8 +140,9 @@ def evaluate_log(path: str, *, truth_topic: str = c.TOPIC_TRUTH, remap: dict[str
     if len(ti):
         r_i = _interp(ti, ri, tt)
         fl = error_stats(r_i - roll_t)
-        fl["tilt"] = tilt_stats(roll_t, pitch_t, r_i, _interp(ti, pi, tt)) if has_pitch else {
-            "rmse_deg": math.nan, "mean_deg": math.nan, "max_deg": math.nan}
+        tilt = tilt_stats(roll_t, pitch_t, r_i, _interp(ti, pi, tt)) if has_pitch else None
+        if tilt is not None:
+            fl["tilt"] = tilt
         result["floor"] = fl
         rows["instantaneous_roll_rad"] = r_i.tolist()
     if points:
@@ -192,10 +197,11 @@ def run(args: argparse.Namespace) -> int:
 
     res = evaluate_log(args.log, truth_topic=args.truth_topic, remap=parse_remap(args.remap), points=not args.json)
     if args.json:
-        print_json(res)
+        print_json(res)  # stdout holds exactly this one object, also when no estimator is in the log
     else:
         print(format_table(res))
     if not res["estimators"]:
-        print("no estimator output in this log: run `fieldroll replay` first")
+        print(f"fieldroll: error: {args.log}: no estimator output in this log: run `fieldroll replay` first",
+              file=sys.stderr)
         return 1
     return 0

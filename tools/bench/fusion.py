@@ -161,7 +161,7 @@ def accuracy(workdir: str, duration_s: float, cases: list[dict[str, Any]], *, ca
             if e in est:
                 row[f"{e}_mean_deg"] = est[e]["mean_abs_deg"]
                 row[f"{e}_max_deg"] = est[e]["max_abs_deg"]
-                row[f"{e}_tilt_rmse_deg"] = est[e]["tilt"]["rmse_deg"]
+                row[f"{e}_tilt_rmse_deg"] = est[e].get("tilt", {}).get("rmse_deg")
         f_mean, f_max = row.get("floor_mean_deg"), row.get("floor_max_deg")
         if f_mean is not None and "fused_mean_deg" in row:
             row["goal_fused_mean"] = row["fused_mean_deg"] <= 1.3 * f_mean + 0.03
