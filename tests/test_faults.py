@@ -352,7 +352,7 @@ def test_existing_output_is_kept_without_force(sim, capsys):
 INTERRUPT_ATTEMPTS = 5  # replays started until one is signalled before its output was renamed
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
 def test_interrupted_replay_leaves_no_file_under_the_output_name(sim, sig):
     """A replay signalled while its temporary file still exists (so before the rename) leaves no output. The
     temporary file seen right after the signal was sent proves the order; a run where the poll loop was starved
@@ -377,8 +377,8 @@ def test_interrupted_replay_leaves_no_file_under_the_output_name(sim, sig):
         tmps = list(work.glob(f"{out.name}.tmp-*"))
         if before_rename:
             assert not out.exists()
-            if sig == signal.SIGINT:
-                assert proc.returncode == 130 and tmps == []
+            if sig != signal.SIGKILL:  # Ctrl-C exits 130, a polite kill 143 (128 + SIGTERM); both clean up
+                assert proc.returncode == {signal.SIGINT: 130, signal.SIGTERM: 143}[sig] and tmps == []
         for t in tmps:  # kill -9 cannot clean up; the leftover is a temporary name, never the output's
             t.unlink()
         if out.exists():

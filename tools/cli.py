@@ -6,7 +6,7 @@ that defines ``HELP`` (one line), ``EXAMPLE`` (a command line), ``configure(pars
 ``fieldroll --help`` is fast.
 
 Exit codes: 0 success, 1 failure (bad input, failed registration, not replayable), 2 bad usage,
-130 interrupted. Errors are one line on stderr; ``-v`` adds the traceback.
+130 interrupted (143 on SIGTERM; both discard the unfinished output). Errors are one line on stderr; ``-v`` adds the traceback.
 """
 
 from __future__ import annotations
@@ -131,13 +131,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     from logs.abort import abort_requested, clear_abort, request_abort
     from logs.errors import LogError
 
-    def on_sigint(signum: int, frame: object) -> None:
+    caught: list[int] = []
+
+    def on_signal(signum: int, frame: object) -> None:
+        caught.append(signum)
         request_abort()  # outputs are discarded even if the KeyboardInterrupt below gets swallowed somewhere
         raise KeyboardInterrupt
 
     clear_abort()
     in_main = threading.current_thread() is threading.main_thread()
-    old = signal.signal(signal.SIGINT, on_sigint) if in_main else None
+    # Ctrl-C and a polite kill (SIGTERM: a job scheduler, systemd, `timeout`) both discard the unfinished
+    # output's temporary file; SIGTERM then exits 143 (128 + 15) as a process killed by it would
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)} if in_main else {}
     try:
         rc = int(args._run(args))
     except KeyboardInterrupt:
@@ -148,12 +153,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"fieldroll: error: {e}", file=sys.stderr)
         rc = 2 if isinstance(e, UsageError) else 1
     finally:
-        if in_main:
-            signal.signal(signal.SIGINT, old)
+        for s, h in old.items():
+            signal.signal(s, h)
     if rc == 130 or abort_requested():
         clear_abort()
-        print("fieldroll: interrupted", file=sys.stderr)
-        return 130
+        term = signal.SIGTERM in caught
+        print("fieldroll: terminated" if term else "fieldroll: interrupted", file=sys.stderr)
+        return 143 if term else 130
     return rc
 
 
