@@ -403,8 +403,11 @@ def test_real_photo_texture(tmp_path: Path, data_dir: Path) -> None:
     assert len(frames) == 2
     img = cv2.imdecode(np.frombuffer(frames[0].value.data, np.uint8), cv2.IMREAD_GRAYSCALE)
     assert float(img[300:].std()) > 10.0
-    with pytest.raises(ValueError, match="cannot read"):
+    with pytest.raises(ValueError, match="missing.png: no such file"):
         sim.load_texture([tmp_path / "missing.png"], 0.002)
+    (tmp_path / "garbage.png").write_bytes(b"not an image")
+    with pytest.raises(ValueError, match="garbage.png: cannot read"):
+        sim.load_texture([tmp_path / "garbage.png"], 0.002)
 
 
 def test_cli_writes_json_and_refuses_to_overwrite(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -428,3 +431,12 @@ def test_cli_writes_json_and_refuses_to_overwrite(tmp_path: Path, capsys: pytest
     assert main(args) == 1
     err = capsys.readouterr().err
     assert err.startswith("fieldroll: error:") and str(out) in err and len(err.strip().splitlines()) == 1
+
+
+def test_missing_texture_is_one_line_naming_the_file(tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    """Checked before OpenCV reads it (OpenCV would print its own warning line on stderr first)."""
+    out = tmp_path / "x.mcap"
+    assert main(["simulate", str(out), "--duration-s", "2", "--texture", str(tmp_path / "none.jpg")]) == 1
+    err = capfd.readouterr().err.strip().splitlines()
+    assert err == [f"fieldroll: error: texture {tmp_path / 'none.jpg'}: no such file"]
+    assert not out.exists()

@@ -472,9 +472,11 @@ def load_texture(paths: Sequence[str | os.PathLike[str]], m_per_px: float) -> Gr
         raise ValueError("load_texture: no image given")
     imgs = []
     for p in paths:
+        if not os.path.isfile(p):  # checked first: OpenCV would also print its own warning on stderr
+            raise ValueError(f"texture {os.fspath(p)}: no such file")
         img = cv2.imread(os.fspath(p), cv2.IMREAD_COLOR)
         if img is None:
-            raise ValueError(f"texture {os.fspath(p)}: cannot read the image (missing file or unknown format)")
+            raise ValueError(f"texture {os.fspath(p)}: cannot read the image (not an image OpenCV reads)")
         imgs.append(img)
     h = min(i.shape[0] for i in imgs)
     w = min(i.shape[1] for i in imgs)
