@@ -248,13 +248,17 @@ def accel_gravity_windows(imu: ImuArrays, *, R_body_from_imu: np.ndarray | None 
     lever arm's ``omega x (omega x r)`` and ``alpha x r`` from the gyro. Windows whose mean |f| is off g by more
     than ``max_norm_dev_m_s2``, that rotate faster than ``max_rate_rad_s`` or span an IMU gap are dropped, and
     without odometry those turning faster than ``max_yaw_rate_no_speed_rad_s`` (their centripetal acceleration
-    is unknown). The stamp is the window's mid time (its mean attitude)."""
-    t = imu.t_ns
+    is unknown). The stamp is the window's mid time (its mean attitude). Samples with a NaN/Inf component are
+    left out (the windows are made of the others), as the streaming estimator rejects them."""
+    t, acc, gyr = imu.t_ns, imu.accel_m_s2, imu.gyro_rad_s
+    finite = np.isfinite(acc).all(axis=1) & np.isfinite(gyr).all(axis=1)
+    if not finite.all():
+        t, acc, gyr = t[finite], acc[finite], gyr[finite]
     if len(t) < 2:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
     R = np.eye(3) if R_body_from_imu is None else np.asarray(R_body_from_imu, dtype=float)
-    f = (imu.accel_m_s2 - np.asarray(accel_bias_m_s2, dtype=float)) @ R.T
-    w = imu.gyro_rad_s @ R.T
+    f = (acc - np.asarray(accel_bias_m_s2, dtype=float)) @ R.T
+    w = gyr @ R.T
     r = np.zeros(3) if p_imu_in_body_m is None else np.asarray(p_imu_in_body_m, dtype=float)
     dt_s = float(np.median(np.diff(t))) * 1e-9
     nb = max(int(round(window_s / dt_s)), 2)

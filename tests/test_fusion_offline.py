@@ -130,6 +130,32 @@ def test_gravity_windows_subtract_bias_and_centripetal() -> None:
     assert len(tw_no) == 0
 
 
+def test_gravity_windows_leave_out_nan_samples_without_a_warning() -> None:
+    """A NaN or Inf sample (rejected by the streaming estimator) is left out of its window, silently for numpy
+    (no RuntimeWarning): the windows equal those of the log without it."""
+    import warnings
+
+    n = 2000
+    t = (np.arange(n) * 5_000_000).astype(np.int64)
+    g_dir = R_world_from_body(math.radians(1.5), math.radians(-0.7), 0.0)[2, :]
+    rng = np.random.default_rng(0)
+    acc = GRAVITY_M_S2 * g_dir + 0.05 * rng.standard_normal((n, 3))
+    gyro = 0.001 * rng.standard_normal((n, 3))
+    bad = np.zeros(n, dtype=bool)
+    bad[[37, 500, 1999]] = True
+    acc_bad, gyro_bad = acc.copy(), gyro.copy()
+    acc_bad[37, 1] = math.nan
+    gyro_bad[500, 2] = math.inf
+    acc_bad[1999, 0] = -math.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tw, gw = off.accel_gravity_windows(off.ImuArrays(t, gyro_bad, acc_bad))
+    tw0, gw0 = off.accel_gravity_windows(off.ImuArrays(t[~bad], gyro[~bad], acc[~bad]))
+    assert len(tw) == 9  # 1997 samples: nine whole 200-sample windows
+    np.testing.assert_array_equal(tw, tw0)
+    np.testing.assert_array_equal(gw, gw0)
+
+
 def test_level_chain_uses_the_configured_accelerometer_bias() -> None:
     t_w, att = _drive(turn=False, rate_hz=5.0)
     n = 200 * 61
