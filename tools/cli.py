@@ -6,7 +6,8 @@ that defines ``HELP`` (one line), ``EXAMPLE`` (a command line), ``configure(pars
 ``fieldroll --help`` is fast.
 
 Exit codes: 0 success, 1 failure (bad input, failed registration, not replayable), 2 bad usage,
-130 interrupted (143 on SIGTERM; both discard the unfinished output). Errors are one line on stderr; ``-v`` adds the traceback.
+130 interrupted (143 on SIGTERM; both discard the unfinished output). Errors are one line on stderr;
+``-v`` adds the traceback.
 """
 
 from __future__ import annotations
