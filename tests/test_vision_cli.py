@@ -75,6 +75,10 @@ def test_register_bad_inputs(pair: tuple[Path, Path, Path], capsys: pytest.Captu
     pa, pb, _ = pair
     assert main(["register", str(pa), str(tmp_path / "missing.png")]) == 1
     assert "missing.png" in capsys.readouterr().err
+    (tmp_path / "notimg.png").write_bytes(b"not an image")
+    rc, out = _run(capsys, ["register", str(pa), str(tmp_path / "notimg.png"), "--json"])  # JSON either way
+    assert rc == 1 and out["ok"] is False and "notimg.png: not a readable image" in out["reason"]
+    assert list(out)[:3] == ["ok", "reason", "detector"] and out["homography"][0] == [None, None, None]
     assert main(["register", str(pa), str(pb), "--detector", "nope"]) == 2  # bad usage (issue 2: exit 2)
     assert "nope" in capsys.readouterr().err
     for opt in (["--ratio", "5"], ["--max-features", "-3"]):

@@ -146,7 +146,15 @@ def run(args: argparse.Namespace) -> int:
         cfg = RegisterConfig(detector=args.detector, model=args.model, estimator=args.estimator, ratio=args.ratio,
                              threshold_px=args.threshold_px, max_features=args.max_features,
                              median_prefilter=args.median)
-    a, b = read_gray(args.image_a), read_gray(args.image_b)
+    from vision.errors import ImageDecodeError
+    from vision.register import Registration
+
+    try:
+        a, b = read_gray(args.image_a), read_gray(args.image_b)
+    except ImageDecodeError as e:
+        if args.json:  # issue 3: the JSON is printed either way (not registered: ok false and the reason)
+            print_json(registration_json(Registration(False, str(e), cfg.detector, cfg.model, cfg.estimator)))
+        raise
     K = D = R_bo = None
     if args.camera_info:
         K, D, R_bo = load_camera(args.camera_info)
