@@ -105,7 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
         mod = _load(module)
         if mod is not None:
             _add(sub, name, mod)
-    bench = sub.add_parser("bench", help="benchmarks (accuracy and speed), see `fieldroll bench --help`")
+    bench = sub.add_parser("bench", help="benchmarks (accuracy and speed), see `fieldroll bench --help`",
+                           description="benchmarks (accuracy and speed): the figures of the README and the notes",
+                           epilog="example:\n  fieldroll bench replay-speed --workdir /tmp/fieldroll-bench --json",
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
     bench_sub = bench.add_subparsers(dest="bench", metavar="BENCH")
     for name, module in BENCHES:
         mod = _load(module)

@@ -1,4 +1,4 @@
-"""``python -m tools.bench.faults``: the fault table of issue 8, and the anchors on the same NaN input.
+"""``fieldroll bench faults``: the fault table of issue 8, and the anchors on the same NaN input.
 
 Part 1 (``--anchors``): a static IMU stream at a known roll with ONE NaN gyro+accel sample (and, separately,
 one NaN every ``--nan-every`` samples) fed to our :class:`fusion.estimator.Estimator` and to the anchor
@@ -9,7 +9,7 @@ Part 2 (``--table``): a simulated log (``tools.simulator``), each fault of ``too
 ``fieldroll replay`` and ``tools.evaluate.evaluate_log`` on each; per fault: replay exit code, what the
 doctor and the estimator report, NaN count in the estimates, fused/smoothed error vs the clean run.
 
-Re-run everything with one command: ``.venv/bin/python -m tools.bench.faults --anchors --table``.
+Re-run everything with one command: ``fieldroll bench faults --anchors --table``.
 Anchor packages are bench-only (pyproject extra ``bench``).
 """
 
@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 HELP = "fault table (replay under each injected fault vs the clean log) and anchors on NaN input"
-EXAMPLE = "python -m tools.bench.faults --anchors --table"
+EXAMPLE = "fieldroll bench faults --anchors --table --work /tmp/faults"
 
 G = 9.80665
 IMU_HZ = 200.0
