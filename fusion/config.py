@@ -362,3 +362,76 @@ class EstimatorConfig:
     physics instead (:func:`fusion.estimator.levelled_covariance`, 0.56 deg at the defaults)."""
     attitude_process_rad_s_rthz: float = math.radians(0.02)
     """Extra attitude process noise for unmodelled kinematics (coning, scale factor), rad/s/sqrt(Hz)."""
+
+
+def number_problem(obj: object, *, prefix: str = "", signed: frozenset[str] = frozenset(),
+                   strict: frozenset[str] = frozenset(), inf_ok: frozenset[str] = frozenset()) -> str | None:
+    """The first numeric field of the (nested) config dataclass ``obj`` that is not a finite number >= 0, as
+    ``"<dotted key>: <value> ..."``, or None. Keys (dotted, without tuple indices: ``vibration.modes.freq_hz``)
+    in ``signed`` may be negative, in ``strict`` must be > 0, in ``inf_ok`` may be ``inf``. Numbers in tuples are
+    checked one by one; booleans and strings are not numbers here. A NaN or a negative period, sigma or rate in a
+    configuration would otherwise reach the estimator state or divide by zero."""
+    import dataclasses
+
+    def value_problem(key: str, name: str, v: float) -> str | None:
+        if math.isnan(v) or (math.isinf(v) and not (name in inf_ok and v > 0)):
+            return f"{key}: {v!r} is not a finite number"
+        if name in signed:
+            return None
+        if name in strict and not v > 0:
+            return f"{key}: {v!r} must be > 0"
+        if v < 0:
+            return f"{key}: {v!r} must be >= 0"
+        return None
+
+    def walk(o: object, key_pre: str, name_pre: str) -> str | None:
+        for f in dataclasses.fields(o):  # type: ignore[arg-type]
+            v = getattr(o, f.name)
+            key, name = key_pre + f.name, name_pre + f.name
+            items = list(enumerate(v)) if isinstance(v, tuple) else [(None, v)]
+            for i, item in items:
+                k = key if i is None else f"{key}[{i}]"
+                if dataclasses.is_dataclass(item):
+                    p = walk(item, k + ".", name + ".")
+                elif isinstance(item, (int, float)) and not isinstance(item, bool):
+                    p = value_problem(k, name, float(item))
+                else:
+                    p = None
+                if p is not None:
+                    return p
+        return None
+
+    return walk(obj, prefix, "")
+
+
+ESTIMATOR_SIGNED = frozenset({"imu.accel_bias_m_s2"})
+"""Estimator settings that may be negative (every other number is >= 0)."""
+ESTIMATOR_STRICT = frozenset({
+    "imu.gyro_range_rad_s", "imu.accel_range_m_s2",
+    "accel.period_s", "accel.gate_chi2", "accel.lowpass_mode_tau_s", "accel.lowpass_max_sigma_rad",
+    "nhc.sigma_m_s", "nhc.velocity_sigma0_m_s", "nhc.accel_bias_sigma0_m_s2", "nhc.accel_bias_calibrated_sigma_m_s2",
+    "nhc.gate_chi2", "vision.sigma_max_rad", "vision.offset_sigma0_rad", "vision.gate_chi2",
+    "zero_rate.sigma_rad_s", "vibration.modes.freq_hz", "vibration.modes.damping", "vibration.validity_tau_s",
+    "vibration.validity_off_nis", "vibration.validity_on_nis", "timing.filter_period_s", "timing.max_gap_s",
+    "timing.reset_gap_s", "timing.history_s", "timing.init_s", "timing.gap_rate_sigma_rad_s", "attitude_sigma0_rad"})
+"""Estimator settings that must be > 0: divisors, gates, initial sigmas and periods (0 would divide by zero or make
+a covariance singular; the settings where 0 disables something, or means "known" like a zero bias prior or vision
+sigma floor, which the estimator handles, are not here)."""
+
+
+def check_estimator_config(cfg: EstimatorConfig) -> None:
+    """Raise a one-line ``ValueError`` naming the key (``estimator.<dotted key>``) when a number of ``cfg`` is NaN,
+    infinite (except ``accel.lowpass_switch_m_s2``: ``inf`` = first order only), negative (except the accelerometer
+    bias) or 0 where it must be > 0 (:data:`ESTIMATOR_STRICT`); or when the vibration validity's hysteresis is
+    inverted."""
+    p = number_problem(cfg, prefix="estimator.", signed=ESTIMATOR_SIGNED, strict=ESTIMATOR_STRICT,
+                       inf_ok=frozenset({"accel.lowpass_switch_m_s2"}))
+    if p is not None:
+        raise ValueError(p)
+    vb = cfg.vibration
+    if vb.validity_on_nis > vb.validity_off_nis:
+        raise ValueError(f"estimator.vibration.validity_on_nis: {vb.validity_on_nis!r} is above validity_off_nis "
+                         f"{vb.validity_off_nis!r}")
+    if cfg.vision.sigma_min_rad > cfg.vision.sigma_max_rad:
+        raise ValueError(f"estimator.vision.sigma_min_rad: {cfg.vision.sigma_min_rad!r} is above sigma_max_rad "
+                         f"{cfg.vision.sigma_max_rad!r}")

@@ -63,7 +63,7 @@ from typing import NamedTuple
 import numpy as np
 
 from fusion import ekf
-from fusion.config import EstimatorConfig
+from fusion.config import EstimatorConfig, check_estimator_config
 from fusion.conventions import (
     GRAVITY_M_S2,
     NS_PER_S,
@@ -675,6 +675,13 @@ class Estimator:
                  p_imu_in_body_m: np.ndarray | None = None, use_vision: bool = True, use_accel: bool = True,
                  store_history: bool = False) -> None:
         self.cfg = cfg = config or EstimatorConfig()
+        check_estimator_config(cfg)
+        if R_body_from_imu is not None:
+            Rm = np.asarray(R_body_from_imu, dtype=float)
+            if Rm.shape != (3, 3) or not np.all(np.isfinite(Rm)) or not np.allclose(Rm @ Rm.T, np.eye(3), atol=1e-6):
+                raise ValueError(f"R_body_from_imu: not a finite 3x3 rotation matrix ({Rm.tolist()!r})")
+        if p_imu_in_body_m is not None and not np.all(np.isfinite(np.asarray(p_imu_in_body_m, dtype=float))):
+            raise ValueError(f"p_imu_in_body_m: {np.asarray(p_imu_in_body_m).tolist()!r} is not finite")
         if R_body_from_imu is None or np.allclose(R_body_from_imu, np.eye(3), atol=1e-12):
             self._R: tuple[float, ...] | None = None
         else:
@@ -700,28 +707,6 @@ class Estimator:
         self._band_M = self._band.M_step if self._band is not None else np.zeros((1, 1))
         self._band_M.setflags(write=False)  # (M_step is read-only: one compiled signature)
         vb = cfg.vibration
-        # (key, value, strict: > 0 instead of >= 0; a negative weight can make a sigma 0 or negative)
-        for key, val, strict in (("vibration.validity_tau_s", vb.validity_tau_s, True),
-                                 ("vibration.validity_off_nis", vb.validity_off_nis, True),
-                                 ("vibration.validity_on_nis", vb.validity_on_nis, True),
-                                 ("accel.sigma_rad", cfg.accel.sigma_rad, False),
-                                 ("accel.norm_weight_per_m_s2", cfg.accel.norm_weight_per_m_s2, False),
-                                 ("accel.lowpass_norm_weight_per_m_s2", cfg.accel.lowpass_norm_weight_per_m_s2, False),
-                                 ("vision.yaw_sigma_rad", cfg.vision.yaw_sigma_rad, False),
-                                 ("nhc.sigma_m_s", cfg.nhc.sigma_m_s, True),
-                                 ("nhc.velocity_sigma0_m_s", cfg.nhc.velocity_sigma0_m_s, True),
-                                 ("nhc.accel_bias_sigma0_m_s2", cfg.nhc.accel_bias_sigma0_m_s2, True),
-                                 ("nhc.accel_bias_calibrated_sigma_m_s2", cfg.nhc.accel_bias_calibrated_sigma_m_s2,
-                                  True),
-                                 ("nhc.gate_chi2", cfg.nhc.gate_chi2, True),
-                                 ("nhc.accel_noise_m_s2_rthz", cfg.nhc.accel_noise_m_s2_rthz, False),
-                                 ("nhc.accel_bias_rw_m_s2_rts", cfg.nhc.accel_bias_rw_m_s2_rts, False),
-                                 ("timing.init_s", cfg.timing.init_s, True)):
-            if not (math.isfinite(val) and (val > 0.0 if strict else val >= 0.0)):
-                raise ValueError(f"estimator.{key}: {val!r} is not a finite number {'>' if strict else '>='} 0")
-        if vb.validity_on_nis > vb.validity_off_nis:
-            raise ValueError(f"estimator.vibration.validity_on_nis: {vb.validity_on_nis!r} is above validity_off_nis "
-                             f"{vb.validity_off_nis!r}")
         if self._band is not None:
             self._band_HA = self._band.HA
             self._band_par = np.array([1.0 / self._band.S, t.filter_period_s / vb.validity_tau_s,

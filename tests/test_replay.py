@@ -211,6 +211,43 @@ def test_replay_error_names_the_remap_for_a_real_log_with_another_imu_topic(tmp_
                                              "none is a sensor_msgs/msg/Imu); use --remap OLD:=NEW"), err
 
 
+def _numeric_leaves(d: object, path: tuple = ()) -> list[tuple]:
+    """Paths (keys and list indices) to every number of a to_dict()-ed configuration."""
+    if isinstance(d, dict):
+        return [p for k, v in d.items() for p in _numeric_leaves(v, (*path, k))]
+    if isinstance(d, list):
+        return [p for i, v in enumerate(d) for p in _numeric_leaves(v, (*path, i))]
+    return [path] if isinstance(d, (int, float)) and not isinstance(d, bool) else []
+
+
+def test_every_number_of_the_replay_config_is_checked_before_any_work() -> None:
+    """Every numeric key (95 of them): NaN and inf are refused, and -1 wherever the number is not signed, by a
+    one-line error naming the file and the key (they had reached the filter as NaN states, OverflowErrors or
+    OpenCV errors). The accelerometer bias may be negative; accel.lowpass_switch_m_s2 may be inf (documented)."""
+    from tools.config_io import from_dict, to_dict
+
+    base = to_dict(ReplayConfig())
+    leaves = _numeric_leaves(base)
+    assert len(leaves) > 90
+    for path in leaves:
+        name = ".".join(str(p) for p in path if not isinstance(p, int))
+        for bad in (math.nan, math.inf, -1.0):
+            if bad == math.inf and name == "estimator.accel.lowpass_switch_m_s2":
+                continue
+            if bad == -1.0 and name == "estimator.imu.accel_bias_m_s2":
+                continue
+            d = json.loads(json.dumps(base))
+            node = d
+            for p in path[:-1]:
+                node = node[p]
+            node[path[-1]] = bad if isinstance(node[path[-1]], float) or bad != -1.0 else -1
+            with pytest.raises(ValueError) as e:
+                from_dict(ReplayConfig, d, src="bad.toml")
+            msg = str(e.value)
+            assert msg.startswith("bad.toml: ") and "\n" not in msg
+            assert path[-1] in msg if isinstance(path[-1], str) else path[-2] in msg, (name, bad, msg)
+
+
 def test_config_round_trip_and_type_errors() -> None:
     cfg = ReplayConfig()
     assert loads_config(to_toml(cfg), ReplayConfig) == cfg

@@ -137,6 +137,17 @@ class ReplayConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
+    def __post_init__(self) -> None:
+        """Checked when built (from TOML: the error names the file and the dotted key), before any work: every
+        number finite and in range (``fusion.config.check_estimator_config``; the tracker checks its own)."""
+        from fusion.config import check_estimator_config
+
+        for key in ("output_hz", "diagnostics_hz", "clock_step_min_s"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and (v >= 0.0 if key == "clock_step_min_s" else v > 0.0)):
+                raise ValueError(f"{key}: {v!r} is not a finite number {'>=' if key == 'clock_step_min_s' else '>'} 0")
+        check_estimator_config(self.estimator)
+
 
 @dataclass
 class ReplayResult:

@@ -95,6 +95,15 @@ class RegisterConfig:
             raise ValueError(f"max_features: {self.max_features} must be >= 4")
 
 
+TRACKER_STRICT = frozenset({"register.threshold_px", "register.max_iterations", "register.refine_threshold_px",
+                            "register.refine_max_points", "max_keyframe_age_s", "paper_t2_s", "predict_max_shift_px",
+                            "normal_check_rad"})
+"""Tracker settings that must be > 0 (every other number must be finite and >= 0)."""
+MAX_PREDICT_LEVELS = 6
+"""Pyramid levels above the full resolution: 6 reaches ~450 px with the 15 px window, beyond any frame-to-frame
+motion; more only cost memory (a 1e6 made OpenCV fail to allocate)."""
+
+
 @dataclass(frozen=True, slots=True)
 class VarianceModel:
     """Empirical variance of a registration roll change (rad^2), calibrated against the simulator.
@@ -207,8 +216,19 @@ class TrackerConfig:
     predict_coarse_iterations: int = 10
 
     def __post_init__(self) -> None:
-        if self.predict_levels < 0 or int(self.predict_levels) != self.predict_levels:
-            raise ValueError(f"predict_levels: {self.predict_levels} is not an integer >= 0")
+        from fusion.config import number_problem
+
+        # every number finite and >= 0 (a NaN or inf here reached OpenCV or an int conversion as a traceback)
+        p = number_problem(self, strict=TRACKER_STRICT)
+        if p is not None:
+            raise ValueError(p)
+        if self.register.refine_window_px < 3:
+            raise ValueError(f"register.refine_window_px: {self.register.refine_window_px} must be >= 3 (Lucas-Kanade "
+                             "window)")
+        if not 0.0 < self.register.confidence < 1.0:
+            raise ValueError(f"register.confidence: {self.register.confidence} must be in (0, 1)")
+        if not 0 <= self.predict_levels <= MAX_PREDICT_LEVELS or int(self.predict_levels) != self.predict_levels:
+            raise ValueError(f"predict_levels: {self.predict_levels} is not an integer in 0..{MAX_PREDICT_LEVELS}")
         if not 1 <= self.predict_coarse_iterations <= 100 or int(self.predict_coarse_iterations) != \
                 self.predict_coarse_iterations:
             raise ValueError(f"predict_coarse_iterations: {self.predict_coarse_iterations} is not an integer in 1..100")
