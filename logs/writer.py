@@ -177,6 +177,22 @@ def _quat(q_xyzw: Sequence[float] | np.ndarray) -> dict[str, float]:
     return {"x": float(q_xyzw[0]), "y": float(q_xyzw[1]), "z": float(q_xyzw[2]), "w": float(q_xyzw[3])}
 
 
+def check_output_path(out_path: str | os.PathLike[str], *, force: bool,
+                      inputs: tuple[str | os.PathLike[str], ...] = ()) -> None:
+    """Refuse an output path before any work (``LogWriteError``, one line): it is one of ``inputs`` (also through a
+    link), it is a folder, or it exists and ``force`` is not given. Every command that writes a file uses it."""
+    p = os.fspath(out_path)
+    for i in inputs:
+        ip = os.fspath(i)
+        if os.path.abspath(ip) == os.path.abspath(p) or (os.path.exists(ip) and os.path.exists(p)
+                                                         and os.path.samefile(ip, p)):
+            raise LogWriteError("output would overwrite the input", path=p)
+    if os.path.isdir(p):
+        raise LogWriteError("output is a folder; give a file name", path=p)
+    if os.path.lexists(p) and not force:
+        raise LogWriteError("output exists; pass --force to overwrite", path=p)
+
+
 class LogWriter:
     """Write an MCAP field log atomically.
 
@@ -203,8 +219,7 @@ class LogWriter:
         if compression not in kinds:
             raise ValueError(f"compression {compression!r}: expected one of {sorted(kinds)}")
         self._compression = kinds[compression]
-        if os.path.exists(self.path) and not force:
-            raise LogWriteError("output exists; pass --force to overwrite", path=self.path)
+        check_output_path(self.path, force=force)
         parent = os.path.dirname(os.path.abspath(self.path))
         if not os.path.isdir(parent):
             raise LogWriteError(f"output folder {parent} does not exist", path=self.path)
@@ -248,7 +263,12 @@ class LogWriter:
             if self._file is not None:
                 self._file.close()
             if done:
-                os.replace(self.tmp_path, self.path)
+                try:
+                    os.replace(self.tmp_path, self.path)
+                except OSError as e:  # e.g. the name became a folder meanwhile: no temporary file is left
+                    os.remove(self.tmp_path)
+                    raise LogWriteError(f"cannot rename the finished output into place: {e.strerror}",
+                                        path=self.path) from e
             elif os.path.exists(self.tmp_path):
                 # an exception in the block or while finishing: never leave a partial file under the name
                 os.remove(self.tmp_path)

@@ -13,10 +13,10 @@ import pytest
 
 from fusion import conventions as cv
 from logs import contract as c
+from logs.errors import LogWriteError
 from logs.reader import LogReader, read_metadata
 from tools import calibrate
 from tools import simulator as sim
-from tools.cli import CliError
 from tools.config_io import load_config
 from tools.replay import ReplayConfig
 
@@ -160,8 +160,12 @@ def test_cli_writes_a_replay_config(cal_logs: dict, tmp_path: Path, capsys: pyte
     assert rc.output_hz == ReplayConfig().output_hz  # only the bias is set
     assert set(tomllib.loads(out.read_text())) == {"estimator"}
     assert "wrote" in capsys.readouterr().out
-    with pytest.raises(CliError, match="exists"):
+    with pytest.raises(LogWriteError, match="exists"):
         calibrate.run(_args(str(p), "-o", str(out)))
+    before = p.read_bytes()
+    with pytest.raises(LogWriteError, match="output would overwrite the input"):  # the log itself, even --force
+        calibrate.run(_args(str(p), "-o", str(p), "--force"))
+    assert p.read_bytes() == before
     base = tmp_path / "base.toml"
     base.write_text("output_hz = 25.0\n")
     assert calibrate.run(_args(str(p), "-o", str(out), "--base", str(base), "--force", "--json")) == 0

@@ -193,3 +193,22 @@ def test_fast_message_path_writes_the_same_bytes_as_mcap(tmp_path):
     assert a.read_bytes() == b.read_bytes()
     rd = LogReader(a)
     assert sum(1 for _ in rd.iter_raw()) == rd.stats.summary_messages == 1 + 400 + 2 * 40 + 2 * 8
+
+
+def test_an_output_that_is_a_folder_or_the_input_is_refused_before_any_work(tmp_path) -> None:
+    """The robustness audit: ``-o`` naming a folder left a full-size OUT.tmp-PID after the rename failed."""
+    from logs.errors import LogWriteError
+    from logs.writer import LogWriter, check_output_path
+
+    folder = tmp_path / "outd"
+    folder.mkdir()
+    with pytest.raises(LogWriteError, match="outd: output is a folder"):
+        LogWriter(folder, force=True)
+    log = tmp_path / "in.mcap"
+    log.write_bytes(b"x")
+    link = tmp_path / "link.mcap"
+    link.symlink_to(log)
+    with pytest.raises(LogWriteError, match="output would overwrite the input"):
+        check_output_path(link, force=True, inputs=(log,))
+    check_output_path(tmp_path / "new.mcap", force=False, inputs=(log,))  # a new name passes
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap", "link.mcap", "outd"]

@@ -283,6 +283,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from logs.reader import parse_remap
+    from logs.writer import check_output_path
     from tools.cli import CliError
     from tools.common import print_json
     from tools.config_io import load_config, loads_config
@@ -290,8 +291,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not os.path.exists(args.log):
         raise CliError(f"{args.log}: no such file")
-    if os.path.exists(args.output) and not args.force:
-        raise CliError(f"{args.output}: exists; pass --force to overwrite")
+    check_output_path(args.output, force=args.force, inputs=(args.log,) + ((args.base,) if args.base else ()))
     base = load_config(args.base, ReplayConfig) if args.base else None
     cal = calibrate_log(args.log, remap=parse_remap(args.remap),
                         axis_imu=None if args.up_axis is None else tuple(args.up_axis))

@@ -48,7 +48,6 @@ import argparse
 import dataclasses
 import heapq
 import math
-import os
 import time
 from array import array
 from collections import deque
@@ -654,13 +653,10 @@ def _decimate_idx(t_ns: np.ndarray, hz: float) -> list[int]:
 def replay(in_path: str, out_path: str, cfg: ReplayConfig | None = None, *, remap: dict[str, str] | None = None,
            force: bool = False, show_progress: bool = False) -> dict[str, Any]:
     """Run a replay end to end; returns a summary dict (what ``--json`` prints)."""
-    from logs.errors import LogWriteError
+    from logs.writer import check_output_path
 
     cfg = cfg or ReplayConfig()
-    if os.path.abspath(in_path) == os.path.abspath(out_path):
-        raise LogWriteError("output would overwrite the input", path=out_path)
-    if os.path.exists(out_path) and not force:
-        raise LogWriteError("output exists; pass --force to overwrite", path=out_path)
+    check_output_path(out_path, force=force, inputs=(in_path,))
     from logs.writer import LogWriter
 
     t0, c0 = time.perf_counter(), time.thread_time()

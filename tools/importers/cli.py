@@ -70,6 +70,9 @@ def run(args: argparse.Namespace) -> int:
     from tools.importers.common import ImportSummary
 
     check_format_options(args)
+    from logs.writer import check_output_path
+
+    check_output_path(args.output, force=args.force, inputs=(args.src,))  # before reading anything
     summary: ImportSummary
     if args.format == "broad":
         from tools.importers.broad import BROAD_GYRO_LAG_SAMPLES, import_broad
