@@ -261,6 +261,8 @@ def accel_gravity_windows(imu: ImuArrays, *, R_body_from_imu: np.ndarray | None 
     w = gyr @ R.T
     r = np.zeros(3) if p_imu_in_body_m is None else np.asarray(p_imu_in_body_m, dtype=float)
     dt_s = float(np.median(np.diff(t))) * 1e-9
+    if not dt_s > 0.0:  # most stamps repeated: no sample interval, no window
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
     nb = max(int(round(window_s / dt_s)), 2)
     m = len(t) // nb
     if m == 0:

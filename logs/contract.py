@@ -62,6 +62,12 @@ class InputTopics:
     truth: str = TOPIC_TRUTH
     odom: str = TOPIC_ODOM
 
+    def types(self) -> dict[str, str]:
+        """Topic -> the message type the contract gives it (the truth topic is read by ``evaluate`` only)."""
+        return {self.imu: TYPE_IMU, self.image_compressed: TYPE_COMPRESSED_IMAGE, self.image_raw: TYPE_IMAGE,
+                self.camera_info: TYPE_CAMERA_INFO, self.tf_static: TYPE_TF, self.truth: TYPE_VECTOR3_STAMPED,
+                self.odom: TYPE_ODOMETRY}
+
 
 _SEP = "=" * 80 + "\n"
 

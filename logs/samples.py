@@ -132,8 +132,15 @@ def to_typed(type_name: str, msg: Any, log_time_ns: int) -> tuple[int, Any]:
         out = []
         for tr in msg.transforms:
             q = tr.transform.rotation
-            out.append(Transform(tr.header.frame_id, tr.child_frame_id, _vec3(tr.transform.translation),
-                                 np.array([q.x, q.y, q.z, q.w], dtype=float)))
+            quat = np.array([q.x, q.y, q.z, q.w], dtype=float)
+            p = _vec3(tr.transform.translation)
+            n = float(np.linalg.norm(quat)) if np.all(np.isfinite(quat)) else math.nan
+            # a NaN or zero quaternion is no rotation: the message is refused (the reader counts and reports it as
+            # undecodable) rather than a NaN mount reaching the estimator
+            if not (n > 1e-9 and np.all(np.isfinite(p))):  # (a non-unit quaternion is normalised where it is used)
+                raise ValueError(f"transform {tr.header.frame_id} -> {tr.child_frame_id}: rotation {quat.tolist()}, "
+                                 f"translation {p.tolist()}: not a finite non-zero quaternion and finite translation")
+            out.append(Transform(tr.header.frame_id, tr.child_frame_id, p, quat))
         return (stamp_to_ns(msg.transforms[0].header.stamp) if msg.transforms else log_time_ns), out
     if t == TYPE_VECTOR3_STAMPED:
         v = msg.vector

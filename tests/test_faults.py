@@ -415,3 +415,69 @@ def test_an_interrupt_swallowed_on_its_way_up_still_discards_the_output(tmp_path
     with LogWriter(out):  # the switch cleared: the next writer publishes
         pass
     assert out.exists()
+
+
+def _set_fault(topic: str, edit) -> F.Fault:  # type: ignore[no-untyped-def]
+    def fault(m: F.Msg) -> list[F.Msg]:
+        if m.topic == topic:
+            edit(m.value)
+        return [m]
+
+    return fault
+
+
+def _nan_imu_mount(v) -> None:  # type: ignore[no-untyped-def]
+    for tr in v.transforms:
+        if tr.child_frame_id == "imu_link":
+            tr.transform.rotation.x = math.nan
+
+
+def _zero_k(v) -> None:  # type: ignore[no-untyped-def]
+    v.k = [0.0] * 9
+
+
+def _nan_speed(v) -> None:  # type: ignore[no-untyped-def]
+    v.twist.twist.linear.x = math.nan
+
+
+def _half_size_frame(v) -> None:  # type: ignore[no-untyped-def]
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(bytes(v.data), np.uint8), cv2.IMREAD_GRAYSCALE)
+    v.data = cv2.imencode(".jpg", cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2)))[1].tobytes()
+
+
+@pytest.mark.parametrize("name, topic, edit, expect", [
+    ("half_frames", "/camera/image_raw/compressed", _half_size_frame, "frame(s) not of camera_info's size"),
+    ("nan_mount", "/tf_static", _nan_imu_mount, "no base_link -> imu transform"),
+    ("zero_K", "/camera/camera_info", _zero_k, "is not a camera matrix (uncalibrated?): skipped"),
+    ("nan_odom", "/odom", _nan_speed, "/odom: 260 message(s) with a NaN/Inf speed ignored"),  # all of them
+])
+def test_bad_static_inputs_are_refused_and_reported_never_reach_the_state(sim, name, topic, edit, expect):
+    """The robustness audit's NaN inputs outside the IMU samples: a NaN mount quaternion (the transform message is
+    refused as undecodable: no NaN mount), an uncalibrated K = 0 (the camera_info is skipped: no vision, no
+    'Singular matrix'), NaN odometry speeds (ignored and counted; the offline levelling had failed with 'SVD did
+    not converge'), frames not of camera_info's size (each fails; the first had aborted the replay). Each replay
+    completes with finite estimates and says what it refused."""
+    work, clean, _, _ = sim
+    bad, out = work / f"{name}.mcap", work / f"{name}.out.mcap"
+    F.rewrite(clean, bad, [_set_fault(topic, edit)], force=True)
+    summary = _replay_ok(bad, out)
+    assert any(expect in w for w in summary["warnings"]), summary["warnings"]
+    vals = [r.value for r in LogReader(out).records(["/fieldroll/fused/rpy", "/fieldroll/smoothed/rpy"])]
+    assert vals and all(math.isfinite(v.x) and math.isfinite(v.y) for v in vals)
+
+
+def test_a_contract_topic_of_another_type_is_one_line_naming_it(sim, capsys):
+    """A --remap of odometry onto the IMU topic had ended in an AttributeError traceback; doctor said replayable."""
+    from tools.cli import main
+
+    work, clean, _, _ = sim
+    remap = ["--remap", "/odom:=/imu/data_raw", "--remap", "/imu/data_raw:=/imu/other"]
+    assert main(["replay", str(clean), "-o", str(work / "t.mcap"), *remap]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "topic /imu/data_raw" in err[0] and err[0].endswith(
+        "carries nav_msgs/msg/Odometry, the contract's type is sensor_msgs/msg/Imu"), err
+    assert not (work / "t.mcap").exists()
+    assert main(["doctor", str(clean), *remap]) == 1
+    assert "replayable: NO (/imu/data_raw: carries nav_msgs/msg/Odometry" in capsys.readouterr().out

@@ -154,6 +154,8 @@ def test_gravity_windows_leave_out_nan_samples_without_a_warning() -> None:
     assert len(tw) == 9  # 1997 samples: nine whole 200-sample windows
     np.testing.assert_array_equal(tw, tw0)
     np.testing.assert_array_equal(gw, gw0)
+    same = off.ImuArrays(np.full(n, t[0]), gyro, acc)  # every stamp repeated: no sample interval (was 1/0)
+    assert len(off.accel_gravity_windows(same)[0]) == 0
 
 
 def test_level_chain_uses_the_configured_accelerometer_bias() -> None:

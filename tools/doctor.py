@@ -390,6 +390,10 @@ def diagnose(path: str, *, remap: dict[str, str] | None = None, config: DoctorCo
         reason = f"{topics_in.imu}: {imu.nonfinite} of {imu.count} IMU samples are NaN/Inf"
     if reason:
         problems.insert(0, Problem("error", "imu", reason.split(": ", 1)[1], topics_in.imu))
+    for topic, want in topics_in.types().items():  # a contract topic carrying another type (e.g. a wrong --remap)
+        got = st.topic_types.get(topic)
+        if got and got != want:
+            problems.insert(0, Problem("error", "type", f"carries {got}, the contract's type is {want}", topic))
     cams = [t for t in (topics_in.image_compressed, topics_in.image_raw) if by_topic.get(t) and by_topic[t].count]
     if not cams:
         problems.append(Problem("warning", "no_camera", "no camera frames: replay runs IMU-only (no vision)"))

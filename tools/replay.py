@@ -188,6 +188,17 @@ def _mounts(transforms: list[Any]) -> tuple[np.ndarray | None, np.ndarray | None
     return R_imu, p_imu, R_cam
 
 
+def _camera_info_problem(ci: Any) -> str | None:
+    """Why a CameraInfo cannot calibrate the tracker (None when it can): a positive size and a finite K with
+    positive focal lengths (an uncalibrated camera publishes K = 0)."""
+    K = np.asarray(ci.K, dtype=float)
+    if ci.width <= 0 or ci.height <= 0:
+        return f"camera_info: size {ci.width}x{ci.height} is not an image size: skipped"
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or not (K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] > 0):
+        return f"camera_info: K {K.reshape(-1).tolist()} is not a camera matrix (uncalibrated?): skipped"
+    return None
+
+
 RawSink = Callable[[tuple[str, str, Any, Any]], None]
 """Receives every raw ``(topic, type_name, message, schema)`` of the input in file order (see ``iter_raw``)."""
 
@@ -285,7 +296,8 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     vision_wall: list[float] = []
     vision_cpu = [0.0, 0.0]  # thread CPU time of decoding + tracking, of decoding alone, s
     warnings_: list[str] = []
-    n_imu = n_img = 0
+    n_imu = n_img = n_odom_bad = 0
+    n_bad_size = [0]  # frames whose size is not camera_info's
     t_first = t_last = None
     clock = ClockStepRemap(int(round(cfg.clock_step_min_s * NS_PER_S)))
     last_kf: list[int | None] = [None]  # keyframe id of the last measurement (re-anchor detection)
@@ -318,7 +330,12 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             m = RollMeasurement(t_ns=fr.t_ns, ok=False, reason=f"decode: {e}")
         else:
             vision_cpu[1] += time.thread_time() - c0
-            m = tracker.feed(fr.t_ns, gray, attitude_hint=hint_at(fr.t_ns))
+            if gray.shape[:2] != (cam_info.height, cam_info.width):  # one odd frame fails, the replay goes on
+                m = RollMeasurement(t_ns=fr.t_ns, ok=False, reason=f"frame size {gray.shape[1]}x{gray.shape[0]} is "
+                                    f"not camera_info's {cam_info.width}x{cam_info.height}")
+                n_bad_size[0] += 1
+            else:
+                m = tracker.feed(fr.t_ns, gray, attitude_hint=hint_at(fr.t_ns))
             if not m.ok and (m.extra.get("reanchored") or "re-anchored" in (m.reason or "")
                              or (last_kf[0] is not None and m.keyframe_id != last_kf[0])):
                 m.extra["reanchored"] = 1.0
@@ -361,8 +378,12 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             t_out, _, r_out = heapq.heappop(heap)
             yield t_out, r_out
 
+    expected_type = tp.types()
     for t_eff, rec in progress(remapped(), desc="replay", enabled=show_progress, unit="msg"):
         topic = rec.topic
+        if rec.type_name != expected_type[topic]:  # e.g. a --remap onto the wrong topic
+            raise LogFormatError(f"carries {rec.type_name or 'an unknown type'}, the contract's type is "
+                                 f"{expected_type[topic]}", path=in_path, topic=topic, t_ns=rec.t_ns)
         t_last = rec.t_ns if t_last is None else max(t_last, rec.t_ns)
         if t_first is None:
             t_first = rec.t_ns
@@ -425,10 +446,17 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             process_frame(fr)
         elif topic == tp.camera_info:
             if cam_info is None:
-                cam_info = rec.value
+                bad_ci = _camera_info_problem(rec.value)
+                if bad_ci is None:
+                    cam_info = rec.value
+                elif bad_ci not in warnings_:
+                    warnings_.append(bad_ci)
         elif topic == tp.tf_static:
             transforms.extend(rec.value)
         elif topic == tp.odom:
+            if not math.isfinite(rec.value.speed_m_s):  # the estimators ignore it too (counted in the summary)
+                n_odom_bad += 1
+                continue
             odom_l.append((rec.t_ns, rec.value.speed_m_s))
             if imu_est is not None and fused_est is not None:
                 imu_est.feed_odom(rec.t_ns, rec.value.speed_m_s)
@@ -441,6 +469,10 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     for t_step, step in clock.steps:
         warnings_.append(f"{tp.imu}: clock stepped {step / NS_PER_S:+.3f} s at stamp {t_step} ns (against the log "
                          "time): later IMU stamps re-mapped by the opposite amount")
+    if n_bad_size[0]:
+        warnings_.append(f"{n_bad_size[0]} camera frame(s) not of camera_info's size: not registered")
+    if n_odom_bad:
+        warnings_.append(f"{tp.odom}: {n_odom_bad} message(s) with a NaN/Inf speed ignored")
     if run_vision and n_img and tracker is None and not no_mount_warned:
         warnings_.append("images but no camera_info or too short to level: vision not run")
     while queue:
