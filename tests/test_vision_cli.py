@@ -75,6 +75,13 @@ def test_register_bad_inputs(pair: tuple[Path, Path, Path], capsys: pytest.Captu
     pa, pb, _ = pair
     assert main(["register", str(pa), str(tmp_path / "missing.png")]) == 1
     assert "missing.png" in capsys.readouterr().err
+    tiny = tmp_path / "one.png"
+    cv2.imwrite(str(tiny), np.full((1, 1), 128, np.uint8))
+    assert main(["register", str(tiny), str(tiny)]) == 1  # before OpenCV's resize assertion (a traceback)
+    err = capsys.readouterr().err.strip()
+    assert err == f"fieldroll: error: {tiny}: 1x1 px is too small to register (at least 16x16)"
+    assert main(["register", str(pa), str(pb), "--camera-pitch-deg", "nan"]) == 2
+    assert "--camera-pitch-deg nan: must be a finite angle" in capsys.readouterr().err
     (tmp_path / "notimg.png").write_bytes(b"not an image")
     rc, out = _run(capsys, ["register", str(pa), str(tmp_path / "notimg.png"), "--json"])  # JSON either way
     assert rc == 1 and out["ok"] is False and "notimg.png: not a readable image" in out["reason"]
@@ -106,3 +113,14 @@ def test_bench_registration_smoke(capsys: pytest.CaptureFixture[str], tmp_path: 
         if cond["registered"]:
             assert math.isfinite(cond["mae_deg"])
     assert (tmp_path / "registration.json").exists() and (tmp_path / "fig6_scale.png").exists()
+
+
+def test_an_opencv_error_is_one_line_without_a_traceback() -> None:
+    """The CLI's last resort for inputs OpenCV refuses (cv2.error): one line, OpenCV's source path left out."""
+    from tools.cli import _is_opencv_error, _opencv_message
+
+    with pytest.raises(cv2.error) as e:
+        cv2.resize(np.zeros((4, 4), np.uint8), (0, 0), fx=0.0, fy=0.0)
+    assert _is_opencv_error(e.value) and not _is_opencv_error(ValueError("x"))
+    msg = _opencv_message(e.value)
+    assert "\n" not in msg and ".cpp" not in msg and "resize" in msg, msg

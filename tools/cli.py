@@ -118,6 +118,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _is_opencv_error(e: BaseException) -> bool:
+    """A ``cv2.error`` (an input OpenCV cannot process; checked by name: the CLI does not import OpenCV)."""
+    return type(e).__name__ == "error" and type(e).__module__.split(".")[0] == "cv2"
+
+
+def _opencv_message(e: BaseException) -> str:
+    """The part of a ``cv2.error`` text after ``error:`` on one line (without OpenCV's source path)."""
+    text = " ".join(str(e).split())
+    return text.split(" error: ", 1)[-1] if " error: " in text else text
+
+
 def _format_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
                     line: str | None = None) -> str:
     return f"fieldroll: warning: {message}\n"
@@ -156,6 +167,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
         print(f"fieldroll: error: {e}", file=sys.stderr)
         rc = 2 if isinstance(e, UsageError) else 1
+    except MemoryError:
+        if verbose:
+            traceback.print_exc()
+        print("fieldroll: error: out of memory (an input or a setting too large?)", file=sys.stderr)
+        rc = 1
+    except Exception as e:
+        if not _is_opencv_error(e):
+            raise  # a bug: the traceback is the report
+        if verbose:
+            traceback.print_exc()
+        print(f"fieldroll: error: OpenCV: {_opencv_message(e)}", file=sys.stderr)
+        rc = 1
     finally:
         for s, h in old.items():
             signal.signal(s, h)

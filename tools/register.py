@@ -112,6 +112,10 @@ def _chain(transforms: dict[str, Any], parent: str, child: str) -> np.ndarray | 
     return None
 
 
+MIN_IMAGE_PX = 16
+"""Smaller images are refused before OpenCV sees them (a 1x1 image failed inside cv2.resize)."""
+
+
 def registration_json(r: Any) -> dict[str, Any]:
     """The JSON object of issue 3 for a :class:`vision.register.Registration`."""
     out: dict[str, Any] = {"ok": bool(r.ok)}
@@ -151,6 +155,10 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         a, b = read_gray(args.image_a), read_gray(args.image_b)
+        for path, img in ((args.image_a, a), (args.image_b, b)):
+            if min(img.shape[:2]) < MIN_IMAGE_PX:
+                raise ImageDecodeError(f"{path}: {img.shape[1]}x{img.shape[0]} px is too small to register (at least "
+                                       f"{MIN_IMAGE_PX}x{MIN_IMAGE_PX})")
     except ImageDecodeError as e:
         if args.json:  # issue 3: the JSON is printed either way (not registered: ok false and the reason)
             print_json(registration_json(Registration(False, str(e), cfg.detector, cfg.model, cfg.estimator)))
@@ -158,6 +166,9 @@ def run(args: argparse.Namespace) -> int:
     K = D = R_bo = None
     if args.camera_info:
         K, D, R_bo = load_camera(args.camera_info)
+    if args.camera_pitch_deg is not None and not (math.isfinite(args.camera_pitch_deg)
+                                                  and -90.0 < args.camera_pitch_deg < 90.0):
+        raise UsageError(f"--camera-pitch-deg {args.camera_pitch_deg}: must be a finite angle within (-90, 90)")
     if R_bo is None and args.camera_pitch_deg is not None:
         R_bo = rot_y(math.radians(args.camera_pitch_deg)) @ R_CAMBODY_FROM_OPTICAL
     try:

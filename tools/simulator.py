@@ -228,6 +228,10 @@ class SimConfig:
             if not ok:
                 raise ValueError(f"SimConfig.{name} = {getattr(self, name)!r}: {what}")
 
+        for f in dataclasses.fields(self):  # NaN/inf first, named: the checks below would pass a NaN or name another
+            v = getattr(self, f.name)
+            if isinstance(v, float) and not math.isfinite(v):
+                need(False, f.name, "must be a finite number")
         need(self.duration_s > 0, "duration_s", "must be > 0")
         need(100.0 <= self.imu_hz <= 400.0, "imu_hz", "must be within 100..400 Hz")
         need(1.0 <= self.camera_hz <= 10.0, "camera_hz", "must be within 1..10 Hz")

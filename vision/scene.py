@@ -510,6 +510,10 @@ def _scale_matrix(s: float) -> np.ndarray:
     return np.array([[s, 0.0, o], [0.0, s, o], [0.0, 0.0, 1.0]])
 
 
+MAX_SCALED_SIDE_PX = 16384
+"""The moving image resized by ``scale`` may not exceed this on a side (a 1e6 scale had OpenCV fail to allocate)."""
+
+
 def _prescale(gray: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
     """The moving image resized by ``scale`` and ``S_scaled_from_moving``."""
     if abs(scale - 1.0) < 1e-9:
@@ -759,6 +763,10 @@ def match_scene(reference: Reference, moving: np.ndarray, *, scale: float | None
     if scale is not None and not (math.isfinite(scale) and scale > 0):
         raise ValueError(f"scale must be a positive number (reference px per moving px), got {scale}")
     gray = to_gray(moving, "moving image")
+    if scale is not None and max(gray.shape) * scale > MAX_SCALED_SIDE_PX:
+        raise ValueError(f"scale {scale:g} makes the {gray.shape[1]}x{gray.shape[0]} px moving image larger than "
+                         f"{MAX_SCALED_SIDE_PX} px on a side (reference px per moving px: a scale this large is a "
+                         "unit mistake)")
     try:
         prepare_reference(reference, method, cfg)  # cached: only the first call per (reference, method) pays
     except LookupError:
