@@ -152,6 +152,15 @@ def test_evaluate_json_is_one_object_without_estimates_and_tilt_needs_truth_pitc
     assert main(["evaluate", str(log), "--json"]) == 0
     fused = json.loads(capsys.readouterr().out)["estimators"]["fused"]
     assert fused["mean_abs_deg"] == pytest.approx(math.degrees(0.01)) and "tilt" not in fused
+    nan_truth = tmp_path / "n.mcap"  # a ruler that never read: not "run replay first" (the audit)
+    with LogWriter(nan_truth) as w:
+        for k in range(3):
+            w.write_vector3(c.TOPIC_TRUTH, t0 + k * 100_000_000, (math.nan, math.nan, 0.0))
+            w.write_vector3(topic_rpy("fused"), t0 + k * 100_000_000, (0.03, 0.01, 0.0))
+    assert main(["evaluate", str(nan_truth)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"fieldroll: error: {nan_truth}, topic /truth/inclinometer: none of the 3 truth messages has a "
+                   "finite roll to evaluate against"]
 
 
 def test_evaluate_math_on_known_errors() -> None:

@@ -104,6 +104,10 @@ def test_bad_world_file_names_the_file(tmp_path: Path) -> None:
     wf.write_text("1\n0\n0\n-1\n5\n")
     with pytest.raises(ValueError, match="bad.jgw"):
         scene.read_world_file(wf)
+    for txt in ("nan\n0\n0\n-1\n5\n6\n", "0\n0\n0\n0\n5\n6\n"):  # NaN / zero pixel size: "world (nan, ...)" before
+        wf.write_text(txt)
+        with pytest.raises(ValueError, match=r"bad\.jgw: georeference .* is not a finite, invertible"):
+            scene.read_world_file(wf)
 
 
 # ---------------------------------------------------------------------------------------------------- MLP

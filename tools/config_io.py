@@ -97,6 +97,10 @@ def load_config(path: str | os.PathLike[str], cls: type[T]) -> T:
         raise ValueError(f"{p}: no such configuration file") from None
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"{p}: not valid TOML: {e}") from None
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{p}: not valid TOML: not UTF-8 text (byte {e.start})") from None
+    except IsADirectoryError:
+        raise ValueError(f"{p}: is a folder, not a configuration file") from None
     return from_dict(cls, data, src=p)
 
 

@@ -117,6 +117,9 @@ def evaluate_log(path: str, *, truth_topic: str = c.TOPIC_TRUTH, remap: dict[str
     if len(tt) == 0:
         raise LogFormatError("no truth messages (level-ruler readings) to evaluate against", path=path,
                              topic=truth_topic)
+    if not np.any(np.isfinite(roll_t)):
+        raise LogFormatError(f"none of the {len(tt)} truth messages has a finite roll to evaluate against", path=path,
+                             topic=truth_topic)
     result: dict[str, Any] = {"log": path, "truth_topic": truth_topic, "n_truth": int(len(tt)), "estimators": {}}
     has_pitch = bool(np.any(np.isfinite(pitch_t)))
     rows: dict[str, Any] = {"t_ns": tt.tolist(), "truth_roll_rad": roll_t.tolist()}

@@ -77,6 +77,11 @@ class GeoTransform:
     f: float
     crs: str | None = None
 
+    def __post_init__(self) -> None:
+        coef = (self.a, self.b, self.c, self.d, self.e, self.f)
+        if not all(math.isfinite(v) for v in coef) or abs(self.a * self.e - self.b * self.d) < 1e-300:
+            raise ValueError(f"georeference {list(coef)} is not a finite, invertible pixel-to-world map")
+
     def pixel_to_world(self, x_px: float, y_px: float) -> tuple[float, float]:
         return (self.a * x_px + self.b * y_px + self.c, self.d * x_px + self.e * y_px + self.f)
 
@@ -101,7 +106,10 @@ def read_world_file(path: str | Path, crs: str | None = None) -> GeoTransform:
         a, d, b, e, c, f = (float(v) for v in lines)
     except ValueError:
         raise ValueError(f"{p}: world file line is not a number: {lines}") from None
-    return GeoTransform(a, b, c, d, e, f, crs)
+    try:
+        return GeoTransform(a, b, c, d, e, f, crs)
+    except ValueError as err:
+        raise ValueError(f"{p}: {err}") from None
 
 
 def write_world_file(path: str | Path, geo: GeoTransform) -> None:

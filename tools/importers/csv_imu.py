@@ -254,6 +254,8 @@ def import_csv(src: str | os.PathLike[str], out: str | os.PathLike[str], *, forc
     tr_t, tr_r, tr_p = d["truth"]  # type: ignore[misc]
     cols: CsvColumns = d["columns"]  # type: ignore[assignment]
     r_deg, p_deg, y_deg = (float(v) for v in mount_rpy_deg)
+    if not all(math.isfinite(v) for v in (r_deg, p_deg, y_deg)):
+        raise ValueError(f"--mount-rpy-deg {r_deg:g} {p_deg:g} {y_deg:g}: must be finite angles")
     R_base_from_imu = R_world_from_body(math.radians(r_deg), math.radians(p_deg), math.radians(y_deg))
     truth_hz = 0.0
     if len(tr_t) > 1:
