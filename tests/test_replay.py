@@ -196,6 +196,9 @@ def test_replay_cli_errors(tmp_path: Path, capsys) -> None:  # type: ignore[no-u
             main([cmd, str(SHORT_LOG), *extra, "--remap", "/a=/b"])
         assert e.value.code == 2
         assert "argument --remap: bad remap '/a=/b': expected OLD:=NEW" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # two topics onto one: which one is the IMU? (was silently the last)
+        main(["replay", str(SHORT_LOG), "-o", str(tmp_path / "r.mcap"), "--remap", "/a:=/x", "--remap", "/b:=/x"])
+    assert e.value.code == 2 and "argument --remap: two remaps onto /x" in capsys.readouterr().err
 
 
 SAMPLES = HERE.parent.parent / "shared" / "data" / "mcap_samples"

@@ -24,9 +24,34 @@ def progress(it: Iterable[T], *, total: int | None = None, desc: str = "", enabl
 
 
 def add_remap_option(p: argparse.ArgumentParser) -> None:
-    """The ``--remap OLD:=NEW`` option (repeatable); a malformed item is a usage error (exit 2) at parsing."""
-    p.add_argument("--remap", action="append", default=[], metavar="OLD:=NEW", type=_remap_item,
+    """The ``--remap OLD:=NEW`` option (repeatable); a malformed item, or two remaps of one topic or onto one
+    topic, is a usage error (exit 2) at parsing."""
+    p.add_argument("--remap", action=_RemapAction, default=[], metavar="OLD:=NEW", type=_remap_item,
                    help="rename an input topic (repeatable)")
+
+
+class _RemapAction(argparse.Action):
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        items = [*getattr(namespace, self.dest, []), values]
+        olds = [i.split(":=", 1)[0] for i in items]
+        news = [i.split(":=", 1)[1] for i in items]
+        for what, names in (("from", olds), ("onto", news)):
+            dup = next((n for n in names if names.count(n) > 1), None)
+            if dup is not None:
+                parser.error(f"argument --remap: two remaps {what} {dup}")
+        setattr(namespace, self.dest, items)
+
+
+def positive_float(text: str) -> float:
+    """An argparse ``type``: a finite number > 0 (else a usage error, exit 2)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
+    return v
 
 
 def _remap_item(item: str) -> str:

@@ -447,12 +447,12 @@ def format_report(rep: DoctorReport) -> str:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", help="the .mcap file (a field log or a replay output)")
-    from tools.common import add_remap_option
+    from tools.common import add_remap_option, positive_float
 
     add_remap_option(parser)
-    parser.add_argument("--gyro-range-dps", type=float, default=2000.0,
+    parser.add_argument("--gyro-range-dps", type=positive_float, default=2000.0,
                         help="gyro full scale in deg/s; samples at it count as saturated (default 2000)")
-    parser.add_argument("--accel-range-g", type=float, default=16.0,
+    parser.add_argument("--accel-range-g", type=positive_float, default=16.0,
                         help="accelerometer full scale in g (default 16)")
     parser.add_argument("--no-images", action="store_true", help="do not decode camera frames (faster)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
