@@ -147,8 +147,9 @@ def test_empty_and_foreign_files_exit_1_with_one_line(tmp_path, capsys):
     e = tmp_path / "empty.mcap"
     F.empty(e)
     assert main(["doctor", str(e)]) == 1
-    out = capsys.readouterr().out.strip().splitlines()
-    assert any("empty.mcap" in line and "empty file" in line for line in out)
+    cap = capsys.readouterr()
+    err = cap.err.strip().splitlines()
+    assert cap.out == "" and len(err) == 1 and "empty.mcap" in err[0] and "empty file" in err[0]
     rc, rep = _run_json(capsys, str(tmp_path / "missing.mcap"))
     assert rc == 1 and "no such file" in rep["reason"]
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import os
 import signal
 import sys
 import threading
@@ -143,6 +144,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     verbose = bool(getattr(args, "verbose", False))
     if not verbose:
         warnings.formatwarning = _format_warning  # type: ignore[assignment]
+        # OpenCV's own "[ERROR:...] imread_(...)" lines on stderr would make our one-line errors three; read when
+        # cv2 is first imported (the subcommands import it lazily), and only if the user has not set it
+        os.environ.setdefault("OPENCV_LOG_LEVEL", "FATAL")
     from logs.abort import abort_requested, clear_abort, request_abort
     from logs.errors import LogError
 

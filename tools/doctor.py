@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import warnings
 from array import array
 from collections.abc import Iterable
@@ -467,9 +468,12 @@ def run(args: argparse.Namespace) -> int:
     cfg = DoctorConfig(gyro_range_rad_s=math.radians(args.gyro_range_dps),
                        accel_range_m_s2=args.accel_range_g * G_M_S2, check_images=not args.no_images)
     rep = diagnose(args.log, remap=parse_remap(args.remap), config=cfg)
+    unopened = any(p.code == "open" for p in rep.problems)
     if args.json:
-        print_json(rep.to_dict())
-    else:
+        print_json(rep.to_dict())  # the report object either way (replayable false, the reason)
+    elif not unopened:
         print(format_report(rep))
+    if unopened:  # not a log at all: no report to show, the one-line error of every command
+        print(f"fieldroll: error: {rep.reason}", file=sys.stderr)
     return 0 if rep.replayable else 1
 

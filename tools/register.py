@@ -80,7 +80,7 @@ def load_camera(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         else:
             data = json.loads(text)
     except Exception as e:  # noqa: BLE001 - any parse error becomes one line naming the file
-        raise CliError(f"{path}: cannot parse camera info ({type(e).__name__}: {e})") from e
+        raise CliError(f"{path}: cannot parse camera info ({type(e).__name__}: {' '.join(str(e).split())})") from e
     if not isinstance(data, dict):
         raise CliError(f"{path}: camera info must be a mapping")
     k = data.get("K", data.get("k", data.get("camera_matrix")))

@@ -77,7 +77,7 @@ def to_gray(image: np.ndarray) -> np.ndarray:
 def read_gray(path: str) -> np.ndarray:
     """Read an image file as uint8 gray (``ImageDecodeError`` naming the file when unreadable)."""
     if not os.path.isfile(path):  # checked first: OpenCV would also print its own warning on stderr
-        raise ImageDecodeError(f"{path}: no such file")
+        raise ImageDecodeError(f"{path}: {'is a folder, not an image' if os.path.isdir(path) else 'no such file'}")
     img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if img is None:
         raise ImageDecodeError(f"{path}: not a readable image")
