@@ -487,3 +487,18 @@ def test_replay_estimator_uses_the_imported_mount_rotation(data_dir, tmp_path):
     assert abs(math.degrees(last.roll_inst_rad - r_acc)) < REPLAY_REST_TOL_DEG
     assert abs(math.degrees(last.pitch_inst_rad - p_acc)) < REPLAY_REST_TOL_DEG
     assert abs(math.degrees(last.roll_inst_rad)) < 2 * REPLAY_REST_TOL_DEG  # base_link is level at rest
+
+
+def test_a_bad_cell_or_a_zero_quaternion_is_named_not_a_library_error(tmp_path):
+    """The robustness audit: a non-numeric EuRoC cell gave Python's bare "could not convert string to float";
+    a zero BROAD quaternion scipy's "Found zero norm quaternions" (neither named file or row)."""
+    from tools.importers import broad, euroc
+
+    csv_path = tmp_path / "data.csv"
+    csv_path.write_text("#t,wx,wy,wz,ax,ay,az\n1000,0,0,0,0,0,9.8\n2000,0,xyz,0,0,0,9.8\n")
+    with pytest.raises(ValueError, match=r"data\.csv: line 3, column 3: 'xyz' is not a number$"):
+        euroc._read_numeric_csv(csv_path, 7)
+    q = np.array([[1.0, 0, 0, 0], [0.0, 0, 0, 0], [1.0, 0, 0, 0]])  # the middle row: tracking lost, like NaN
+    roll, _ = broad.truth_roll_pitch(q)
+    assert roll[0] == 0.0 and math.isnan(roll[1]) and roll[2] == 0.0
+    assert np.isnan(broad.body_rate_from_quat(q, 100.0)).all()

@@ -98,12 +98,19 @@ def load_trial(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     return {"gyr": gyr, "acc": acc, "quat_wxyz": quat, "movement": mov, "rate_hz": np.float64(rate_hz)}
 
 
+def _valid_quat_rows(q: np.ndarray) -> np.ndarray:
+    """Rows that are a rotation: finite and not (near) zero; the others are "tracking lost", like NaN rows (scipy
+    refuses a zero quaternion with an error naming neither the file nor the row)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        return np.all(np.isfinite(q), axis=1) & (np.einsum("ij,ij->i", q, q) > 1e-18)
+
+
 def truth_roll_pitch(quat_wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Roll and pitch (rad) of BROAD ``opt_quat`` rows (``R_world_from_imu``, base_link = IMU); NaN stays NaN."""
     from scipy.spatial.transform import Rotation
 
     q = np.asarray(quat_wxyz, dtype=float).reshape(-1, 4)
-    ok = np.all(np.isfinite(q), axis=1)
+    ok = _valid_quat_rows(q)
     R = np.full((len(q), 3, 3), np.nan)
     if ok.any():
         R[ok] = Rotation.from_quat(q[ok][:, [1, 2, 3, 0]]).as_matrix()
@@ -117,7 +124,7 @@ def body_rate_from_quat(quat_wxyz: np.ndarray, rate_hz: float) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     q = np.asarray(quat_wxyz, dtype=float).reshape(-1, 4)
-    ok = np.all(np.isfinite(q), axis=1)
+    ok = _valid_quat_rows(q)
     qq = np.where(ok[:, None], q, [1.0, 0.0, 0.0, 0.0])
     R = Rotation.from_quat(qq[:, [1, 2, 3, 0]])
     w = (R[:-1].inv() * R[1:]).as_rotvec() * rate_hz

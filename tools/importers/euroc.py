@@ -136,6 +136,11 @@ def _read_numeric_csv(path: Path, min_cols: int) -> list[list[str]]:
             parts = [p.strip() for p in s.replace(",", " ").split()]
             if len(parts) < min_cols:
                 raise ValueError(f"{path}: line {lineno}: {len(parts)} columns, expected {min_cols}")
+            for k, v in enumerate(parts):
+                try:
+                    float(v)
+                except ValueError:
+                    raise ValueError(f"{path}: line {lineno}, column {k + 1}: {v!r} is not a number") from None
             out.append(parts)
     if not out:
         raise ValueError(f"{path}: no data rows")
