@@ -124,7 +124,9 @@ def load_imu(mav0: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return t_ns, vals[:, 0:3], vals[:, 3:6]
 
 
-def _read_numeric_csv(path: Path, min_cols: int) -> list[list[str]]:
+def _read_numeric_csv(path: Path, min_cols: int, numeric_cols: int | None = None) -> list[list[str]]:
+    """The data rows (at least ``min_cols`` columns) of a EuRoC-style CSV as strings; the first ``numeric_cols``
+    (default ``min_cols``) must be numbers (a ValueError naming file, line and column)."""
     if not path.is_file():
         raise ValueError(f"{path}: missing")
     out = []
@@ -136,7 +138,7 @@ def _read_numeric_csv(path: Path, min_cols: int) -> list[list[str]]:
             parts = [p.strip() for p in s.replace(",", " ").split()]
             if len(parts) < min_cols:
                 raise ValueError(f"{path}: line {lineno}: {len(parts)} columns, expected {min_cols}")
-            for k, v in enumerate(parts):
+            for k, v in enumerate(parts[:min_cols if numeric_cols is None else numeric_cols]):
                 try:
                     float(v)
                 except ValueError:
@@ -208,7 +210,7 @@ def import_euroc(src: str | os.PathLike[str], out: str | os.PathLike[str], *, fo
 
     frames: list[tuple[int, Path]] = []
     if images:
-        for r in _read_numeric_csv(mav0 / "cam0" / "data.csv", 2):
+        for r in _read_numeric_csv(mav0 / "cam0" / "data.csv", 2, numeric_cols=1):
             fp = mav0 / "cam0" / "data" / r[1]
             if not fp.is_file():
                 raise ValueError(f"{fp}: frame listed in cam0/data.csv is missing (use --no-images to skip cam0)")
