@@ -79,6 +79,7 @@ class ReadStats:
     bad_chunk_reasons: list[str] = field(default_factory=list)
     last_log_time_ns: int | None = None
     topic_types: dict[str, str] = field(default_factory=dict)  # (remapped) topic -> type
+    recorded_topics: set[str] = field(default_factory=set)  # the channels' topics as recorded (before remapping)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     summary_ok: bool = False  # footer and summary section readable (schemas, channels, chunk index)
     summary_corrupt: bool = False  # damage found after the data section (data itself complete)
@@ -653,6 +654,7 @@ class LogReader:
 
     def _note_channel(self, ch: Channel, schemas: dict[int, Schema]) -> None:
         sch = schemas.get(ch.schema_id)
+        self.stats.recorded_topics.add(ch.topic)
         topic = self.remap.get(ch.topic, ch.topic)
         if topic not in self.stats.topic_types or sch is not None:
             self.stats.topic_types[topic] = normalize_type(sch.name) if sch else ""

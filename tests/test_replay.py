@@ -199,6 +199,8 @@ def test_replay_cli_errors(tmp_path: Path, capsys) -> None:  # type: ignore[no-u
     with pytest.raises(SystemExit) as e:  # two topics onto one: which one is the IMU? (was silently the last)
         main(["replay", str(SHORT_LOG), "-o", str(tmp_path / "r.mcap"), "--remap", "/a:=/x", "--remap", "/b:=/x"])
     assert e.value.code == 2 and "argument --remap: two remaps onto /x" in capsys.readouterr().err
+    summary = replay(str(SHORT_LOG), str(tmp_path / "n.mcap"), remap={"/nope": "/x"})  # a typo: said, not silent
+    assert "--remap of /nope: no such topic in the log" in summary["warnings"]
 
 
 SAMPLES = HERE.parent.parent / "shared" / "data" / "mcap_samples"

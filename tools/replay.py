@@ -469,6 +469,9 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     for t_step, step in clock.steps:
         warnings_.append(f"{tp.imu}: clock stepped {step / NS_PER_S:+.3f} s at stamp {t_step} ns (against the log "
                          "time): later IMU stamps re-mapped by the opposite amount")
+    unused = sorted(set(remap or {}) - reader.stats.recorded_topics)
+    if unused:  # a typo in --remap would otherwise go unnoticed until a topic is missing
+        warnings_.append(f"--remap of {', '.join(unused)}: no such topic in the log")
     if n_bad_size[0]:
         warnings_.append(f"{n_bad_size[0]} camera frame(s) not of camera_info's size: not registered")
     if n_odom_bad:
