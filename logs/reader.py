@@ -644,6 +644,10 @@ class LogReader:
                     elif isinstance(r, Footer):
                         st.complete = True
                 if isinstance(rec, Footer):
+                    f.seek(pos)
+                    if f.read(len(MCAP_MAGIC) + 1) != MCAP_MAGIC:  # cut (or extended) after the footer
+                        self._warn(f"the file does not end with the MCAP end marker after its footer (byte {pos} of "
+                                   f"{size}): cut or appended to after it was written; every record was read")
                     break
         if st.truncated:
             last = f"{st.last_log_time_ns / 1e9:.3f} s" if st.last_log_time_ns is not None else "start"

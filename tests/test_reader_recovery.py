@@ -97,6 +97,21 @@ def test_truncated_file_gives_every_complete_chunk(log5, tmp_path, fraction):
     assert st.bytes_lost <= os.path.getsize(cut)
 
 
+@pytest.mark.parametrize("cut_bytes", [1, 8])
+def test_a_file_cut_inside_its_end_marker_is_read_whole_and_said(log5, tmp_path, cut_bytes):
+    """Cut by 1-8 bytes (the end magic only, the footer intact): every record is read, and a warning says the file
+    does not end as written (the audit: no warning before)."""
+    full, _, _ = _read(log5)
+    cut = tmp_path / "cut.mcap"
+    data = log5.read_bytes()
+    cut.write_bytes(data[:-cut_bytes])
+    recs, st, warns = _read(cut)
+    assert [_key(r) for r in recs] == [_key(r) for r in full] and st.complete
+    assert sum("does not end with the MCAP end marker" in w for w in warns) == 1, warns
+    _, _, warns_ok = _read(log5)
+    assert not any("end marker" in w for w in warns_ok)
+
+
 def test_truncated_at_every_chunk_boundary_loses_exactly_that_chunk(log5, tmp_path):
     data = log5.read_bytes()
     prev = 0
