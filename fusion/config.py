@@ -408,24 +408,30 @@ ESTIMATOR_SIGNED = frozenset({"imu.accel_bias_m_s2"})
 """Estimator settings that may be negative (every other number is >= 0)."""
 ESTIMATOR_STRICT = frozenset({
     "imu.gyro_range_rad_s", "imu.accel_range_m_s2",
-    "accel.period_s", "accel.gate_chi2", "accel.lowpass_mode_tau_s", "accel.lowpass_max_sigma_rad",
+    "accel.period_s", "accel.gate_chi2", "accel.lowpass_max_sigma_rad",
     "nhc.sigma_m_s", "nhc.velocity_sigma0_m_s", "nhc.accel_bias_sigma0_m_s2", "nhc.accel_bias_calibrated_sigma_m_s2",
     "nhc.gate_chi2", "vision.sigma_max_rad", "vision.offset_sigma0_rad", "vision.gate_chi2",
     "zero_rate.sigma_rad_s", "vibration.modes.freq_hz", "vibration.modes.damping", "vibration.validity_tau_s",
     "vibration.validity_off_nis", "vibration.validity_on_nis", "timing.filter_period_s", "timing.max_gap_s",
-    "timing.reset_gap_s", "timing.history_s", "timing.init_s", "timing.gap_rate_sigma_rad_s", "attitude_sigma0_rad"})
+    "timing.reset_gap_s", "timing.history_s", "timing.init_s", "attitude_sigma0_rad"})
 """Estimator settings that must be > 0: divisors, gates, initial sigmas and periods (0 would divide by zero or make
 a covariance singular; the settings where 0 disables something, or means "known" like a zero bias prior or vision
 sigma floor, which the estimator handles, are not here)."""
 
 
+ESTIMATOR_INF_OK = frozenset({"accel.lowpass_switch_m_s2", "accel.gate_chi2", "nhc.gate_chi2", "vision.gate_chi2",
+                              "accel.norm_gate_m_s2", "accel.turn_gate_rad_s", "accel.lowpass_norm_gate_m_s2",
+                              "accel.lowpass_max_sigma_rad"})
+"""Estimator settings that may be ``inf``: gates and caps ("never gate"; only compared, never converted to a count
+or a time step) and ``accel.lowpass_switch_m_s2`` (``inf`` = first order only)."""
+
+
 def check_estimator_config(cfg: EstimatorConfig) -> None:
     """Raise a one-line ``ValueError`` naming the key (``estimator.<dotted key>``) when a number of ``cfg`` is NaN,
-    infinite (except ``accel.lowpass_switch_m_s2``: ``inf`` = first order only), negative (except the accelerometer
-    bias) or 0 where it must be > 0 (:data:`ESTIMATOR_STRICT`); or when the vibration validity's hysteresis is
-    inverted."""
+    infinite (except :data:`ESTIMATOR_INF_OK`), negative (except the accelerometer bias) or 0 where it must be > 0
+    (:data:`ESTIMATOR_STRICT`); or when the vibration validity's hysteresis is inverted."""
     p = number_problem(cfg, prefix="estimator.", signed=ESTIMATOR_SIGNED, strict=ESTIMATOR_STRICT,
-                       inf_ok=frozenset({"accel.lowpass_switch_m_s2"}))
+                       inf_ok=ESTIMATOR_INF_OK)
     if p is not None:
         raise ValueError(p)
     vb = cfg.vibration

@@ -40,3 +40,7 @@ class LogFormatError(LogError):
 
 class LogWriteError(LogError):
     """An output could not be written (exists without --force, disk error, bad message)."""
+
+
+class LogWarning(UserWarning):
+    """A recoverable problem in a log (undecodable channel, bad chunk, truncation, a dropped transform)."""

@@ -49,16 +49,14 @@ from mcap.stream_reader import get_chunk_data_stream
 from mcap_ros2.decoder import DecoderFactory
 
 from fusion.types import ImuSample
-from logs.contract import TYPE_COMPRESSED_IMAGE, TYPE_IMU, TYPE_ODOMETRY
-from logs.errors import LogFormatError, LogOpenError
+from logs.contract import TYPE_COMPRESSED_IMAGE, TYPE_IMU, TYPE_ODOMETRY, TYPE_TF
+from logs.errors import LogFormatError, LogOpenError, LogWarning
 from logs.samples import ImageFrame, LogRecord, OdometrySample, normalize_type, to_typed
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 DEFAULT_REORDER_WINDOW_NS = 2_000_000_000
 
 
-class LogWarning(UserWarning):
-    """A recoverable problem in a log (undecodable channel, bad chunk, truncation)."""
 
 
 @dataclass
@@ -702,7 +700,14 @@ class LogReader:
                     t_ns, value = got
                 else:
                     decoded = dec(msg.data)
-                    t_ns, value = to_typed(type_name, decoded, msg.log_time)
+                    if type_name == TYPE_TF:  # (rare) a dropped transform is said with the file and topic
+                        with warnings.catch_warnings(record=True) as dropped:
+                            warnings.simplefilter("always", LogWarning)
+                            t_ns, value = to_typed(type_name, decoded, msg.log_time)
+                        for w in dropped:
+                            self._warn(f"topic {topic}: {w.message}")
+                    else:
+                        t_ns, value = to_typed(type_name, decoded, msg.log_time)
                     if fast_ok is None:
                         # use a fast path on this channel only if it gives exactly the generic result
                         fd = fast_decoders.get(type_name)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,6 +20,7 @@ from logs.contract import (
     TYPE_VECTOR3_STAMPED,
     stamp_to_ns,
 )
+from logs.errors import LogWarning
 
 
 @dataclass(frozen=True, slots=True)
@@ -135,11 +137,14 @@ def to_typed(type_name: str, msg: Any, log_time_ns: int) -> tuple[int, Any]:
             quat = np.array([q.x, q.y, q.z, q.w], dtype=float)
             p = _vec3(tr.transform.translation)
             n = float(np.linalg.norm(quat)) if np.all(np.isfinite(quat)) else math.nan
-            # a NaN or zero quaternion is no rotation: the message is refused (the reader counts and reports it as
-            # undecodable) rather than a NaN mount reaching the estimator
+            # a NaN or zero quaternion is no rotation: that transform is dropped with a warning (the others of the
+            # message are kept, as tf2 does) rather than a NaN mount reaching the estimator
             if not (n > 1e-9 and np.all(np.isfinite(p))):  # (a non-unit quaternion is normalised where it is used)
-                raise ValueError(f"transform {tr.header.frame_id} -> {tr.child_frame_id}: rotation {quat.tolist()}, "
-                                 f"translation {p.tolist()}: not a finite non-zero quaternion and finite translation")
+                warnings.warn(f"transform {tr.header.frame_id} -> {tr.child_frame_id} at log time "
+                              f"{log_time_ns / 1e9:.3f} s dropped: rotation {quat.tolist()}, translation {p.tolist()} "
+                              "is not a finite non-zero quaternion and a finite translation", LogWarning,
+                              stacklevel=2)
+                continue
             out.append(Transform(tr.header.frame_id, tr.child_frame_id, p, quat))
         return (stamp_to_ns(msg.transforms[0].header.stamp) if msg.transforms else log_time_ns), out
     if t == TYPE_VECTOR3_STAMPED:

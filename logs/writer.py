@@ -266,8 +266,12 @@ class LogWriter:
                 try:
                     os.replace(self.tmp_path, self.path)
                 except OSError as e:  # e.g. the name became a folder meanwhile: no temporary file is left
-                    os.remove(self.tmp_path)
-                    raise LogWriteError(f"cannot rename the finished output into place: {e.strerror}",
+                    left = ""
+                    try:
+                        os.remove(self.tmp_path)
+                    except OSError as e2:
+                        left = f"; the temporary file {self.tmp_path} is left ({e2.strerror})"
+                    raise LogWriteError(f"cannot rename the finished output into place: {e.strerror}{left}",
                                         path=self.path) from e
             elif os.path.exists(self.tmp_path):
                 # an exception in the block or while finishing: never leave a partial file under the name

@@ -172,6 +172,9 @@ def test_cli_writes_a_replay_config(cal_logs: dict, tmp_path: Path, capsys: pyte
     rc2 = load_config(out, ReplayConfig)
     assert rc2.output_hz == 25.0 and rc2.estimator.imu.accel_bias_m_s2 == cal.accel_bias_m_s2
     assert dataclasses.replace(rc2, output_hz=50.0) == rc
+    # the base updated in place (read before the output is written): not "would overwrite the input"
+    assert calibrate.run(_args(str(p), "-o", str(base), "--base", str(base), "--force")) == 0
+    assert load_config(base, ReplayConfig) == rc2
 
 
 def test_cli_one_line_error_for_a_field_log_without_stands(tmp_path: Path) -> None:

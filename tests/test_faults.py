@@ -130,7 +130,7 @@ from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
 
-from logs.reader import LogReader  # noqa: E402
+from logs.reader import LogReader, LogWarning  # noqa: E402
 from logs.samples import Vector3Sample  # noqa: E402
 from tools import faults as F  # noqa: E402
 
@@ -466,6 +466,31 @@ def test_bad_static_inputs_are_refused_and_reported_never_reach_the_state(sim, n
     assert any(expect in w for w in summary["warnings"]), summary["warnings"]
     vals = [r.value for r in LogReader(out).records(["/fieldroll/fused/rpy", "/fieldroll/smoothed/rpy"])]
     assert vals and all(math.isfinite(v.x) and math.isfinite(v.y) for v in vals)
+
+
+def test_one_bad_transform_drops_only_itself(sim):
+    """A zero quaternion on an unused frame (base_link -> gps_link) in the /tf_static message: that transform is
+    dropped with a warning naming file and topic, the IMU and camera mounts of the same message are kept (the
+    reviewer: refusing the whole message had switched vision off and taken the IMU as aligned)."""
+    import types
+
+    work, clean, _, _ = sim
+
+    def add_bad(v) -> None:  # type: ignore[no-untyped-def]
+        t0 = v.transforms[0]
+        ns = types.SimpleNamespace
+        v.transforms.append(ns(header=ns(stamp=ns(sec=t0.header.stamp.sec, nanosec=t0.header.stamp.nanosec),
+                                         frame_id=t0.header.frame_id), child_frame_id="gps_link",
+                               transform=ns(translation=ns(x=0.0, y=0.0, z=1.0),
+                                            rotation=ns(x=0.0, y=0.0, z=0.0, w=0.0))))
+
+    bad_log, out = work / "gps.mcap", work / "gps.out.mcap"
+    F.rewrite(clean, bad_log, [_set_fault("/tf_static", add_bad)], force=True)
+    with pytest.warns(LogWarning, match=r"gps\.mcap: topic /tf_static: transform base_link -> gps_link .* dropped"):
+        from tools.replay import replay
+
+        summary = replay(str(bad_log), str(out), force=True)
+    assert summary["vision_ok"] > 0 and not any("aligned" in w or "vision off" in w for w in summary["warnings"])
 
 
 def test_a_contract_topic_of_another_type_is_one_line_naming_it(sim, capsys):

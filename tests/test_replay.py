@@ -234,32 +234,73 @@ def _numeric_leaves(d: object, path: tuple = ()) -> list[tuple]:
     return [path] if isinstance(d, (int, float)) and not isinstance(d, bool) else []
 
 
+INF_OK = {"estimator." + k for k in ("accel.lowpass_switch_m_s2", "accel.gate_chi2", "nhc.gate_chi2",
+                                     "vision.gate_chi2", "accel.norm_gate_m_s2", "accel.turn_gate_rad_s",
+                                     "accel.lowpass_norm_gate_m_s2", "accel.lowpass_max_sigma_rad")}
+INF_OK |= {"tracker.max_keyframe_age_s"}
+"""Settings where inf means "never gate" / "no cap" / "first order only": they must load."""
+SIGNED = {"estimator.imu.accel_bias_m_s2", "tracker.register.seed"}
+ZERO_OK = ("output_hz", "diagnostics_hz", "clock_step_min_s", "estimator.accel.lowpass_tau_s",
+           "estimator.accel.lowpass_mode_tau_s", "estimator.vision.sigma_min_rad", "estimator.vision.yaw_sigma_rad",
+           "estimator.imu.gyro_bias_sigma0_rad_s", "estimator.imu.gyro_scale_noise_rthz",
+           "estimator.timing.gap_rate_sigma_rad_s", "tracker.paper_t1_s")
+"""Settings where 0 is documented or handled (off, every step, known): they must load."""
+
+
+def _get(d: dict, path: tuple) -> object:
+    for p in path:
+        d = d[p]
+    return d
+
+
+def _with(base: dict, path: tuple, value: object) -> dict:
+    d = json.loads(json.dumps(base))
+    node = d
+    for p in path[:-1]:
+        node = node[p]
+    node[path[-1]] = value
+    return d
+
+
 def test_every_number_of_the_replay_config_is_checked_before_any_work() -> None:
-    """Every numeric key (95 of them): NaN and inf are refused, and -1 wherever the number is not signed, by a
-    one-line error naming the file and the key (they had reached the filter as NaN states, OverflowErrors or
-    OpenCV errors). The accelerometer bias may be negative; accel.lowpass_switch_m_s2 may be inf (documented)."""
+    """Every numeric key (95 of them): NaN is refused, inf wherever it is not a "never gate", -1 wherever the number
+    is not signed, by a one-line error naming the file and the key (they had reached the filter as NaN states,
+    OverflowErrors or OpenCV errors)."""
     from tools.config_io import from_dict, to_dict
 
     base = to_dict(ReplayConfig())
     leaves = _numeric_leaves(base)
     assert len(leaves) > 90
+    refused = 0
     for path in leaves:
         name = ".".join(str(p) for p in path if not isinstance(p, int))
         for bad in (math.nan, math.inf, -1.0):
-            if bad == math.inf and name == "estimator.accel.lowpass_switch_m_s2":
+            if (bad == math.inf and name in INF_OK) or (bad == -1.0 and name in SIGNED):
                 continue
-            if bad == -1.0 and name == "estimator.imu.accel_bias_m_s2":
-                continue
-            d = json.loads(json.dumps(base))
-            node = d
-            for p in path[:-1]:
-                node = node[p]
-            node[path[-1]] = bad if isinstance(node[path[-1]], float) or bad != -1.0 else -1
+            value = bad if isinstance(_get(base, path), float) or bad != -1.0 else -1
             with pytest.raises(ValueError) as e:
-                from_dict(ReplayConfig, d, src="bad.toml")
+                from_dict(ReplayConfig, _with(base, path, value), src="bad.toml")
             msg = str(e.value)
             assert msg.startswith("bad.toml: ") and "\n" not in msg
             assert path[-1] in msg if isinstance(path[-1], str) else path[-2] in msg, (name, bad, msg)
+            refused += 1
+    assert refused > 250
+
+
+def test_documented_zero_and_inf_settings_still_load_and_replay(tmp_path: Path) -> None:
+    """The other side of the sweep (the reviewer: output_hz = 0, "every filter step", had become an error): every
+    0 and inf that means something loads, and a replay with all of them completes."""
+    from tools.config_io import from_dict, to_dict
+
+    d = to_dict(ReplayConfig())
+    for name in (*ZERO_OK, *INF_OK):
+        path = tuple(name.split("."))
+        d = _with(d, path, 0.0 if name in ZERO_OK else math.inf)
+        from_dict(ReplayConfig, _with(to_dict(ReplayConfig()), path, _get(d, path)), src="ok.toml")  # each alone
+    cfg = from_dict(ReplayConfig, d, src="ok.toml")
+    assert cfg.output_hz == 0.0 and cfg.estimator.vision.gate_chi2 == math.inf
+    summary = replay(str(SHORT_LOG), str(tmp_path / "o.mcap"), cfg)
+    assert summary["vision_ok"] > 0
 
 
 def test_config_round_trip_and_type_errors() -> None:

@@ -75,3 +75,29 @@ def test_report_folder_is_never_overwritten_without_force_and_appears_only_when_
     with pytest.raises(LogError, match="not a fieldroll report \\(notes.txt\\)"):
         write_report([str(replayed)], str(out), force=True)
     assert (out / "notes.txt").read_text() == "mine" and (out / "index.html").is_file()
+
+
+def test_a_failed_swap_puts_the_earlier_report_back(replayed, tmp_path, monkeypatch):
+    """The reviewer: an error (or Ctrl-C) between the two renames of --force had left only OUT.old-PID."""
+    import os
+
+    import tools.report as rp
+
+    out = tmp_path / "r"
+    write_report([str(replayed)], str(out))
+    before = (out / "index.html").read_bytes()
+    real = os.replace
+    calls = []
+
+    def flaky(src, dst):  # the second rename (new report into place) is interrupted
+        calls.append((src, dst))
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(src, dst)
+
+    monkeypatch.setattr(rp.os, "replace", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        write_report([str(replayed)], str(out), force=True)
+    monkeypatch.setattr(rp.os, "replace", real)
+    assert (out / "index.html").read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]  # no .tmp-PID, no .old-PID

@@ -252,7 +252,7 @@ def test_cli_json_and_exit_codes(tmp_path: Path, spot: scene.Reference, capsys: 
     assert out["ok"] is False and out["reason"] and out["center_px"] == [None, None] and out["world"] is None
     assert main(["scene-match", str(SPOT), str(tmp_path / "missing.png")]) == 1
     assert "missing.png" in capsys.readouterr().err
-    assert main(["scene-match", str(SPOT), str(flat), "--scale", "1e6"]) == 1  # OpenCV ran out of memory
+    assert main(["scene-match", str(SPOT), str(flat), "--scale", "1e6"]) == 2  # bad usage (OpenCV ran out of memory)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "larger than 16384 px on a side" in err[0], err
 

@@ -291,7 +291,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not os.path.exists(args.log):
         raise CliError(f"{args.log}: no such file")
-    check_output_path(args.output, force=args.force, inputs=(args.log,) + ((args.base,) if args.base else ()))
+    # (the --base configuration may be the output: it is read before the output is written, an update in place)
+    check_output_path(args.output, force=args.force, inputs=(args.log,))
     base = load_config(args.base, ReplayConfig) if args.base else None
     cal = calibrate_log(args.log, remap=parse_remap(args.remap),
                         axis_imu=None if args.up_axis is None else tuple(args.up_axis))

@@ -162,10 +162,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Ctrl-C and a polite kill (SIGTERM: a job scheduler, systemd, `timeout`) both discard the unfinished
     # output's temporary file; SIGTERM then exits 143 (128 + 15) as a process killed by it would
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)} if in_main else {}
+    interrupted = False
     try:
         rc = int(args._run(args))
     except KeyboardInterrupt:
-        rc = 130
+        rc, interrupted = 130, True
     except (CliError, LogError, ValueError, OSError) as e:
         if verbose:
             traceback.print_exc()
@@ -186,7 +187,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-    if rc == 130 or abort_requested():
+    if interrupted or caught or abort_requested():  # (a nested main, e.g. demo's replay, said it already)
         clear_abort()
         term = signal.SIGTERM in caught
         print("fieldroll: terminated" if term else "fieldroll: interrupted", file=sys.stderr)

@@ -46,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
     # with --json, stdout carries only the demo's one JSON object: the replay's own lines go to stderr
     with contextlib.redirect_stdout(sys.stderr) if args.json else contextlib.nullcontext():
         rc = main(["replay", raw, "-o", replayed, "--force"])
+    if rc in (130, 143):  # interrupted or terminated inside the replay (it said so): the demo's exit status too
+        return rc
     if rc != 0:
         raise CliError(f"replay of {raw} failed (exit {rc})")
     t_replay = time.perf_counter() - t0 - t_sim

@@ -124,9 +124,10 @@ class ReplayConfig:
     """Configuration of ``fieldroll replay`` (TOML: top-level keys and ``[estimator.*]``/``[tracker.*]`` tables)."""
 
     output_hz: float = 50.0
-    """Rate of the imu/fused/smoothed outputs, Hz (at most the filter rate, 1/estimator.timing.filter_period_s)."""
+    """Rate of the imu/fused/smoothed outputs, Hz (at most the filter rate, 1/estimator.timing.filter_period_s; 0:
+    every filter step)."""
     diagnostics_hz: float = 1.0
-    """Rate of ``/fieldroll/diagnostics`` (plus one message at every flag change), Hz."""
+    """Rate of ``/fieldroll/diagnostics`` (plus one message at every flag change), Hz; 0: at flag changes only."""
     clock_step_min_s: float = 0.5
     """A change of the IMU's ``log_time - stamp`` offset larger than this is a clock step (re-mapped), s; 0 off."""
     relevel_chain: bool = True
@@ -141,10 +142,10 @@ class ReplayConfig:
         number finite and in range (``fusion.config.check_estimator_config``; the tracker checks its own)."""
         from fusion.config import check_estimator_config
 
-        for key in ("output_hz", "diagnostics_hz", "clock_step_min_s"):
+        for key in ("output_hz", "diagnostics_hz", "clock_step_min_s"):  # 0: every step / flag changes only / off
             v = getattr(self, key)
-            if not (math.isfinite(v) and (v >= 0.0 if key == "clock_step_min_s" else v > 0.0)):
-                raise ValueError(f"{key}: {v!r} is not a finite number {'>=' if key == 'clock_step_min_s' else '>'} 0")
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{key}: {v!r} is not a finite number >= 0")
         check_estimator_config(self.estimator)
 
 
@@ -379,11 +380,13 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             yield t_out, r_out
 
     expected_type = tp.types()
+    images = {c.TYPE_COMPRESSED_IMAGE, c.TYPE_IMAGE}  # either image topic takes either type (decoded alike)
     for t_eff, rec in progress(remapped(), desc="replay", enabled=show_progress, unit="msg"):
         topic = rec.topic
-        if rec.type_name != expected_type[topic]:  # e.g. a --remap onto the wrong topic
-            raise LogFormatError(f"carries {rec.type_name or 'an unknown type'}, the contract's type is "
-                                 f"{expected_type[topic]}", path=in_path, topic=topic, t_ns=rec.t_ns)
+        want = expected_type[topic]
+        if rec.type_name != want and not (want in images and rec.type_name in images):  # e.g. a wrong --remap
+            raise LogFormatError(f"carries {rec.type_name or 'an unknown type'}, the contract's type is {want}",
+                                 path=in_path, topic=topic, t_ns=rec.t_ns)
         t_last = rec.t_ns if t_last is None else max(t_last, rec.t_ns)
         if t_first is None:
             t_first = rec.t_ns

@@ -20,6 +20,7 @@ import io
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -339,14 +340,24 @@ def write_report(log_paths: list[str], out_dir: str, truth_topic: str = "/truth/
         res = _write_report(log_paths, tmp, out_dir, truth_topic)
         if replace:
             old = f"{os.path.normpath(out_dir)}.old-{os.getpid()}"
+            if os.path.lexists(old):  # left by a killed run of a process with this pid
+                shutil.rmtree(old)
             os.replace(out_dir, old)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(old)
+            try:
+                os.replace(tmp, out_dir)
+            except BaseException:
+                os.replace(old, out_dir)  # the earlier report goes back under its name
+                raise
         else:
             os.replace(tmp, out_dir)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)  # the temporary folder only; the error propagates
+        shutil.rmtree(tmp, ignore_errors=True)  # the temporary folder only (the error propagates)
         raise
+    if replace:
+        try:
+            shutil.rmtree(old)
+        except OSError as e:  # the new report is in place; only the earlier one's removal failed
+            warnings.warn(f"{out_dir}: the replaced report is left as {old} ({e.strerror})", stacklevel=2)
     return res
 
 

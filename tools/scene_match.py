@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
 
     from tools.cli import UsageError
     from tools.common import print_json
-    from vision.scene import METHODS, load_moving, load_reference, match_scene
+    from vision.scene import METHODS, load_moving, load_reference, match_scene, scale_problem
 
     if args.method not in METHODS:
         raise UsageError(f"--method: unknown {args.method!r}; choose one of {', '.join(METHODS)}")
@@ -37,6 +37,9 @@ def run(args: argparse.Namespace) -> int:
     cv2.setNumThreads(1)
     ref = load_reference(args.reference, world=args.world)
     moving = load_moving(args.image)
+    problem = scale_problem(moving.shape, args.scale)
+    if problem:
+        raise UsageError(f"--scale: {problem}")
     res = match_scene(ref, moving, scale=args.scale, method=args.method)
     out = res.to_json()
     if args.json:

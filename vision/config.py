@@ -219,14 +219,15 @@ class TrackerConfig:
         from fusion.config import number_problem
 
         # every number finite and >= 0 (a NaN or inf here reached OpenCV or an int conversion as a traceback)
-        p = number_problem(self, strict=TRACKER_STRICT)
+        p = number_problem(self, strict=TRACKER_STRICT, signed=frozenset({"register.seed"}),
+                           inf_ok=frozenset({"max_keyframe_age_s"}))
         if p is not None:
             raise ValueError(p)
         if self.register.refine_window_px < 3:
             raise ValueError(f"register.refine_window_px: {self.register.refine_window_px} must be >= 3 (Lucas-Kanade "
                              "window)")
-        if not 0.0 < self.register.confidence < 1.0:
-            raise ValueError(f"register.confidence: {self.register.confidence} must be in (0, 1)")
+        if not 0.0 < self.register.confidence <= 1.0:
+            raise ValueError(f"register.confidence: {self.register.confidence} must be in (0, 1]")
         if not 0 <= self.predict_levels <= MAX_PREDICT_LEVELS or int(self.predict_levels) != self.predict_levels:
             raise ValueError(f"predict_levels: {self.predict_levels} is not an integer in 0..{MAX_PREDICT_LEVELS}")
         if not 1 <= self.predict_coarse_iterations <= 100 or int(self.predict_coarse_iterations) != \

@@ -522,6 +522,15 @@ MAX_SCALED_SIDE_PX = 16384
 """The moving image resized by ``scale`` may not exceed this on a side (a 1e6 scale had OpenCV fail to allocate)."""
 
 
+def scale_problem(shape: tuple[int, ...], scale: float | None) -> str:
+    """Why ``scale`` cannot prescale a moving image of ``shape`` ("" when it can): the result would exceed
+    :data:`MAX_SCALED_SIDE_PX` on a side."""
+    if scale is not None and max(shape[:2]) * scale > MAX_SCALED_SIDE_PX:
+        return (f"scale {scale:g} makes the {shape[1]}x{shape[0]} px moving image larger than {MAX_SCALED_SIDE_PX} px "
+                "on a side (reference px per moving px: a scale this large is a unit mistake)")
+    return ""
+
+
 def _prescale(gray: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
     """The moving image resized by ``scale`` and ``S_scaled_from_moving``."""
     if abs(scale - 1.0) < 1e-9:
@@ -771,10 +780,9 @@ def match_scene(reference: Reference, moving: np.ndarray, *, scale: float | None
     if scale is not None and not (math.isfinite(scale) and scale > 0):
         raise ValueError(f"scale must be a positive number (reference px per moving px), got {scale}")
     gray = to_gray(moving, "moving image")
-    if scale is not None and max(gray.shape) * scale > MAX_SCALED_SIDE_PX:
-        raise ValueError(f"scale {scale:g} makes the {gray.shape[1]}x{gray.shape[0]} px moving image larger than "
-                         f"{MAX_SCALED_SIDE_PX} px on a side (reference px per moving px: a scale this large is a "
-                         "unit mistake)")
+    problem = scale_problem(gray.shape, scale)
+    if problem:
+        raise ValueError(problem)
     try:
         prepare_reference(reference, method, cfg)  # cached: only the first call per (reference, method) pays
     except LookupError:

@@ -8,6 +8,7 @@ IMU samples with units in the header). ROS 2 bags in MCAP need no import: ``fiel
 from __future__ import annotations
 
 import argparse
+import math
 
 HELP = "convert a BROAD trial, an EuRoC sequence or an IMU CSV into a field log (MCAP)"
 EXAMPLE = "fieldroll import broad ../shared/data/broad_imu_attitude/07_undisturbed_fast_rotation_B.mat -o b07.mcap"
@@ -70,6 +71,10 @@ def run(args: argparse.Namespace) -> int:
     from tools.importers.common import ImportSummary
 
     check_format_options(args)
+    if args.mount_rpy_deg is not None and not all(math.isfinite(v) for v in args.mount_rpy_deg):
+        from tools.cli import UsageError
+
+        raise UsageError(f"--mount-rpy-deg {' '.join(f'{v:g}' for v in args.mount_rpy_deg)}: must be finite angles")
     from logs.writer import check_output_path
 
     check_output_path(args.output, force=args.force, inputs=(args.src,))  # before reading anything

@@ -255,7 +255,7 @@ def import_csv(src: str | os.PathLike[str], out: str | os.PathLike[str], *, forc
     cols: CsvColumns = d["columns"]  # type: ignore[assignment]
     r_deg, p_deg, y_deg = (float(v) for v in mount_rpy_deg)
     if not all(math.isfinite(v) for v in (r_deg, p_deg, y_deg)):
-        raise ValueError(f"--mount-rpy-deg {r_deg:g} {p_deg:g} {y_deg:g}: must be finite angles")
+        raise ValueError(f"mount_rpy_deg {r_deg:g} {p_deg:g} {y_deg:g}: must be finite angles")
     R_base_from_imu = R_world_from_body(math.radians(r_deg), math.radians(p_deg), math.radians(y_deg))
     truth_hz = 0.0
     if len(tr_t) > 1:
