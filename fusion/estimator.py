@@ -659,6 +659,10 @@ def _heading_rate_update(x: np.ndarray, P: np.ndarray, v: _VisionPayload, cfg: E
     return (xn, Pn) if math.isfinite(nis) else (x, P)
 
 
+MAX_SPEED_M_S = 100.0
+"""Odometry speeds above this (360 km/h) are not a field machine's: ignored as corrupt input."""
+
+
 class Estimator:
     """Streaming roll/pitch estimator (see the module docstring).
 
@@ -930,8 +934,9 @@ class Estimator:
         return out
 
     def feed_odom(self, t_ns: int, speed_m_s: float) -> None:
-        """Forward speed of base_link (m/s) for centripetal/longitudinal compensation; non-finite ignored."""
-        if math.isfinite(speed_m_s):
+        """Forward speed of base_link (m/s) for centripetal/longitudinal compensation; a non-finite speed or one
+        above :data:`MAX_SPEED_M_S` (no field machine; a corrupt value) is ignored."""
+        if abs(speed_m_s) <= MAX_SPEED_M_S:  # (False for NaN)
             self._odom_prev = self._odom
             self._odom = (int(t_ns), float(speed_m_s))
 

@@ -112,6 +112,10 @@ def normalize_type(type_name: str) -> str:
     return type_name
 
 
+MAX_MOUNT_TRANSLATION_M = 1e4
+"""A /tf_static translation beyond this is refused as corrupt (it overflowed the lever-arm terms)."""
+
+
 def to_typed(type_name: str, msg: Any, log_time_ns: int) -> tuple[int, Any]:
     """Convert a decoded ROS 2 message to ``(t_ns, typed value)``; unknown types pass through."""
     t = normalize_type(type_name)
@@ -139,11 +143,12 @@ def to_typed(type_name: str, msg: Any, log_time_ns: int) -> tuple[int, Any]:
             n = float(np.linalg.norm(quat)) if np.all(np.isfinite(quat)) else math.nan
             # a NaN or zero quaternion is no rotation: that transform is dropped with a warning (the others of the
             # message are kept, as tf2 does) rather than a NaN mount reaching the estimator
-            if not (n > 1e-9 and np.all(np.isfinite(p))):  # (a non-unit quaternion is normalised where it is used)
+            # (a non-unit quaternion is normalised where it is used; a sensor 10 km from base_link is a corrupt value)
+            if not (n > 1e-9 and np.all(np.abs(p) <= MAX_MOUNT_TRANSLATION_M)):
                 warnings.warn(f"transform {tr.header.frame_id} -> {tr.child_frame_id} at log time "
                               f"{log_time_ns / 1e9:.3f} s dropped: rotation {quat.tolist()}, translation {p.tolist()} "
-                              "is not a finite non-zero quaternion and a finite translation", LogWarning,
-                              stacklevel=2)
+                              f"is not a finite non-zero quaternion and a translation within "
+                              f"{MAX_MOUNT_TRANSLATION_M:g} m", LogWarning, stacklevel=2)
                 continue
             out.append(Transform(tr.header.frame_id, tr.child_frame_id, p, quat))
         return (stamp_to_ns(msg.transforms[0].header.stamp) if msg.transforms else log_time_ns), out

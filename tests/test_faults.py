@@ -451,7 +451,7 @@ def _half_size_frame(v) -> None:  # type: ignore[no-untyped-def]
     ("half_frames", "/camera/image_raw/compressed", _half_size_frame, "frame(s) not of camera_info's size"),
     ("nan_mount", "/tf_static", _nan_imu_mount, "no base_link -> imu transform"),
     ("zero_K", "/camera/camera_info", _zero_k, "is not a camera matrix (uncalibrated?): skipped"),
-    ("nan_odom", "/odom", _nan_speed, "/odom: 260 message(s) with a NaN/Inf speed ignored"),  # all of them
+    ("nan_odom", "/odom", _nan_speed, "/odom: 260 message(s) with a NaN/Inf speed or one above 100 m/s ignored"),
 ])
 def test_bad_static_inputs_are_refused_and_reported_never_reach_the_state(sim, name, topic, edit, expect):
     """The robustness audit's NaN inputs outside the IMU samples: a NaN mount quaternion (the transform message is

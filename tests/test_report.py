@@ -101,3 +101,24 @@ def test_a_failed_swap_puts_the_earlier_report_back(replayed, tmp_path, monkeypa
     monkeypatch.setattr(rp.os, "replace", real)
     assert (out / "index.html").read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]  # no .tmp-PID, no .old-PID
+
+
+def test_two_logs_of_one_name_keep_both_figure_sets_and_a_raw_log_is_refused(replayed, tmp_path):
+    """The second audit: d1/x.mcap and d2/x.mcap had written one set of PNGs (the second over the first); a log
+    never replayed gave an empty report with exit 0 (evaluate refuses it)."""
+    import shutil
+
+    from logs.errors import LogError
+
+    a, b = tmp_path / "d1" / "x.mcap", tmp_path / "d2" / "x.mcap"
+    for p in (a, b):
+        p.parent.mkdir()
+        shutil.copy(replayed, p)
+    res = write_report([str(a), str(b)], str(tmp_path / "r"))
+    pngs = sorted(p.name for p in (tmp_path / "r").glob("*.png"))
+    assert {n.split("_")[0] for n in pngs} == {"x", "x-2"} and len(res["files"]) == 2 + len(pngs)
+    raw = tmp_path / "raw.mcap"
+    simulate(SimConfig(duration_s=2.0, seed=1), raw)
+    with pytest.raises(LogError, match="raw.mcap: no estimator output in this log"):
+        write_report([str(raw)], str(tmp_path / "r3"))
+    assert not (tmp_path / "r3").exists()

@@ -59,7 +59,7 @@ import numpy as np
 
 from fusion.config import EstimatorConfig
 from fusion.conventions import NS_PER_S, R_from_quat_xyzw, R_world_from_body, euler_from_R, quat_xyzw_from_R
-from fusion.estimator import Estimator, EstimatorState, flag_names
+from fusion.estimator import MAX_SPEED_M_S, Estimator, EstimatorState, flag_names
 from fusion.offline import vision_series
 from fusion.types import RollMeasurement
 from logs import contract as c
@@ -379,6 +379,7 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             t_out, _, r_out = heapq.heappop(heap)
             yield t_out, r_out
 
+    g2max, a2max = ecfg.imu.gyro_range_rad_s**2, ecfg.imu.accel_range_m_s2**2
     expected_type = tp.types()
     images = {c.TYPE_COMPRESSED_IMAGE, c.TYPE_IMAGE}  # either image topic takes either type (decoded alike)
     for t_eff, rec in progress(remapped(), desc="replay", enabled=show_progress, unit="msg"):
@@ -404,7 +405,9 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             while queue and queue[0][0] <= t:
                 fused_est.feed_roll(queue.popleft()[1])
             gyro, acc = s.gyro_rad_s, s.accel_m_s2  # float tuples (logs.reader.ImuTuple)
-            if keep_imu:
+            # the offline levelling gets the samples the estimators accept (finite, within the sensor's range)
+            if keep_imu and (gyro[0] * gyro[0] + gyro[1] * gyro[1] + gyro[2] * gyro[2] <= g2max
+                             and acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2] <= a2max):
                 imu_t.append(t)
                 imu_g.extend(gyro)
                 imu_a.extend(acc)
@@ -457,7 +460,7 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
         elif topic == tp.tf_static:
             transforms.extend(rec.value)
         elif topic == tp.odom:
-            if not math.isfinite(rec.value.speed_m_s):  # the estimators ignore it too (counted in the summary)
+            if not abs(rec.value.speed_m_s) <= MAX_SPEED_M_S:  # NaN or corrupt: the estimators ignore it too
                 n_odom_bad += 1
                 continue
             odom_l.append((rec.t_ns, rec.value.speed_m_s))
@@ -478,7 +481,8 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     if n_bad_size[0]:
         warnings_.append(f"{n_bad_size[0]} camera frame(s) not of camera_info's size: not registered")
     if n_odom_bad:
-        warnings_.append(f"{tp.odom}: {n_odom_bad} message(s) with a NaN/Inf speed ignored")
+        warnings_.append(f"{tp.odom}: {n_odom_bad} message(s) with a NaN/Inf speed or one above {MAX_SPEED_M_S:g} m/s "
+                         "ignored")
     if run_vision and n_img and tracker is None and not no_mount_warned:
         warnings_.append("images but no camera_info or too short to level: vision not run")
     while queue:

@@ -107,8 +107,12 @@ def load_log(path: str, truth_topic: str) -> LogData:
     t0 = min((r.t_ns for r in recs if r.t_ns > 0), default=0)
     d = LogData(path, t0, metadata=rd.stats.metadata)
     by_topic: dict[str, list[Any]] = {}
-    for r in recs:
-        by_topic.setdefault(r.topic, []).append(r)
+    from logs.contract import TYPE_DIAGNOSTIC_ARRAY, TYPE_VECTOR3_STAMPED
+
+    for r in recs:  # only the types replay writes on these topics (as evaluate reads them)
+        want = TYPE_DIAGNOSTIC_ARRAY if r.topic in (QUALITY_TOPIC, DIAG_TOPIC) else TYPE_VECTOR3_STAMPED
+        if r.type_name == want:
+            by_topic.setdefault(r.topic, []).append(r)
 
     def vec_series(rs: list[Any]) -> Series:
         t = np.array([(r.t_ns - t0) / 1e9 for r in rs])
@@ -371,10 +375,20 @@ def _write_report(log_paths: list[str], out_dir: str, final: str, truth_topic: s
     numbers: dict[str, Any] = {"version": __version__, "logs": []}
     sections = []
     written: list[str] = []
+    stems: set[str] = set()
     for path in log_paths:
         d = load_log(path, truth_topic)
         ev = evaluate_log(path)
+        if not ev["estimators"]:  # as `fieldroll evaluate`
+            from logs.errors import LogFormatError
+
+            raise LogFormatError("no estimator output in this log: run `fieldroll replay` first", path=path)
         stem = Path(path).stem
+        k = 1
+        while stem in stems:  # two logs of the same name from different folders: figures of both kept
+            k += 1
+            stem = f"{Path(path).stem}-{k}"
+        stems.add(stem)
         figs = figures(d)
         imgs = []
         for name, png in figs.items():
