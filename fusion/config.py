@@ -364,6 +364,11 @@ class EstimatorConfig:
     """Extra attitude process noise for unmodelled kinematics (coning, scale factor), rad/s/sqrt(Hz)."""
 
 
+MIN_SETTING, MAX_SETTING = 1e-12, 1e9
+"""Bounds on the magnitude of every non-zero finite setting: no setting of ours is meaningful outside them, and a
+1e-300 or 1e300 had divided by zero or overflowed inside the filter (the second robustness audit)."""
+
+
 def number_problem(obj: object, *, prefix: str = "", signed: frozenset[str] = frozenset(),
                    strict: frozenset[str] = frozenset(), inf_ok: frozenset[str] = frozenset()) -> str | None:
     """The first numeric field of the (nested) config dataclass ``obj`` that is not a finite number >= 0, as
@@ -376,6 +381,8 @@ def number_problem(obj: object, *, prefix: str = "", signed: frozenset[str] = fr
     def value_problem(key: str, name: str, v: float) -> str | None:
         if math.isnan(v) or (math.isinf(v) and not (name in inf_ok and v > 0)):
             return f"{key}: {v!r} is not a finite number"
+        if math.isfinite(v) and v != 0.0 and not MIN_SETTING <= abs(v) <= MAX_SETTING:
+            return f"{key}: {v!r} is outside {MIN_SETTING:g}..{MAX_SETTING:g} in magnitude (0 where 0 is allowed)"
         if name in signed:
             return None
         if name in strict and not v > 0:
@@ -435,6 +442,13 @@ def check_estimator_config(cfg: EstimatorConfig) -> None:
     if p is not None:
         raise ValueError(p)
     vb = cfg.vibration
+    nyquist_hz = 0.5 / cfg.timing.filter_period_s
+    for i, m in enumerate(vb.modes):  # (a 5 s filter period had failed in the band model's Riccati solution)
+        if vb.enabled and not m.freq_hz < nyquist_hz:
+            raise ValueError(f"estimator.vibration.modes[{i}].freq_hz: {m.freq_hz!r} is not below the filter's Nyquist "
+                             f"frequency {nyquist_hz:g} Hz (timing.filter_period_s {cfg.timing.filter_period_s!r})")
+        if not m.damping < 1.0:
+            raise ValueError(f"estimator.vibration.modes[{i}].damping: {m.damping!r} must be < 1 (a resonant mode)")
     if vb.validity_on_nis > vb.validity_off_nis:
         raise ValueError(f"estimator.vibration.validity_on_nis: {vb.validity_on_nis!r} is above validity_off_nis "
                          f"{vb.validity_off_nis!r}")

@@ -24,3 +24,5 @@ def test_demo_json_is_one_object_and_an_earlier_demo_is_kept_without_force(tmp_p
     assert log.stat().st_mtime_ns == before
     assert main(["demo", "-o", str(out), "--duration-s", "6", "--force"]) == 0
     assert "vision only, field test" in capsys.readouterr().out
+    assert main(["demo", "-o", str(tmp_path / "e"), "--duration-s", "nan"]) == 2  # bad usage, before any work
+    assert "duration_s = nan" in capsys.readouterr().err and not (tmp_path / "e").exists()

@@ -447,7 +447,25 @@ def _half_size_frame(v) -> None:  # type: ignore[no-untyped-def]
     v.data = cv2.imencode(".jpg", cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2)))[1].tobytes()
 
 
+def _nan_d(v) -> None:  # type: ignore[no-untyped-def]
+    v.d = [math.nan] * len(v.d)
+
+
+def _huge_speed_once(v) -> None:  # type: ignore[no-untyped-def]
+    if v.header.stamp.sec % 4 == 0 and v.header.stamp.nanosec < 50_000_000:
+        v.twist.twist.linear.x = 1e300
+
+
+def _far_imu_mount(v) -> None:  # type: ignore[no-untyped-def]
+    for tr in v.transforms:
+        if tr.child_frame_id == "imu_link":
+            tr.transform.translation.x = 1e300
+
+
 @pytest.mark.parametrize("name, topic, edit, expect", [
+    ("nan_D", "/camera/camera_info", _nan_d, "distortion D [nan, nan, nan, nan, nan] is not finite"),
+    ("huge_odom", "/odom", _huge_speed_once, "with a NaN/Inf speed or one above 100 m/s ignored"),
+    ("far_mount", "/tf_static", _far_imu_mount, "no base_link -> imu transform"),
     ("half_frames", "/camera/image_raw/compressed", _half_size_frame, "frame(s) not of camera_info's size"),
     ("nan_mount", "/tf_static", _nan_imu_mount, "no base_link -> imu transform"),
     ("zero_K", "/camera/camera_info", _zero_k, "is not a camera matrix (uncalibrated?): skipped"),

@@ -11,6 +11,7 @@ import csv
 import io
 import json
 import math
+import re
 import sys
 from pathlib import Path
 
@@ -161,6 +162,14 @@ def test_evaluate_json_is_one_object_without_estimates_and_tilt_needs_truth_pitc
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"fieldroll: error: {nan_truth}, topic /truth/inclinometer: none of the 3 truth messages has a "
                    "finite roll to evaluate against"]
+    with LogWriter(nan_truth, force=True) as w:  # 1e300 rad is no angle: ignored with a warning, not 5.7e301 deg
+        for k in range(3):
+            w.write_vector3(c.TOPIC_TRUTH, t0 + k * 100_000_000, (1e300 if k == 1 else 0.02, 0.0, 0.0))
+            w.write_vector3(topic_rpy("fused"), t0 + k * 100_000_000, (0.03, 0.01, 0.0))
+    with pytest.warns(UserWarning, match="1 truth reading\\(s\\) with \\|roll\\| > pi and 0 with"):
+        assert main(["evaluate", str(nan_truth), "--json"]) == 0
+    fused = json.loads(capsys.readouterr().out)["estimators"]["fused"]
+    assert fused["n"] == 2 and fused["max_abs_deg"] == pytest.approx(math.degrees(0.01))
 
 
 def test_evaluate_math_on_known_errors() -> None:
@@ -264,8 +273,8 @@ def _with(base: dict, path: tuple, value: object) -> dict:
 
 def test_every_number_of_the_replay_config_is_checked_before_any_work() -> None:
     """Every numeric key (95 of them): NaN is refused, inf wherever it is not a "never gate", -1 wherever the number
-    is not signed, by a one-line error naming the file and the key (they had reached the filter as NaN states,
-    OverflowErrors or OpenCV errors)."""
+    is not signed, and 1e300 / 1e-300 everywhere (outside 1e-12..1e9), by a one-line error naming the file and the
+    key (they had reached the filter as NaN states, OverflowErrors, ZeroDivisionErrors or OpenCV errors)."""
     from tools.config_io import from_dict, to_dict
 
     base = to_dict(ReplayConfig())
@@ -274,17 +283,29 @@ def test_every_number_of_the_replay_config_is_checked_before_any_work() -> None:
     refused = 0
     for path in leaves:
         name = ".".join(str(p) for p in path if not isinstance(p, int))
-        for bad in (math.nan, math.inf, -1.0):
-            if (bad == math.inf and name in INF_OK) or (bad == -1.0 and name in SIGNED):
+        is_int = not isinstance(_get(base, path), float)
+        for bad in (math.nan, math.inf, -1.0, 1e300, 1e-300):
+            if (bad == math.inf and name in INF_OK) or (bad == -1.0 and name in SIGNED) or (is_int and bad == 1e-300):
                 continue
-            value = bad if isinstance(_get(base, path), float) or bad != -1.0 else -1
+            value = {-1.0: -1, 1e300: 10**12}.get(bad, bad) if is_int else bad
             with pytest.raises(ValueError) as e:
                 from_dict(ReplayConfig, _with(base, path, value), src="bad.toml")
             msg = str(e.value)
             assert msg.startswith("bad.toml: ") and "\n" not in msg
             assert path[-1] in msg if isinstance(path[-1], str) else path[-2] in msg, (name, bad, msg)
             refused += 1
-    assert refused > 250
+    assert refused > 400
+
+
+def test_vibration_modes_must_be_resonant_and_below_the_filter_nyquist() -> None:
+    """A 5 s filter period (Nyquist 0.1 Hz) with the 2.2 Hz chassis mode had failed as 'Failed to find a finite
+    solution'; damping 100 as 'Singular matrix'. Both are now named."""
+    for toml, msg in (("[estimator.timing]\nfilter_period_s = 5.0\n",
+                       "estimator.vibration.modes[0].freq_hz: 2.2 is not below the filter's Nyquist frequency 0.1 Hz"),
+                      ("[[estimator.vibration.modes]]\nfreq_hz = 2.2\ndamping = 100.0\nsigma_rad = 0.002\n",
+                       "estimator.vibration.modes[0].damping: 100.0 must be < 1")):
+        with pytest.raises(ValueError, match=re.escape(msg)):
+            loads_config(toml, ReplayConfig, src="v.toml")
 
 
 def test_documented_zero_and_inf_settings_still_load_and_replay(tmp_path: Path) -> None:

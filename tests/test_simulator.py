@@ -427,6 +427,11 @@ def test_cli_writes_json_and_refuses_to_overwrite(tmp_path: Path, capsys: pytest
     assert "unknown SimConfig parameter 'haze'" in capsys.readouterr().err
     assert main(["simulate", str(tmp_path / "x.mcap"), "--imu-hz", "50"]) == 2
     assert "imu_hz = 50.0: must be within 100..400 Hz" in capsys.readouterr().err
+    for opt, msg in ((["--speed-kmh", "1e7"], "speed_kmh = 10000000.0: must be within 0..100 km/h"),  # had hung
+                     (["--height-px", "0"], "height_px = 0: must be within 16..8192 px"),  # had named width_px
+                     (["--vibration", "1e308"], "vibration = 1e+308: must be within 0..10")):
+        assert main(["simulate", str(tmp_path / "x.mcap"), *opt]) == 2
+        assert msg in capsys.readouterr().err
     assert not (tmp_path / "x.mcap").exists()
     assert main(args) == 1
     err = capsys.readouterr().err

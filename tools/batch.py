@@ -502,6 +502,10 @@ def run_batch(inputs: Sequence[str], out_dir: str, *, scheduler: str | None = No
     from tools import build_id
 
     t_start = time.perf_counter()
+    if os.path.lexists(out_dir) and not os.path.isdir(out_dir):
+        from logs.errors import LogWriteError
+
+        raise LogWriteError("exists and is not a folder (the batch output is a folder)", path=out_dir)
     os.makedirs(out_dir, exist_ok=True)
     paths = discover(inputs, out_dir)
     if not paths:

@@ -272,10 +272,10 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", metavar="OUT.toml", required=True,
                    help="replay configuration to write (use with fieldroll replay --config)")
     p.add_argument("--base", metavar="BASE.toml", help="replay configuration to start from (written out whole)")
-    from tools.common import add_remap_option
+    from tools.common import add_remap_option, finite_float
 
     add_remap_option(p)
-    p.add_argument("--up-axis", nargs=3, type=float, metavar=("X", "Y", "Z"), default=None,
+    p.add_argument("--up-axis", nargs=3, type=finite_float, metavar=("X", "Y", "Z"), default=None,
                    help="base_link z (up) in the IMU frame when the log has no /tf_static IMU mount (default 0 0 1)")
     p.add_argument("--force", action="store_true", help="overwrite OUT.toml")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -293,6 +293,10 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"{args.log}: no such file")
     # (the --base configuration may be the output: it is read before the output is written, an update in place)
     check_output_path(args.output, force=args.force, inputs=(args.log,))
+    if args.up_axis is not None and not any(args.up_axis):
+        from tools.cli import UsageError
+
+        raise UsageError("--up-axis 0 0 0: not a direction")
     base = load_config(args.base, ReplayConfig) if args.base else None
     cal = calibrate_log(args.log, remap=parse_remap(args.remap),
                         axis_imu=None if args.up_axis is None else tuple(args.up_axis))

@@ -167,6 +167,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         rc = int(args._run(args))
     except KeyboardInterrupt:
         rc, interrupted = 130, True
+    except BrokenPipeError:  # `fieldroll evaluate LOG | head`: the reader left; nothing to say to it
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit's flush
+        except OSError:
+            pass  # stdout is not a file descriptor (captured in-process): nothing will be flushed to it
+        rc = 141  # 128 + SIGPIPE, as a shell tool killed by it
     except (CliError, LogError, ValueError, OSError) as e:
         if verbose:
             traceback.print_exc()

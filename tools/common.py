@@ -43,6 +43,28 @@ class _RemapAction(argparse.Action):
         setattr(namespace, self.dest, items)
 
 
+def finite_float(text: str) -> float:
+    """An argparse ``type``: a finite number (else a usage error, exit 2)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number")
+    return v
+
+
+def nonnegative_int(text: str) -> int:
+    """An argparse ``type``: an integer >= 0 (else a usage error, exit 2)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return v
+
+
 def positive_float(text: str) -> float:
     """An argparse ``type``: a finite number > 0 (else a usage error, exit 2)."""
     try:

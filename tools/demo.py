@@ -36,12 +36,16 @@ def run(args: argparse.Namespace) -> int:
     replayed = os.path.join(args.out, "field_replayed.mcap")
     report_dir = os.path.join(args.out, "report")
     truth_csv = truth_csv_path(raw)
+    from tools.cli import usage_errors
+
+    with usage_errors():  # --duration-s / --seed checked before anything is written
+        sim_cfg = SimConfig(duration_s=args.duration_s, seed=args.seed)
     earlier = [p for p in (raw, truth_csv, replayed, report_dir) if os.path.lexists(p)]
     if earlier and not args.force:  # checked before any work: nothing of an earlier demo is touched
         raise CliError(f"{earlier[0]}: exists (an earlier demo in {args.out}); pass --force to overwrite")
     os.makedirs(args.out, exist_ok=True)
     t0 = time.perf_counter()
-    sim = simulate(SimConfig(duration_s=args.duration_s, seed=args.seed), raw, force=True)
+    sim = simulate(sim_cfg, raw, force=True)
     t_sim = time.perf_counter() - t0
     # with --json, stdout carries only the demo's one JSON object: the replay's own lines go to stderr
     with contextlib.redirect_stdout(sys.stderr) if args.json else contextlib.nullcontext():

@@ -117,6 +117,19 @@ def evaluate_log(path: str, *, truth_topic: str = c.TOPIC_TRUTH, remap: dict[str
     if len(tt) == 0:
         raise LogFormatError("no truth messages (level-ruler readings) to evaluate against", path=path,
                              topic=truth_topic)
+    # not an angle (a corrupt reading): no truth there; NaN stays NaN (pitch NaN = not measured)
+    bad_r = np.isfinite(roll_t) & ~(np.abs(roll_t) <= math.pi)
+    bad_p = np.isfinite(pitch_t) & ~(np.abs(pitch_t) <= 0.5 * math.pi)
+    if np.any(bad_r) or np.any(bad_p):
+        import warnings
+
+        from logs.reader import LogWarning
+
+        warnings.warn(LogWarning(f"{path}: topic {truth_topic}: {int(np.count_nonzero(bad_r))} truth reading(s) with "
+                                 f"|roll| > pi and {int(np.count_nonzero(bad_p))} with |pitch| > pi/2 rad ignored"),
+                      stacklevel=2)
+        roll_t = np.where(bad_r | ~np.isfinite(roll_t), np.nan, roll_t)
+        pitch_t = np.where(bad_p, np.nan, pitch_t)
     if not np.any(np.isfinite(roll_t)):
         raise LogFormatError(f"none of the {len(tt)} truth messages has a finite roll to evaluate against", path=path,
                              topic=truth_topic)

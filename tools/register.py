@@ -15,6 +15,7 @@ EXAMPLE = "fieldroll register a.jpg b.jpg --camera-info field.mcap --json"
 
 
 def configure(p: argparse.ArgumentParser) -> None:
+    from tools.common import positive_float
     from vision.config import ESTIMATORS, MODELS, RegisterConfig
 
     d = RegisterConfig()
@@ -26,7 +27,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--estimator", choices=ESTIMATORS, default=d.estimator,
                    help=f"robust estimator (default {d.estimator})")
     p.add_argument("--ratio", type=float, default=d.ratio, help=f"ratio-test threshold (default {d.ratio})")
-    p.add_argument("--threshold-px", type=float, default=d.threshold_px,
+    p.add_argument("--threshold-px", type=positive_float, default=d.threshold_px,
                    help=f"inlier threshold, px (default {d.threshold_px})")
     p.add_argument("--max-features", type=int, default=d.max_features,
                    help=f"keypoint budget per image (default {d.max_features})")

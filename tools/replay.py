@@ -140,12 +140,12 @@ class ReplayConfig:
     def __post_init__(self) -> None:
         """Checked when built (from TOML: the error names the file and the dotted key), before any work: every
         number finite and in range (``fusion.config.check_estimator_config``; the tracker checks its own)."""
-        from fusion.config import check_estimator_config
+        from fusion.config import MAX_SETTING, MIN_SETTING, check_estimator_config
 
         for key in ("output_hz", "diagnostics_hz", "clock_step_min_s"):  # 0: every step / flag changes only / off
             v = getattr(self, key)
-            if not (math.isfinite(v) and v >= 0.0):
-                raise ValueError(f"{key}: {v!r} is not a finite number >= 0")
+            if not (math.isfinite(v) and (v == 0.0 or MIN_SETTING <= v <= MAX_SETTING)):
+                raise ValueError(f"{key}: {v!r} is not 0 or a finite number within {MIN_SETTING:g}..{MAX_SETTING:g}")
         check_estimator_config(self.estimator)
 
 
@@ -197,7 +197,15 @@ def _camera_info_problem(ci: Any) -> str | None:
         return f"camera_info: size {ci.width}x{ci.height} is not an image size: skipped"
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or not (K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] > 0):
         return f"camera_info: K {K.reshape(-1).tolist()} is not a camera matrix (uncalibrated?): skipped"
+    D = np.asarray(ci.D, dtype=float).reshape(-1)
+    if not np.all(np.abs(D) <= MAX_DISTORTION_COEFF):  # (False for NaN) every frame had failed, silently
+        return (f"camera_info: distortion D {D.tolist()} is not finite or beyond {MAX_DISTORTION_COEFF:g} (a corrupt "
+                "calibration): skipped")
     return None
+
+
+MAX_DISTORTION_COEFF = 1e3
+"""A camera_info distortion coefficient beyond this is refused as corrupt (real lenses: well below 100)."""
 
 
 RawSink = Callable[[tuple[str, str, Any, Any]], None]
@@ -704,7 +712,11 @@ def replay(in_path: str, out_path: str, cfg: ReplayConfig | None = None, *, rema
     t0, c0 = time.perf_counter(), time.thread_time()
     with LogWriter(out_path, force=force) as w:
         copier = _InputCopy(w)  # the input is copied while it is read (one pass over the file)
-        res = compute_estimates(in_path, cfg, remap=remap, show_progress=show_progress, raw_sink=copier)
+        try:
+            res = compute_estimates(in_path, cfg, remap=remap, show_progress=show_progress, raw_sink=copier)
+        except (np.linalg.LinAlgError, ArithmeticError) as e:  # one line naming the log, not numpy's bare words
+            raise ValueError(f"{in_path}: the estimators failed on this log ({type(e).__name__}: {e}); a "
+                             "configuration value far from its documented range?") from e
         t1, c1 = time.perf_counter(), time.thread_time()
         counts = _write_estimates(w, res, cfg)
         counts["input_messages"] = copier.n
