@@ -43,37 +43,30 @@ class _RemapAction(argparse.Action):
         setattr(namespace, self.dest, items)
 
 
-def finite_float(text: str) -> float:
-    """An argparse ``type``: a finite number (else a usage error, exit 2)."""
+def _number_option(text: str, cast: Any, ok: Any, what: str) -> Any:
+    """``cast(text)`` when ``ok`` of it, else an argparse usage error (exit 2) saying it must be ``what``."""
     try:
-        v = float(text)
+        v = cast(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number")
+        raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if cast is int else 'a number'}") from None
+    if not ok(v):
+        raise argparse.ArgumentTypeError(f"{text!r} must be {what}")
     return v
+
+
+def finite_float(text: str) -> float:
+    """An argparse ``type``: a finite number."""
+    return float(_number_option(text, float, math.isfinite, "a finite number"))
 
 
 def nonnegative_int(text: str) -> int:
-    """An argparse ``type``: an integer >= 0 (else a usage error, exit 2)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return v
+    """An argparse ``type``: an integer >= 0."""
+    return int(_number_option(text, int, lambda v: v >= 0, ">= 0"))
 
 
 def positive_float(text: str) -> float:
-    """An argparse ``type``: a finite number > 0 (else a usage error, exit 2)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
-    return v
+    """An argparse ``type``: a finite number > 0."""
+    return float(_number_option(text, float, lambda v: math.isfinite(v) and v > 0, "a finite number > 0"))
 
 
 def _remap_item(item: str) -> str:
