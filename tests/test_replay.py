@@ -308,6 +308,12 @@ def test_vibration_modes_must_be_resonant_and_below_the_filter_nyquist() -> None
             loads_config(toml, ReplayConfig, src="v.toml")
 
 
+def test_an_unknown_detector_in_a_config_file_names_the_file() -> None:
+    """It had been refused only when the tracker started, without the file (the second audit)."""
+    with pytest.raises(ValueError, match=r"^d\.toml: ReplayConfig: tracker\.register\.detector: 'nope' is not one of"):
+        loads_config('[tracker.register]\ndetector = "nope"\n', ReplayConfig, src="d.toml")
+
+
 def test_documented_zero_and_inf_settings_still_load_and_replay(tmp_path: Path) -> None:
     """The other side of the sweep (the reviewer: output_hz = 0, "every filter step", had become an error): every
     0 and inf that means something loads, and a replay with all of them completes."""

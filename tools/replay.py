@@ -63,7 +63,7 @@ from fusion.estimator import MAX_SPEED_M_S, Estimator, EstimatorState, flag_name
 from fusion.offline import vision_series
 from fusion.types import RollMeasurement
 from logs import contract as c
-from vision.config import TrackerConfig
+from vision.config import RegisterConfig, TrackerConfig
 
 HELP = "run vision and the four estimators (vision, imu, fused, smoothed) over a log; write estimates"
 EXAMPLE = "fieldroll replay field.mcap -o field.replay.mcap --config replay.toml --remap /imu0:=/imu/data_raw"
@@ -147,6 +147,12 @@ class ReplayConfig:
             if not (math.isfinite(v) and (v == 0.0 or MIN_SETTING <= v <= MAX_SETTING)):
                 raise ValueError(f"{key}: {v!r} is not 0 or a finite number within {MIN_SETTING:g}..{MAX_SETTING:g}")
         check_estimator_config(self.estimator)
+        det = self.tracker.register.detector
+        if det != RegisterConfig().detector:  # (the default is always built; checking another imports OpenCV)
+            from vision import detectors
+
+            if det not in detectors.available():
+                raise ValueError(f"tracker.register.detector: {det!r} is not one of {', '.join(detectors.available())}")
 
 
 @dataclass
