@@ -10,7 +10,7 @@ real tractor with a consumer MEMS IMU.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, is_dataclass
 
 
 @dataclass(frozen=True, slots=True)
@@ -306,6 +306,12 @@ class Vibration:
     """... and on again once both running means are below this (hysteresis; below ``validity_off_nis``)."""
 
 
+LEVELLING_WINDOWS = ("hann", "boxcar")
+"""The levelling's sample weightings (``Timing.levelling_window``)."""
+LOWPASS_MODES = ("auto", "always", "never")
+"""The accelerometer low-pass path's modes (``AccelUpdate.lowpass_mode``)."""
+
+
 @dataclass(frozen=True, slots=True)
 class Timing:
     """Time base rules."""
@@ -376,7 +382,6 @@ def number_problem(obj: object, *, prefix: str = "", signed: frozenset[str] = fr
     in ``signed`` may be negative, in ``strict`` must be > 0, in ``inf_ok`` may be ``inf``. Numbers in tuples are
     checked one by one; booleans and strings are not numbers here. A NaN or a negative period, sigma or rate in a
     configuration would otherwise reach the estimator state or divide by zero."""
-    import dataclasses
 
     def value_problem(key: str, name: str, v: float) -> str | None:
         if math.isnan(v) or (math.isinf(v) and not (name in inf_ok and v > 0)):
@@ -392,13 +397,13 @@ def number_problem(obj: object, *, prefix: str = "", signed: frozenset[str] = fr
         return None
 
     def walk(o: object, key_pre: str, name_pre: str) -> str | None:
-        for f in dataclasses.fields(o):  # type: ignore[arg-type]
+        for f in fields(o):  # type: ignore[arg-type]
             v = getattr(o, f.name)
             key, name = key_pre + f.name, name_pre + f.name
             items = list(enumerate(v)) if isinstance(v, tuple) else [(None, v)]
             for i, item in items:
                 k = key if i is None else f"{key}[{i}]"
-                if dataclasses.is_dataclass(item):
+                if is_dataclass(item):
                     p = walk(item, k + ".", name + ".")
                 elif isinstance(item, (int, float)) and not isinstance(item, bool):
                     p = value_problem(k, name, float(item))
@@ -436,11 +441,18 @@ or a time step) and ``accel.lowpass_switch_m_s2`` (``inf`` = first order only)."
 def check_estimator_config(cfg: EstimatorConfig) -> None:
     """Raise a one-line ``ValueError`` naming the key (``estimator.<dotted key>``) when a number of ``cfg`` is NaN,
     infinite (except :data:`ESTIMATOR_INF_OK`), negative (except the accelerometer bias) or 0 where it must be > 0
-    (:data:`ESTIMATOR_STRICT`); or when the vibration validity's hysteresis is inverted."""
+    (:data:`ESTIMATOR_STRICT`); when the vibration validity's hysteresis is inverted; or when a mode setting is not
+    one of its values."""
     p = number_problem(cfg, prefix="estimator.", signed=ESTIMATOR_SIGNED, strict=ESTIMATOR_STRICT,
                        inf_ok=ESTIMATOR_INF_OK)
     if p is not None:
         raise ValueError(p)
+    if cfg.accel.lowpass_mode not in LOWPASS_MODES:
+        raise ValueError(f"estimator.accel.lowpass_mode: {cfg.accel.lowpass_mode!r} is not one of "
+                         + ", ".join(LOWPASS_MODES))
+    if cfg.timing.levelling_window not in LEVELLING_WINDOWS:
+        raise ValueError(f"estimator.timing.levelling_window: {cfg.timing.levelling_window!r} is not one of "
+                         + ", ".join(LEVELLING_WINDOWS))
     vb = cfg.vibration
     nyquist_hz = 0.5 / cfg.timing.filter_period_s
     for i, m in enumerate(vb.modes):  # (a 5 s filter period had failed in the band model's Riccati solution)

@@ -73,7 +73,6 @@ from fusion.conventions import (
     wrap_angle_rad,
 )
 from fusion.levelling import (
-    LEVELLING_WINDOWS,
     chain_gyro_bias,
     chi2_quantile,
     euler_roll_rate,
@@ -680,17 +679,14 @@ class Estimator:
                  store_history: bool = False) -> None:
         self.cfg = cfg = config or EstimatorConfig()
         check_estimator_config(cfg)
-        if R_body_from_imu is not None:
-            Rm = np.asarray(R_body_from_imu, dtype=float)
-            if Rm.shape != (3, 3) or not np.all(np.isfinite(Rm)) or not np.allclose(Rm @ Rm.T, np.eye(3), atol=1e-6):
-                raise ValueError(f"R_body_from_imu: not a finite 3x3 rotation matrix ({Rm.tolist()!r})")
-        if p_imu_in_body_m is not None and not np.all(np.isfinite(np.asarray(p_imu_in_body_m, dtype=float))):
-            raise ValueError(f"p_imu_in_body_m: {np.asarray(p_imu_in_body_m).tolist()!r} is not finite")
-        if R_body_from_imu is None or np.allclose(R_body_from_imu, np.eye(3), atol=1e-12):
-            self._R: tuple[float, ...] | None = None
-        else:
-            self._R = tuple(float(v) for v in np.asarray(R_body_from_imu, dtype=float).reshape(9))
-        r = (0.0, 0.0, 0.0) if p_imu_in_body_m is None else np.asarray(p_imu_in_body_m, dtype=float).reshape(3)
+        Rm = np.eye(3) if R_body_from_imu is None else np.asarray(R_body_from_imu, dtype=float)
+        if Rm.shape != (3, 3) or not np.all(np.isfinite(Rm)) or not np.allclose(Rm @ Rm.T, np.eye(3), atol=1e-6):
+            raise ValueError(f"R_body_from_imu: not a finite 3x3 rotation matrix ({Rm.tolist()!r})")
+        r = np.zeros(3) if p_imu_in_body_m is None else np.asarray(p_imu_in_body_m, dtype=float).reshape(3)
+        if not np.all(np.isfinite(r)):
+            raise ValueError(f"p_imu_in_body_m: {r.tolist()!r} is not finite")
+        self._R: tuple[float, ...] | None = (None if np.allclose(Rm, np.eye(3), atol=1e-12)
+                                             else tuple(float(v) for v in Rm.reshape(9)))
         self._lever = (float(r[0]), float(r[1]), float(r[2]))  # IMU position in base_link, m
         self._has_lever = any(self._lever)
         self.use_vision = use_vision and cfg.vision.enabled
@@ -723,11 +719,6 @@ class Estimator:
         self._yaw_q = cfg.imu.gyro_noise_rad_s_rthz**2
         self._acc_period_s = cfg.accel.period_s
         mode = cfg.accel.lowpass_mode
-        if mode not in ("auto", "always", "never"):
-            raise ValueError(f"estimator.accel.lowpass_mode: {mode!r} is not one of auto, always, never")
-        if cfg.timing.levelling_window not in LEVELLING_WINDOWS:
-            raise ValueError(f"estimator.timing.levelling_window: {cfg.timing.levelling_window!r} is not one of "
-                             + ", ".join(LEVELLING_WINDOWS))
         self._nhc_on = self.use_accel and cfg.nhc.enabled
         self._odom_age_ns = int(round(cfg.accel.odom_max_age_s * NS_PER_S))
         self._lp_on = cfg.accel.lowpass_tau_s > 0.0 and mode != "never"

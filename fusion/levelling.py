@@ -67,14 +67,10 @@ def rate_integral(t_s: np.ndarray, rate_rad_s: np.ndarray) -> np.ndarray:
     return np.concatenate(([0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * np.diff(t))))
 
 
-LEVELLING_WINDOWS = ("hann", "boxcar")
-"""The levelling's sample weightings (``Timing.levelling_window``)."""
-
-
 def levelling_weight(window: str, t_s: float, T_s: float) -> float:
-    """Weight of a levelling sample ``t_s`` after the first of a levelling of nominal length ``T_s``: ``hann``
-    ``sin^2(pi t / T)`` inside ``(0, T)`` and 0 outside it (the sample that ends the levelling at or after ``T``, e.g.
-    after a gap, gets none), ``boxcar`` 1."""
+    """Weight of a levelling sample ``t_s`` after the first of a levelling of nominal length ``T_s`` (``window`` one
+    of ``fusion.config.LEVELLING_WINDOWS``): ``hann`` ``sin^2(pi t / T)`` inside ``(0, T)`` and 0 outside it (the
+    sample that ends the levelling at or after ``T``, e.g. after a gap, gets none), ``boxcar`` 1."""
     if window == "boxcar":
         return 1.0
     if not 0.0 < t_s < T_s:
