@@ -62,11 +62,13 @@ class InputTopics:
     truth: str = TOPIC_TRUTH
     odom: str = TOPIC_ODOM
 
-    def types(self) -> dict[str, str]:
-        """Topic -> the message type the contract gives it (the truth topic is read by ``evaluate`` only)."""
-        return {self.imu: TYPE_IMU, self.image_compressed: TYPE_COMPRESSED_IMAGE, self.image_raw: TYPE_IMAGE,
-                self.camera_info: TYPE_CAMERA_INFO, self.tf_static: TYPE_TF, self.truth: TYPE_VECTOR3_STAMPED,
-                self.odom: TYPE_ODOMETRY}
+    def types(self) -> dict[str, tuple[str, ...]]:
+        """Topic -> the message types the contract accepts on it, the contract's own first (the truth topic is read
+        by ``evaluate`` only). Either image type on either image topic: replay decodes them alike."""
+        images = (TYPE_COMPRESSED_IMAGE, TYPE_IMAGE)
+        return {self.imu: (TYPE_IMU,), self.image_compressed: images, self.image_raw: images[::-1],
+                self.camera_info: (TYPE_CAMERA_INFO,), self.tf_static: (TYPE_TF,),
+                self.truth: (TYPE_VECTOR3_STAMPED,), self.odom: (TYPE_ODOMETRY,)}
 
 
 _SEP = "=" * 80 + "\n"

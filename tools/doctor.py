@@ -391,11 +391,10 @@ def diagnose(path: str, *, remap: dict[str, str] | None = None, config: DoctorCo
         reason = f"{topics_in.imu}: {imu.nonfinite} of {imu.count} IMU samples are NaN/Inf"
     if reason:
         problems.insert(0, Problem("error", "imu", reason.split(": ", 1)[1], topics_in.imu))
-    images = {c.TYPE_COMPRESSED_IMAGE, c.TYPE_IMAGE}  # (replay decodes either image type on either image topic)
-    for topic, want in topics_in.types().items():  # a contract topic carrying another type (e.g. a wrong --remap)
+    for topic, accepted in topics_in.types().items():  # a contract topic carrying another type (a wrong --remap)
         got = st.topic_types.get(topic)
-        if got and got != want and not (want in images and got in images):
-            problems.insert(0, Problem("error", "type", f"carries {got}, the contract's type is {want}", topic))
+        if got and got not in accepted:
+            problems.insert(0, Problem("error", "type", f"carries {got}, the contract's type is {accepted[0]}", topic))
     cams = [t for t in (topics_in.image_compressed, topics_in.image_raw) if by_topic.get(t) and by_topic[t].count]
     if not cams:
         problems.append(Problem("warning", "no_camera", "no camera frames: replay runs IMU-only (no vision)"))

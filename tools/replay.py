@@ -394,14 +394,12 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             yield t_out, r_out
 
     g2max, a2max = ecfg.imu.gyro_range_rad_s**2, ecfg.imu.accel_range_m_s2**2
-    expected_type = tp.types()
-    images = {c.TYPE_COMPRESSED_IMAGE, c.TYPE_IMAGE}  # either image topic takes either type (decoded alike)
+    accepted = tp.types()
     for t_eff, rec in progress(remapped(), desc="replay", enabled=show_progress, unit="msg"):
         topic = rec.topic
-        want = expected_type[topic]
-        if rec.type_name != want and not (want in images and rec.type_name in images):  # e.g. a wrong --remap
-            raise LogFormatError(f"carries {rec.type_name or 'an unknown type'}, the contract's type is {want}",
-                                 path=in_path, topic=topic, t_ns=rec.t_ns)
+        if rec.type_name not in accepted[topic]:  # e.g. a wrong --remap
+            raise LogFormatError(f"carries {rec.type_name or 'an unknown type'}, the contract's type is "
+                                 f"{accepted[topic][0]}", path=in_path, topic=topic, t_ns=rec.t_ns)
         t_last = rec.t_ns if t_last is None else max(t_last, rec.t_ns)
         if t_first is None:
             t_first = rec.t_ns
