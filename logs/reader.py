@@ -57,8 +57,6 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 DEFAULT_REORDER_WINDOW_NS = 2_000_000_000
 
 
-
-
 @dataclass
 class ReadStats:
     """What the reader saw; filled while iterating."""

@@ -173,23 +173,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         except OSError:
             pass  # stdout is not a file descriptor (captured in-process): nothing will be flushed to it
         rc = 141  # 128 + SIGPIPE, as a shell tool killed by it
-    except (CliError, LogError, ValueError, OSError) as e:
-        if verbose:
-            traceback.print_exc()
-        print(f"fieldroll: error: {e}", file=sys.stderr)
-        rc = 2 if isinstance(e, UsageError) else 1
-    except MemoryError:
-        if verbose:
-            traceback.print_exc()
-        print("fieldroll: error: out of memory (an input or a setting too large?)", file=sys.stderr)
-        rc = 1
     except Exception as e:
-        if not _is_opencv_error(e):
+        if isinstance(e, (CliError, LogError, ValueError, OSError)):
+            msg = str(e)
+        elif isinstance(e, MemoryError):
+            msg = "out of memory (an input or a setting too large?)"
+        elif _is_opencv_error(e):
+            msg = f"OpenCV: {_opencv_message(e)}"
+        else:
             raise  # a bug: the traceback is the report
         if verbose:
             traceback.print_exc()
-        print(f"fieldroll: error: OpenCV: {_opencv_message(e)}", file=sys.stderr)
-        rc = 1
+        print(f"fieldroll: error: {msg}", file=sys.stderr)
+        rc = 2 if isinstance(e, UsageError) else 1
     finally:
         for s, h in old.items():
             signal.signal(s, h)

@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
     import contextlib
     import sys
 
-    from tools.cli import CliError, main
+    from tools.cli import CliError, main, usage_errors
     from tools.common import print_json
     from tools.report import write_report
     from tools.simulator import SimConfig, simulate, truth_csv_path
@@ -36,8 +36,6 @@ def run(args: argparse.Namespace) -> int:
     replayed = os.path.join(args.out, "field_replayed.mcap")
     report_dir = os.path.join(args.out, "report")
     truth_csv = truth_csv_path(raw)
-    from tools.cli import usage_errors
-
     with usage_errors():  # --duration-s / --seed checked before anything is written
         sim_cfg = SimConfig(duration_s=args.duration_s, seed=args.seed)
     earlier = [p for p in (raw, truth_csv, replayed, report_dir) if os.path.lexists(p)]

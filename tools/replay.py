@@ -195,6 +195,10 @@ def _mounts(transforms: list[Any]) -> tuple[np.ndarray | None, np.ndarray | None
     return R_imu, p_imu, R_cam
 
 
+MAX_DISTORTION_COEFF = 1e3
+"""A camera_info distortion coefficient beyond this is refused as corrupt (real lenses: well below 100)."""
+
+
 def _camera_info_problem(ci: Any) -> str | None:
     """Why a CameraInfo cannot calibrate the tracker (None when it can): a positive size and a finite K with
     positive focal lengths (an uncalibrated camera publishes K = 0)."""
@@ -208,10 +212,6 @@ def _camera_info_problem(ci: Any) -> str | None:
         return (f"camera_info: distortion D {D.tolist()} is not finite or beyond {MAX_DISTORTION_COEFF:g} (a corrupt "
                 "calibration): skipped")
     return None
-
-
-MAX_DISTORTION_COEFF = 1e3
-"""A camera_info distortion coefficient beyond this is refused as corrupt (real lenses: well below 100)."""
 
 
 RawSink = Callable[[tuple[str, str, Any, Any]], None]

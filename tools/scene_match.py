@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 HELP = "register an aerial image against a georeferenced reference: position in pixels and world, heading"
@@ -12,12 +11,14 @@ EXAMPLE = ("fieldroll scene-match ../shared/data/scene_matching/georef_rasters_g
 
 
 def configure(p: argparse.ArgumentParser) -> None:
+    from tools.common import positive_float
+
     from_methods = "hybrid (default), sobel, prewitt, canny, mlp, surf, mser, harris, brisk, mineigen, fast, sift, orb"
     p.add_argument("reference", type=Path, help="reference image: GeoTIFF, or any image with a world file")
     p.add_argument("image", type=Path, help="moving (camera) image, nadir")
     p.add_argument("--world", type=Path, default=None,
                    help="world file (.tfw/.jgw/.pgw/.wld: A, D, B, E, C, F); default: sidecar, else GeoTIFF tags")
-    p.add_argument("--scale", type=float, default=None,
+    p.add_argument("--scale", type=positive_float, default=None,
                    help="reference px per moving px (moving GSD / reference GSD); default: same resolution")
     p.add_argument("--method", default="hybrid", help=f"one of: {from_methods}")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -32,8 +33,6 @@ def run(args: argparse.Namespace) -> int:
 
     if args.method not in METHODS:
         raise UsageError(f"--method: unknown {args.method!r}; choose one of {', '.join(METHODS)}")
-    if args.scale is not None and not (math.isfinite(args.scale) and args.scale > 0):
-        raise UsageError(f"--scale must be a positive number, got {args.scale}")
     cv2.setNumThreads(1)
     ref = load_reference(args.reference, world=args.world)
     moving = load_moving(args.image)

@@ -93,6 +93,10 @@ class RegisterConfig:
             raise ValueError(f"median_prefilter: {self.median_prefilter!r} is not one of {', '.join(MEDIAN_MODES)}")
         if self.max_features < 4:
             raise ValueError(f"max_features: {self.max_features} must be >= 4")
+        if self.refine_window_px < 3:
+            raise ValueError(f"refine_window_px: {self.refine_window_px} must be >= 3 (Lucas-Kanade window)")
+        if not 0.0 < self.confidence <= 1.0:
+            raise ValueError(f"confidence: {self.confidence} must be in (0, 1]")
 
 
 TRACKER_STRICT = frozenset({"register.threshold_px", "register.max_iterations", "register.refine_threshold_px",
@@ -223,11 +227,6 @@ class TrackerConfig:
                            inf_ok=frozenset({"max_keyframe_age_s"}))
         if p is not None:
             raise ValueError(p)
-        if self.register.refine_window_px < 3:
-            raise ValueError(f"register.refine_window_px: {self.register.refine_window_px} must be >= 3 (Lucas-Kanade "
-                             "window)")
-        if not 0.0 < self.register.confidence <= 1.0:
-            raise ValueError(f"register.confidence: {self.register.confidence} must be in (0, 1]")
         if not 0 <= self.predict_levels <= MAX_PREDICT_LEVELS or int(self.predict_levels) != self.predict_levels:
             raise ValueError(f"predict_levels: {self.predict_levels} is not an integer in 0..{MAX_PREDICT_LEVELS}")
         if not 1 <= self.predict_coarse_iterations <= 100 or int(self.predict_coarse_iterations) != \

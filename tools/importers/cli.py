@@ -8,7 +8,6 @@ IMU samples with units in the header). ROS 2 bags in MCAP need no import: ``fiel
 from __future__ import annotations
 
 import argparse
-import math
 
 HELP = "convert a BROAD trial, an EuRoC sequence or an IMU CSV into a field log (MCAP)"
 EXAMPLE = "fieldroll import broad ../shared/data/broad_imu_attitude/07_undisturbed_fast_rotation_B.mat -o b07.mcap"
@@ -34,7 +33,7 @@ ROS 2 MCAP bags need no import: use `fieldroll replay BAG.mcap --remap OLD:=NEW`
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    from tools.common import nonnegative_int, positive_float
+    from tools.common import finite_float, nonnegative_int, positive_float
 
     p.epilog = EPILOG
     p.add_argument("format", choices=FORMATS, metavar="FORMAT", help="broad | euroc | csv")
@@ -49,7 +48,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gyro-lag-samples", type=nonnegative_int, default=None, metavar="N",
                    help="broad: pair accelerometer sample k with gyro sample k+N (default 1, the measured lag; "
                         "0 = as published)")
-    p.add_argument("--mount-rpy-deg", type=float, nargs=3, default=None, metavar=("R", "P", "Y"),
+    p.add_argument("--mount-rpy-deg", type=finite_float, nargs=3, default=None, metavar=("R", "P", "Y"),
                    help="csv: IMU mounting R_base_from_imu as Z-Y-X Euler angles, deg (default 0 0 0)")
 
 
@@ -73,10 +72,6 @@ def run(args: argparse.Namespace) -> int:
     from tools.importers.common import ImportSummary
 
     check_format_options(args)
-    if args.mount_rpy_deg is not None and not all(math.isfinite(v) for v in args.mount_rpy_deg):
-        from tools.cli import UsageError
-
-        raise UsageError(f"--mount-rpy-deg {' '.join(f'{v:g}' for v in args.mount_rpy_deg)}: must be finite angles")
     from logs.writer import check_output_path
 
     check_output_path(args.output, force=args.force, inputs=(args.src,))  # before reading anything
