@@ -165,11 +165,13 @@ PRED_ERR_DEG = 0.5  # prediction error of the predicted path (constant-velocity 
 PRED_ERR_PX = 3.0
 
 
-@pytest.mark.parametrize(("coarse_half", "coarse_iterations"), [(False, 30), (True, 30), (False, 10)])
+# (coarse_half, coarse_iterations, refine_passes); the last is the tracker's default (TrackerConfig): one pass
+@pytest.mark.parametrize(("coarse_half", "coarse_iterations", "refine_passes"),
+                         [(False, 30, 1), (True, 30, 1), (False, 10, 1), (False, 30, 0)])
 @pytest.mark.parametrize("angle_deg", [2.0, -2.0])
 def test_predicted_registration_recovers_the_rotation_without_detecting_b(maize: np.ndarray, angle_deg: float,
-                                                                          coarse_half: bool,
-                                                                          coarse_iterations: int) -> None:
+                                                                          coarse_half: bool, coarse_iterations: int,
+                                                                          refine_passes: int) -> None:
     from vision.register import register_predicted, track_points, usable_points
 
     rng = np.random.default_rng(SEED)
@@ -184,7 +186,7 @@ def test_predicted_registration_recovers_the_rotation_without_detecting_b(maize:
     assert len(pts) >= 150
     Hp = np.vstack([Mp, [0, 0, 1]])
     r = register_predicted(pts, maize, b, Hp, (w, h), (w, h), coarse_half=coarse_half,
-                           coarse_iterations=coarse_iterations)
+                           coarse_iterations=coarse_iterations, refine_passes=refine_passes)
     assert r.ok, r.reason
     assert r.features_b == 0 and r.refined_points == r.inliers >= 100
     assert math.degrees(r.rotation_rad) == pytest.approx(angle_deg, abs=ROT_TOL_DEG)
@@ -192,13 +194,13 @@ def test_predicted_registration_recovers_the_rotation_without_detecting_b(maize:
     n_view, usable = usable_points(pts, Hp, (w, h), margin_px=RegisterConfig().refine_window_px)
     assert n_view >= len(usable) >= r.matches >= r.inliers
     r2 = register_predicted(pts, maize, b, Hp, (w, h), (w, h), coarse_half=coarse_half,
-                            coarse_iterations=coarse_iterations, usable=(n_view, usable))
+                            coarse_iterations=coarse_iterations, refine_passes=refine_passes, usable=(n_view, usable))
     assert r2.inliers == r.inliers
     np.testing.assert_array_equal(r2.H_b_from_a, r.H_b_from_a)
     # a prediction far off (beyond what the pyramid can pull in) is a failed result, not a wrong angle
     Mbad = cv2.getRotationMatrix2D(c, angle_deg + 25.0, 1.0)
     bad = register_predicted(pts, maize, b, np.vstack([Mbad, [0, 0, 1]]), (w, h), (w, h), coarse_half=coarse_half,
-                             coarse_iterations=coarse_iterations)
+                             coarse_iterations=coarse_iterations, refine_passes=refine_passes)
     assert not bad.ok and bad.reason.startswith("prediction")
 
 

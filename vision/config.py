@@ -106,6 +106,8 @@ TRACKER_STRICT = frozenset({"register.threshold_px", "register.max_iterations", 
 MAX_PREDICT_LEVELS = 6
 """Pyramid levels above the full resolution: 6 reaches ~450 px with the 15 px window, beyond any frame-to-frame
 motion; more only cost memory (a 1e6 made OpenCV fail to allocate)."""
+MAX_REFINE_PASSES = 3
+"""Full-resolution re-warp passes of the predicted path: the second already leaves nothing to correct."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -183,17 +185,34 @@ class TrackerConfig:
         17) with 1 and 2 levels and never failed.
     predict_max_shift_px : a tracked point that moves more than this from its predicted position is
         dropped (default 12 px).
-    predict_coarse_iterations : Lucas-Kanade iterations per pyramid level of the predicted path's first (coarse) pass
-        (``vision.register.register_predicted``'s ``coarse_iterations``; default 10, the full-resolution pass keeps 30;
-        1 to 100, OpenCV's limit). The first pass only corrects the prediction (2-5 px, up to ~10 px) well enough to
-        seed the full-resolution pass, which re-warps with its fit and sets the accuracy. On ``fieldroll bench
-        registration --sections sim --sim-modes keyframe --sim-seeds 0 1 2 3 4 5 6 7`` 10 iterations (against 30) left
-        the frame-vs-keyframe roll error median / p95 / max at 0.00317 / 0.01051 / 0.0242 deg (30: 0.00327 / 0.01051 /
-        0.0262; the same 30 with the MSAC seeds 1 and 2: 0.00312-0.00321 / 0.01065-0.01073 / 0.0206-0.0216), NIS mean
-        0.758 (0.765), and cut the tracker's CPU time per frame by ~5 %.
+    predict_coarse_iterations : Lucas-Kanade iterations per pyramid level of the predicted path's first pass
+        (``vision.register.register_predicted``'s ``coarse_iterations``; default 30, OpenCV's usual count; 1 to 100,
+        OpenCV's limit); each point also stops when its step falls below 0.01 px. With ``predict_refine_passes`` 0
+        (the default) that pass is the only one. With the former two-pass default (``predict_refine_passes`` 1) the
+        first pass only seeded the full-resolution pass, and 10 iterations were used: on ``fieldroll bench
+        registration --sections sim --sim-modes keyframe --sim-seeds 0 1 2 3 4 5 6 7`` they left the
+        frame-vs-keyframe roll error median / p95 / max at 0.00317 / 0.01051 / 0.0242 deg (30: 0.00327 / 0.01051 /
+        0.0262) and cut the tracker's CPU time per frame by ~5 %.
+    predict_refine_passes : full-resolution passes after the first pass (``vision.register.register_predicted``'s
+        ``refine_passes``; default 0, at most ``MAX_REFINE_PASSES``). Each warps the frame again with the model just
+        fitted and tracks the points on the full resolution only, so that the tracked motion is sub-pixel. The
+        prediction is already within a few pixels, and the single pass tracks over one pyramid level with 30
+        iterations. Default 0 since it was measured against 1 (with ``predict_coarse_iterations`` 10; ``fieldroll bench
+        registration --sim-modes keyframe-2pass``), same 8 seeds as above:
+        * ``fieldroll bench registration --sections sim --sim-modes keyframe``: tracker CPU per frame (median)
+          3.58 -> 2.51 ms (-30 %); frame-vs-keyframe roll error median / p95 / max 0.0030 / 0.0104 / 0.0224 ->
+          0.0037 / 0.0124 / 0.0271 deg; NIS mean 0.74 -> 1.03 (the variance model was fitted for 1); mean |drift|
+          over 60 s 0.049 -> 0.044 deg; keyframe changes 29.6 -> 31.5 per minute; no reanchor, no failed turn;
+        * ``fieldroll bench fusion --heldout`` (the issue's goals on 9 logs x plain / calibrated): the same goals
+          met on every row; the mean over the rows of each error moved by at most 0.001 deg (means) and 0.006
+          deg (maxima), in both directions;
+        * ``fieldroll bench replay-speed``: replay 2.74 -> 2.26 s CPU.
+        The per-frame error grows by a fifth but stays an order of magnitude below the vibration floor (~0.1 deg),
+        which sets the fused and smoothed errors.
     predict_coarse_half : the predicted path's first (coarse) pass runs on half-resolution images and stops
         one pyramid level above the full resolution (``vision.register.register_predicted``'s ``coarse_half``),
-        so only the second pass iterates on the full resolution. Default False: it cut the tracker's CPU time
+        so only the second pass iterates on the full resolution; needs ``predict_refine_passes`` >= 1.
+        Default False: it cut the tracker's CPU time
         per frame by 18 % (median 4.80 -> 3.93 ms, ``fieldroll bench registration --sections sim
         --sim-modes keyframe``) but made it less accurate (frame-vs-keyframe roll error p95 0.0113 -> 0.0116
         deg, max 0.022 -> 0.030 deg, NIS mean 0.84 -> 0.98, mean |drift| over 60 s 0.034 -> 0.066 deg; 4 seeds;
@@ -217,7 +236,8 @@ class TrackerConfig:
     predict_levels: int = 1
     predict_max_shift_px: float = 12.0
     predict_coarse_half: bool = False
-    predict_coarse_iterations: int = 10
+    predict_coarse_iterations: int = 30
+    predict_refine_passes: int = 0
 
     def __post_init__(self) -> None:
         from fusion.config import number_problem
@@ -232,6 +252,13 @@ class TrackerConfig:
         if not 1 <= self.predict_coarse_iterations <= 100 or int(self.predict_coarse_iterations) != \
                 self.predict_coarse_iterations:
             raise ValueError(f"predict_coarse_iterations: {self.predict_coarse_iterations} is not an integer in 1..100")
+        if not 0 <= self.predict_refine_passes <= MAX_REFINE_PASSES or \
+                int(self.predict_refine_passes) != self.predict_refine_passes:
+            raise ValueError(f"predict_refine_passes: {self.predict_refine_passes} is not an integer in "
+                             f"0..{MAX_REFINE_PASSES}")
+        if self.predict_coarse_half and self.predict_refine_passes < 1:
+            raise ValueError("predict_coarse_half: the half-resolution first pass only seeds a full-resolution pass; "
+                             "set predict_refine_passes >= 1")
         if self.predict_max_points < 4:
             raise ValueError(f"predict_max_points: {self.predict_max_points} must be >= 4")
         if self.mode not in TRACKER_MODES:

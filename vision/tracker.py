@@ -434,6 +434,7 @@ class RollTracker:
                                     max_points=cfg.predict_max_points, max_level=cfg.predict_levels,
                                     max_shift_px=cfg.predict_max_shift_px, coarse_half=cfg.predict_coarse_half,
                                     half_a=kf.half, coarse_iterations=cfg.predict_coarse_iterations,
+                                    refine_passes=cfg.predict_refine_passes,
                                     usable=usable,
                                     **kw)  # type: ignore[arg-type]
             if rp.ok and (accept_weak or rp.inliers >= cfg.min_inliers_keep):
