@@ -165,7 +165,8 @@ PRED_ERR_DEG = 0.5  # prediction error of the predicted path (constant-velocity 
 PRED_ERR_PX = 3.0
 
 
-# (coarse_half, coarse_iterations, refine_passes); the last is the tracker's default (TrackerConfig): one pass
+# (coarse_half, coarse_iterations, refine_passes): (False, 10, 1) is the tracker's default, (False, 30, 0) its speed
+# setting (TrackerConfig.predict_refine_passes = 0)
 @pytest.mark.parametrize(("coarse_half", "coarse_iterations", "refine_passes"),
                          [(False, 30, 1), (True, 30, 1), (False, 10, 1), (False, 30, 0)])
 @pytest.mark.parametrize("angle_deg", [2.0, -2.0])
@@ -202,6 +203,57 @@ def test_predicted_registration_recovers_the_rotation_without_detecting_b(maize:
     bad = register_predicted(pts, maize, b, np.vstack([Mbad, [0, 0, 1]]), (w, h), (w, h), coarse_half=coarse_half,
                              coarse_iterations=coarse_iterations, refine_passes=refine_passes)
     assert not bad.ok and bad.reason.startswith("prediction")
+
+
+VIDEO_FRAMES = 150  # 2.5 s of the real maize video at 60 fps
+VIDEO_OK_FRACTION = 0.8  # measured 0.93 of the 149 consecutive pairs with the tracker's settings
+VIDEO_MEDIAN_INLIERS = 50  # measured 80 (the single-pass speed setting: 49)
+
+
+def test_predicted_path_on_real_video_frames() -> None:
+    """The tracker's predicted path on consecutive frames of a real field video (forward-oblique camera over maize
+    rows; crops stand out of the ground plane, motion blur): each pair registered from the constant-velocity
+    prediction (the previous pair's homography), with the tracker's settings, without detecting the second frame.
+    On the same pairs and predictions the single-pass speed setting (no full-resolution re-warp pass) keeps fewer
+    points: the reason it is not the default (``TrackerConfig.predict_refine_passes``)."""
+    from vision.config import TrackerConfig
+    from vision.register import register_predicted, track_points
+
+    cap = cv2.VideoCapture(str(DATA / "maize_croprow_video" / "1.mp4"))
+    frames = []
+    while len(frames) < VIDEO_FRAMES:
+        ok, bgr = cap.read()
+        if not ok:
+            break
+        g = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+        frames.append(cv2.resize(g, (640, round(g.shape[0] * 640 / g.shape[1])), interpolation=cv2.INTER_AREA))
+    cap.release()
+    assert len(frames) == VIDEO_FRAMES, "maize_croprow_video/1.mp4: fewer frames than expected (or no decoder)"
+    h, w = frames[0].shape
+    tc = TrackerConfig()
+    one = TrackerConfig(predict_refine_passes=0, predict_coarse_iterations=30)
+
+    def predicted(cfg: TrackerConfig, pts: np.ndarray, a: np.ndarray, b: np.ndarray, H: np.ndarray):  # noqa: ANN202
+        return register_predicted(pts, a, b, H, (w, h), (w, h), config=cfg.register, max_points=cfg.predict_max_points,
+                                  max_level=cfg.predict_levels, max_shift_px=cfg.predict_max_shift_px,
+                                  coarse_iterations=cfg.predict_coarse_iterations,
+                                  refine_passes=cfg.predict_refine_passes)
+
+    H_pred = np.eye(3)
+    inliers, inliers_one = [], []
+    for a, b in zip(frames[:-1], frames[1:], strict=True):
+        pts = track_points(a, max_points=tc.predict_max_points)
+        r = predicted(tc, pts, a, b, H_pred)
+        r1 = predicted(one, pts, a, b, H_pred)
+        inliers.append(r.inliers if r.ok else 0)
+        inliers_one.append(r1.inliers if r1.ok else 0)
+        if r.ok:
+            assert r.features_b == 0 and r.refined_points == r.inliers <= r.matches
+            H_pred = r.H_b_from_a
+    n = len(inliers)
+    assert sum(i > 0 for i in inliers) >= VIDEO_OK_FRACTION * n
+    assert np.median(inliers) >= VIDEO_MEDIAN_INLIERS
+    assert np.median(inliers_one) < np.median(inliers)
 
 
 def test_track_points_spread_over_the_low_contrast_part(maize: np.ndarray) -> None:

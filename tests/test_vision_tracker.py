@@ -17,8 +17,7 @@ from vision.tracker import RollTracker
 ROLL_TOL_DEG = 0.05  # the goal for the roll change between frame and keyframe
 DELTA_MEDIAN_TOL_DEG = 0.02
 CFG = SimConfig(duration_s=12.0, seed=3, vibration=1.0)
-SHORTCUT_FRAMES = 30  # 6 s at 5 Hz: the keyframe changes several times as its ground leaves the view (with the
-# default single-pass predicted path the first keyframe change is weak, not doomed: 14 frames had no shortcut)
+SHORTCUT_FRAMES = 14  # 2.8 s at 5 Hz: the keyframe changes as its ground leaves the view
 
 
 @pytest.fixture(scope="module")
@@ -127,8 +126,8 @@ def test_keyframe_mode_needs_intrinsics() -> None:
             TrackerConfig(predict_refine_passes=bad)  # type: ignore[arg-type]
     # the half-resolution first pass only seeds a full-resolution pass: without one it would set the accuracy
     with pytest.raises(ValueError, match="predict_coarse_half.*predict_refine_passes >= 1"):
-        TrackerConfig(predict_coarse_half=True)
-    assert TrackerConfig(predict_coarse_half=True, predict_refine_passes=1).predict_coarse_half
+        TrackerConfig(predict_coarse_half=True, predict_refine_passes=0)
+    assert TrackerConfig(predict_coarse_half=True).predict_coarse_half
 
 
 def test_predicted_tracking_keeps_the_keyframe(sim: tuple) -> None:

@@ -185,30 +185,33 @@ class TrackerConfig:
         17) with 1 and 2 levels and never failed.
     predict_max_shift_px : a tracked point that moves more than this from its predicted position is
         dropped (default 12 px).
-    predict_coarse_iterations : Lucas-Kanade iterations per pyramid level of the predicted path's first pass
-        (``vision.register.register_predicted``'s ``coarse_iterations``; default 30, OpenCV's usual count; 1 to 100,
-        OpenCV's limit); each point also stops when its step falls below 0.01 px. With ``predict_refine_passes`` 0
-        (the default) that pass is the only one. With the former two-pass default (``predict_refine_passes`` 1) the
-        first pass only seeded the full-resolution pass, and 10 iterations were used: on ``fieldroll bench
-        registration --sections sim --sim-modes keyframe --sim-seeds 0 1 2 3 4 5 6 7`` they left the
-        frame-vs-keyframe roll error median / p95 / max at 0.00317 / 0.01051 / 0.0242 deg (30: 0.00327 / 0.01051 /
-        0.0262) and cut the tracker's CPU time per frame by ~5 %.
-    predict_refine_passes : full-resolution passes after the first pass (``vision.register.register_predicted``'s
-        ``refine_passes``; default 0, at most ``MAX_REFINE_PASSES``). Each warps the frame again with the model just
-        fitted and tracks the points on the full resolution only, so that the tracked motion is sub-pixel. The
-        prediction is already within a few pixels, and the single pass tracks over one pyramid level with 30
-        iterations. Default 0 since it was measured against 1 (with ``predict_coarse_iterations`` 10; ``fieldroll bench
-        registration --sim-modes keyframe-2pass``), same 8 seeds as above:
-        * ``fieldroll bench registration --sections sim --sim-modes keyframe``: tracker CPU per frame (median)
-          3.58 -> 2.51 ms (-30 %); frame-vs-keyframe roll error median / p95 / max 0.0030 / 0.0104 / 0.0224 ->
-          0.0037 / 0.0124 / 0.0271 deg; NIS mean 0.74 -> 1.03 (the variance model was fitted for 1); mean |drift|
-          over 60 s 0.049 -> 0.044 deg; keyframe changes 29.6 -> 31.5 per minute; no reanchor, no failed turn;
-        * ``fieldroll bench fusion --heldout`` (the issue's goals on 9 logs x plain / calibrated): the same goals
-          met on every row; the mean over the rows of each error moved by at most 0.001 deg (means) and 0.006
-          deg (maxima), in both directions;
-        * ``fieldroll bench replay-speed``: replay 2.74 -> 2.26 s CPU.
-        The per-frame error grows by a fifth but stays an order of magnitude below the vibration floor (~0.1 deg),
-        which sets the fused and smoothed errors.
+    predict_coarse_iterations : Lucas-Kanade iterations per pyramid level of the predicted path's first (coarse) pass
+        (``vision.register.register_predicted``'s ``coarse_iterations``; default 10, the full-resolution pass keeps 30;
+        1 to 100, OpenCV's limit). The first pass only corrects the prediction (2-5 px, up to ~10 px) well enough to
+        seed the full-resolution pass, which re-warps with its fit and sets the accuracy. On ``fieldroll bench
+        registration --sections sim --sim-modes keyframe --sim-seeds 0 1 2 3 4 5 6 7`` 10 iterations (against 30) left
+        the frame-vs-keyframe roll error median / p95 / max at 0.00317 / 0.01051 / 0.0242 deg (30: 0.00327 / 0.01051 /
+        0.0262; the same 30 with the MSAC seeds 1 and 2: 0.00312-0.00321 / 0.01065-0.01073 / 0.0206-0.0216), NIS mean
+        0.758 (0.765), and cut the tracker's CPU time per frame by ~5 %. On the real maize video (60 fps, every 3rd
+        frame, consecutive pairs from one prediction; see below) the first pass with 30 iterations succeeded on 26 of
+        91 pairs against 76 with 10.
+    predict_refine_passes : full-resolution passes after the first one (``vision.register.register_predicted``'s
+        ``refine_passes``; default 1, 0 to ``MAX_REFINE_PASSES``). Each warps the frame again with the model just
+        fitted and tracks every point on the full resolution only, so that the tracked motion is sub-pixel.
+        0 (one pass; ``fieldroll bench registration --sim-modes keyframe-1pass``, with 30 iterations) is a speed
+        setting. Against the default, on the simulator it lost nothing that the fusion sees, but on real frames it
+        keeps fewer points:
+        * simulator, ``fieldroll bench registration --sections sim --sim-seeds 0 1 2 3 4 5 6 7``: tracker CPU per
+          frame (median) 3.58 -> 2.51 ms (-30 %); frame-vs-keyframe roll error median / p95 / max 0.0030 / 0.0104 /
+          0.0224 -> 0.0037 / 0.0124 / 0.0271 deg; mean |drift| over 60 s 0.049 -> 0.044 deg; keyframe changes 29.6
+          -> 31.5 per minute (with 10 iterations: 2.76 ms, 0.0037 / 0.0125 / 0.0296 deg);
+        * ``fieldroll bench fusion --heldout``: the same goals met on every row, each error's mean over the rows
+          within 0.001 deg (means) and 0.006 deg (maxima) of the default's, in both directions;
+        * ``fieldroll replay`` of the 60 s bench log: 2.62-2.70 -> 2.33-2.42 s CPU (4 alternating runs);
+        * the real maize video (``maize_croprow_video/1.mp4``, forward-oblique, crops and blur; consecutive pairs,
+          one prediction for every setting): median inliers 71 -> 48 (60 fps) and 21 -> 10 (20 fps); through the
+          tracker at 60 fps, frames registered on the predicted path 166 -> 140 of 274, median inliers 78 -> 60.
+        The simulator's textured plane is an easy case for the single pass; real texture is not, hence the default.
     predict_coarse_half : the predicted path's first (coarse) pass runs on half-resolution images and stops
         one pyramid level above the full resolution (``vision.register.register_predicted``'s ``coarse_half``),
         so only the second pass iterates on the full resolution; needs ``predict_refine_passes`` >= 1.
@@ -236,8 +239,8 @@ class TrackerConfig:
     predict_levels: int = 1
     predict_max_shift_px: float = 12.0
     predict_coarse_half: bool = False
-    predict_coarse_iterations: int = 30
-    predict_refine_passes: int = 0
+    predict_coarse_iterations: int = 10
+    predict_refine_passes: int = 1
 
     def __post_init__(self) -> None:
         from fusion.config import number_problem

@@ -53,8 +53,8 @@ SIM_MODES = {
     "keyframe-global": {"predict": False, "min_inliers_keep": 60},  # the first tracker: every frame detected
     # and ratio-test matched, its keyframe threshold
     "paper": {"mode": "paper"},
-    "keyframe-2pass": {"predict_refine_passes": 1, "predict_coarse_iterations": 10},  # the former default: a
-    # coarse pass that seeds a full-resolution re-warp pass
+    "keyframe-1pass": {"predict_refine_passes": 0, "predict_coarse_iterations": 30},  # the speed setting: the
+    # predicted path without its full-resolution re-warp pass
 }
 """Tracker configurations compared by the simulator section (``TrackerConfig`` keyword arguments)."""
 
@@ -78,8 +78,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim-seeds", nargs="+", type=int, default=[0, 1, 2, 3], help="simulator seeds (default 0-3)")
     p.add_argument("--sim-duration-s", type=float, default=60.0, help="length of each straight simulated run, s")
     p.add_argument("--sim-modes", nargs="+", choices=list(SIM_MODES), help="tracker configurations of the simulator "
-                   "section (default all: keyframe = predicted tracking, keyframe-2pass = it with a second, "
-                   "full-resolution pass, keyframe-global = the first tracker, paper)")
+                   "section (default all: keyframe = predicted tracking, keyframe-1pass = it without its "
+                   "full-resolution re-warp pass, keyframe-global = the first tracker, paper)")
     p.add_argument("--sim-dir", metavar="DIR", help="where simulated logs are cached (default OUT/sim or a temp dir)")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise and crop offsets (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
