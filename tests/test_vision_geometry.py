@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -229,3 +230,17 @@ def test_decode_image_formats_and_errors() -> None:
         decode_image(b"not a jpeg", "jpeg")
     with pytest.raises(ImageDecodeError, match="empty"):
         decode_image(b"", "png")
+
+
+def test_read_video_gray_names_the_file(tmp_path: Path) -> None:
+    from vision.images import read_video_gray
+
+    video = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "maize_croprow_video" / "1.mp4"
+    frames = read_video_gray(str(video), width_px=320, max_frames=3)
+    assert len(frames) == 3 and all(f.dtype == np.uint8 and f.ndim == 2 and f.shape[1] == 320 for f in frames)
+    with pytest.raises(ImageDecodeError, match="nothere.mp4: no such file"):
+        read_video_gray(str(tmp_path / "nothere.mp4"))
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(b"not a video at all" * 10)
+    with pytest.raises(ImageDecodeError, match="junk.mp4: no frame decoded"):
+        read_video_gray(str(junk))

@@ -12,7 +12,7 @@ import pytest
 from vision.config import RegisterConfig
 from vision.detectors import available, create
 from vision.geometry import image_corners_px
-from vision.images import read_gray
+from vision.images import read_gray, read_video_gray
 from vision.register import detect_features, prepare, register_features, register_pair
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -219,16 +219,8 @@ def test_predicted_path_on_real_video_frames() -> None:
     from vision.config import TrackerConfig
     from vision.register import register_predicted, track_points
 
-    cap = cv2.VideoCapture(str(DATA / "maize_croprow_video" / "1.mp4"))
-    frames = []
-    while len(frames) < VIDEO_FRAMES:
-        ok, bgr = cap.read()
-        if not ok:
-            break
-        g = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
-        frames.append(cv2.resize(g, (640, round(g.shape[0] * 640 / g.shape[1])), interpolation=cv2.INTER_AREA))
-    cap.release()
-    assert len(frames) == VIDEO_FRAMES, "maize_croprow_video/1.mp4: fewer frames than expected (or no decoder)"
+    frames = read_video_gray(str(DATA / "maize_croprow_video" / "1.mp4"), width_px=640, max_frames=VIDEO_FRAMES)
+    assert len(frames) == VIDEO_FRAMES
     h, w = frames[0].shape
     tc = TrackerConfig()
     one = TrackerConfig(predict_refine_passes=0, predict_coarse_iterations=30)

@@ -192,9 +192,7 @@ class TrackerConfig:
         registration --sections sim --sim-modes keyframe --sim-seeds 0 1 2 3 4 5 6 7`` 10 iterations (against 30) left
         the frame-vs-keyframe roll error median / p95 / max at 0.00317 / 0.01051 / 0.0242 deg (30: 0.00327 / 0.01051 /
         0.0262; the same 30 with the MSAC seeds 1 and 2: 0.00312-0.00321 / 0.01065-0.01073 / 0.0206-0.0216), NIS mean
-        0.758 (0.765), and cut the tracker's CPU time per frame by ~5 %. On the real maize video (60 fps, every 3rd
-        frame, consecutive pairs from one prediction; see below) the first pass with 30 iterations succeeded on 26 of
-        91 pairs against 76 with 10.
+        0.758 (0.765), and cut the tracker's CPU time per frame by ~5 %.
     predict_refine_passes : full-resolution passes after the first one (``vision.register.register_predicted``'s
         ``refine_passes``; default 1, 0 to ``MAX_REFINE_PASSES``). Each warps the frame again with the model just
         fitted and tracks every point on the full resolution only, so that the tracked motion is sub-pixel.
@@ -208,9 +206,10 @@ class TrackerConfig:
         * ``fieldroll bench fusion --heldout``: the same goals met on every row, each error's mean over the rows
           within 0.001 deg (means) and 0.006 deg (maxima) of the default's, in both directions;
         * ``fieldroll replay`` of the 60 s bench log: 2.62-2.70 -> 2.33-2.42 s CPU (4 alternating runs);
-        * the real maize video (``maize_croprow_video/1.mp4``, forward-oblique, crops and blur; consecutive pairs,
-          one prediction for every setting): median inliers 71 -> 48 (60 fps) and 21 -> 10 (20 fps); through the
-          tracker at 60 fps, frames registered on the predicted path 166 -> 140 of 274, median inliers 78 -> 60.
+        * the real maize video, ``fieldroll bench registration --sections video`` (forward-oblique over crop rows,
+          crops out of the ground plane, blur; consecutive pairs, one prediction for both): pairs registered 250 ->
+          229 of 273 at 60 fps and 68 -> 20 of 91 at 20 fps, median inliers 74 -> 49 and 19 -> 0; the tracker at
+          60 fps: frames registered 238 -> 226 of 274, on the predicted path 170 -> 141, median inliers 86 -> 63.
         The simulator's textured plane is an easy case for the single pass; real texture is not, hence the default.
     predict_coarse_half : the predicted path's first (coarse) pass runs on half-resolution images and stops
         one pyramid level above the full resolution (``vision.register.register_predicted``'s ``coarse_half``),

@@ -84,6 +84,30 @@ def read_gray(path: str) -> np.ndarray:
     return img
 
 
+def read_video_gray(path: str, *, width_px: int = 0, max_frames: int = 0) -> list[np.ndarray]:
+    """Decode a video file (OpenCV's FFmpeg backend) into uint8 gray frames, resized to ``width_px`` wide with the
+    aspect kept (0: as recorded); at most ``max_frames`` (0: all). ``ImageDecodeError`` naming the file when it is
+    missing or yields no frame."""
+    if not os.path.isfile(path):
+        raise ImageDecodeError(f"{path}: {'is a folder, not a video' if os.path.isdir(path) else 'no such file'}")
+    cap = cv2.VideoCapture(str(path))
+    frames: list[np.ndarray] = []
+    try:
+        while not max_frames or len(frames) < max_frames:
+            ok, img = cap.read()
+            if not ok:
+                break
+            g = to_gray(img)
+            if width_px and g.shape[1] != width_px:
+                g = cv2.resize(g, (width_px, round(g.shape[0] * width_px / g.shape[1])), interpolation=cv2.INTER_AREA)
+            frames.append(g)
+    finally:
+        cap.release()
+    if not frames:
+        raise ImageDecodeError(f"{path}: no frame decoded (not a video, or no decoder for it)")
+    return frames
+
+
 IMPULSE_FRACTION = 0.002
 """``median_prefilter="auto"`` filters a frame when more than this fraction of its pixels are impulses."""
 IMPULSE_DN = 60

@@ -20,6 +20,9 @@ Sections (each re-runnable with one command; timing figures depend on the machin
    roll change between frame and keyframe, NIS of ``var_rad2``, accumulated false roll over 90 deg (and
    180 deg) of yaw, keyframe changes per minute, drift of the composed roll after each straight run and
    the tracker's CPU time per frame. ``--sections sim --sim-dir DIR`` caches the simulated logs.
+6. **Real video** (``maize_croprow_video/1.mp4``: 4.6 s at 60 fps, forward-oblique over maize rows; crops stand out
+   of the ground plane, motion blur; no truth): the robustness of the predicted path of every predicted tracker
+   configuration of section 5 (:func:`video_section`).
 
 Plots like the paper's Figures 6-8 (MAE and time against scale / noise / brightness) go to ``--out DIR``
 together with ``registration.json`` and ``registration.txt``.
@@ -57,6 +60,14 @@ SIM_MODES = {
     # predicted path without its full-resolution re-warp pass
 }
 """Tracker configurations compared by the simulator section (``TrackerConfig`` keyword arguments)."""
+SECTIONS = ("paper", "ratio", "graf", "speed", "sim", "video")
+VIDEO = DATA / "maize_croprow_video" / "1.mp4"
+VIDEO_STEPS = (1, 3)
+"""Frame steps of the video section's pairs: 60 and 20 fps."""
+VIDEO_HFOV_DEG = 70.0
+VIDEO_MOUNT_PITCH_DEG = 30.0
+"""Assumed intrinsics (horizontal field of view, square pixels, centred) and camera pitch of the maize video, whose
+calibration is unknown: they only position the expected ground normal and the sky mask of the tracker."""
 
 
 def default_images() -> list[Path]:
@@ -73,8 +84,8 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="ratio-test thresholds swept with the default detector (default 0.6 0.7 0.8 0.9; none: skip)")
     p.add_argument("--width", type=int, default=640, help="photos are resized to this width, px (default 640)")
     p.add_argument("--speed-runs", type=int, default=50, help="frames timed per detector in the speed section")
-    p.add_argument("--sections", nargs="+", default=["paper", "ratio", "graf", "speed", "sim"],
-                   choices=["paper", "ratio", "graf", "speed", "sim"], help="sections to run (default all)")
+    p.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=list(SECTIONS),
+                   help="sections to run (default all)")
     p.add_argument("--sim-seeds", nargs="+", type=int, default=[0, 1, 2, 3], help="simulator seeds (default 0-3)")
     p.add_argument("--sim-duration-s", type=float, default=60.0, help="length of each straight simulated run, s")
     p.add_argument("--sim-modes", nargs="+", choices=list(SIM_MODES), help="tracker configurations of the simulator "
@@ -437,6 +448,80 @@ def sim_section(out_dir: Path, seeds: list[int], duration_s: float, modes: list[
     return res
 
 
+def video_section(modes: list[str] | None = None) -> dict[str, Any]:
+    """The predicted path on real frames (:data:`VIDEO`, resized to 640 px wide). Without truth, robustness only:
+
+    * ``pairs``: consecutive pairs of every ``step``-th frame (:data:`VIDEO_STEPS`), each registered by
+      :func:`vision.register.register_predicted` with each mode's predicted-path settings from one prediction, the
+      previous pair's homography with the default settings (constant velocity, as the tracker predicts): pairs
+      registered, median inliers (0 for a failed pair), median CPU ms per pair;
+    * ``tracker``: :class:`vision.tracker.RollTracker` over every frame (60 fps) with the assumed intrinsics and
+      mount (:data:`VIDEO_HFOV_DEG`, :data:`VIDEO_MOUNT_PITCH_DEG`): frames registered, of them on the predicted
+      path, median inliers of the registered frames, keyframes.
+    """
+    import cv2
+
+    from fusion.conventions import R_CAMBODY_FROM_OPTICAL, rot_y
+    from vision.config import TrackerConfig
+    from vision.images import read_video_gray
+    from vision.register import register_predicted, track_points
+    from vision.tracker import RollTracker
+
+    cv2.setNumThreads(1)
+    names = [m for m in (modes or list(SIM_MODES)) if SIM_MODES[m].get("predict", True)
+             and SIM_MODES[m].get("mode", "keyframe") == "keyframe"]
+    cfgs = {m: TrackerConfig(**SIM_MODES[m]) for m in names}  # type: ignore[arg-type]
+    base = TrackerConfig()
+    frames = read_video_gray(str(VIDEO), width_px=640)
+    h, w = frames[0].shape
+    res: dict[str, Any] = {"video": str(VIDEO), "frames": len(frames), "size_px": [w, h], "pairs": {}, "tracker": {}}
+
+    def predicted(cfg: Any, pts: np.ndarray, a: np.ndarray, b: np.ndarray, H: np.ndarray) -> Any:
+        return register_predicted(pts, a, b, H, (w, h), (w, h), config=cfg.register, max_points=cfg.predict_max_points,
+                                  max_level=cfg.predict_levels, max_shift_px=cfg.predict_max_shift_px,
+                                  coarse_iterations=cfg.predict_coarse_iterations,
+                                  refine_passes=cfg.predict_refine_passes)
+
+    for step in VIDEO_STEPS:
+        seq = frames[::step]
+        H_pred = np.eye(3)
+        inl: dict[str, list[int]] = {m: [] for m in names}
+        cpu: dict[str, list[float]] = {m: [] for m in names}
+        for a, b in zip(seq[:-1], seq[1:], strict=True):
+            pts = track_points(a, max_points=base.predict_max_points)
+            got = {}
+            for m, cfg in cfgs.items():
+                c0 = time.process_time()
+                got[m] = r = predicted(cfg, pts, a, b, H_pred)
+                cpu[m].append(1e3 * (time.process_time() - c0))
+                inl[m].append(r.inliers if r.ok else 0)
+            ref = got["keyframe"] if "keyframe" in got else predicted(base, pts, a, b, H_pred)  # the default's result
+            if ref.ok:
+                H_pred = ref.H_b_from_a
+        res["pairs"][f"step{step}"] = {
+            "fps": 60.0 / step, "pairs": len(seq) - 1,
+            "modes": {m: {"registered": int(np.count_nonzero(inl[m])), "inliers_median": float(np.median(inl[m])),
+                          "cpu_ms_median": float(np.median(cpu[m]))} for m in names}}
+    f_px = w / (2.0 * math.tan(math.radians(VIDEO_HFOV_DEG) / 2.0))
+    K = np.array([[f_px, 0.0, (w - 1) / 2.0], [0.0, f_px, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+    R_bo = rot_y(math.radians(VIDEO_MOUNT_PITCH_DEG)) @ R_CAMBODY_FROM_OPTICAL
+    for m, cfg in cfgs.items():
+        tr = RollTracker(cfg, K=K, D=None, image_size=(w, h), R_base_from_optical=R_bo)
+        ok = pred = 0
+        inliers, kfs = [], set()
+        for i, g in enumerate(frames):
+            meas = tr.feed(int(round(i * 1e9 / 60.0)), g)
+            kfs.add(meas.keyframe_id)
+            if meas.ok and meas.inliers > 0:  # registered against a keyframe (not the first frame, which is one)
+                ok += 1
+                pred += meas.extra.get("path") == 1.0
+                inliers.append(meas.inliers)
+        res["tracker"][m] = {"frames": len(frames), "registered": ok, "predicted": pred,
+                             "inliers_median": float(np.median(inliers)) if inliers else math.nan,
+                             "keyframes": len(kfs)}
+    return res
+
+
 # ---------------------------------------------------------------------------------------------- output
 def _table(results: dict[str, Any]) -> str:
     lines = []
@@ -500,6 +585,20 @@ def _table(results: dict[str, Any]) -> str:
                 lines.append(f"      turn seed {t['seed']}: accumulated false roll "
                              f"{t['false_roll_90deg_deg']:+.3f} deg over 90 deg of yaw, "
                              f"{t['false_roll_180deg_deg']:+.3f} deg over 180 deg ({t['failures']} failed frames)")
+    vid = results.get("video", {})
+    if vid:
+        lines.append("")
+        lines.append(f"Real video ({Path(vid['video']).name}, {vid['frames']} frames at 60 fps, {vid['size_px'][0]}x"
+                     f"{vid['size_px'][1]}; no truth): predicted path on consecutive pairs from one prediction, "
+                     "registered pairs / median inliers / CPU ms per pair")
+        for pr in vid["pairs"].values():
+            cells = "   ".join(f"{m} {r['registered']}/{pr['pairs']} {r['inliers_median']:.0f} {r['cpu_ms_median']:.2f}"
+                               for m, r in pr["modes"].items())
+            lines.append(f"  {pr['fps']:4.0f} fps: {cells}")
+        for m, r in vid["tracker"].items():
+            lines.append(f"  tracker {m}: {r['registered']}/{r['frames']} frames registered against a keyframe, "
+                         f"{r['predicted']} on the predicted path, median inliers {r['inliers_median']:.0f}, "
+                         f"{r['keyframes']} keyframes")
     sp = results.get("speed", {})
     if sp:
         lines.append("")
@@ -616,6 +715,8 @@ def run(args: argparse.Namespace) -> int:
             sim_dir = Path(tempfile.mkdtemp(prefix="fieldroll_sim_"))
         sim_dir.mkdir(parents=True, exist_ok=True)
         results["sim"] = sim_section(sim_dir, list(args.sim_seeds), args.sim_duration_s, args.sim_modes)
+    if "video" in args.sections:
+        results["video"] = video_section(args.sim_modes)
     results["wall_s"] = time.perf_counter() - t0
     table = _table(results)
     if args.out:

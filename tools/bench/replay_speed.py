@@ -52,7 +52,7 @@ def bare_opencv_loop(path: str) -> dict[str, Any]:
             "wall_s": time.perf_counter() - w0}
 
 
-def replay_parts(path: str, repeats: int = 3) -> dict[str, float]:
+def replay_parts(path: str, cfg: Any = None, repeats: int = 3) -> dict[str, float]:
     """CPU time (best of ``repeats``) of each part of a replay of ``path``, measured on its own in this (warm)
     process: reading and decoding the input records, the raw copy of the input (a separate pass here; the replay
     copies while it reads), the two IMU estimators (imu and fused, every IMU sample and the odometry, with the log's
@@ -67,7 +67,7 @@ def replay_parts(path: str, repeats: int = 3) -> dict[str, float]:
     from logs.writer import LogWriter
     from tools import replay as rp
 
-    cfg = rp.ReplayConfig()
+    cfg = cfg if cfg is not None else rp.ReplayConfig()
     tp = c.InputTopics()
     wanted = {tp.imu, tp.image_compressed, tp.image_raw, tp.camera_info, tp.tf_static, tp.odom}
     scratch = path.replace(".mcap", ".parts.mcap")
@@ -129,6 +129,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workdir", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "fieldroll-bench"),
                    help="where the simulated log is cached")
     p.add_argument("--duration-s", type=float, default=60.0, help="simulated log length, s")
+    p.add_argument("--config", metavar="FILE.toml", help="replay configuration for every replay of the bench (default: "
+                   "the defaults), e.g. the tracker's speed setting [tracker] predict_refine_passes = 0")
     p.add_argument("--warm", action="store_true", help="also time a second replay in the same process")
     p.add_argument("--parts", action="store_true", help="also time the parts of a replay one by one (warm process)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -139,23 +141,25 @@ def run(args: argparse.Namespace) -> int:
 
     from tools.bench.fusion import CASES, ensure_sim
     from tools.common import print_json
-    from tools.replay import replay
+    from tools.config_io import load_config
+    from tools.replay import ReplayConfig, replay
 
+    cfg = load_config(args.config, ReplayConfig) if args.config else ReplayConfig()  # before any work: a bad file fails
     cv2.setNumThreads(1)
     os.makedirs(args.workdir, exist_ok=True)
     p = ensure_sim(args.workdir, CASES[0], args.duration_s)
     out = p.replace(".mcap", ".speed.mcap")
     c0, w0 = time.process_time(), time.perf_counter()
-    summ = replay(p, out, force=True)
+    summ = replay(p, out, cfg, force=True)
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     bare = bare_opencv_loop(p)
     warm = None
     if args.warm:
         c1 = time.process_time()
-        replay(p, out, force=True)
+        replay(p, out, cfg, force=True)
         warm = time.process_time() - c1
-    parts = replay_parts(p) if args.parts else None
-    res = {"log": p, "duration_s": summ["duration_s"], "images": summ["images"],
+    parts = replay_parts(p, cfg) if args.parts else None
+    res = {"log": p, "config": args.config, "duration_s": summ["duration_s"], "images": summ["images"],
            "replay_cpu_s": cpu, "replay_wall_s": wall, "replay_realtime_factor_cpu": summ["duration_s"] / cpu,
            "replay_realtime_factor_wall": summ["duration_s"] / wall,
            "replay_vision_mean_s_per_frame": summ["vision_wall_s_mean"],
