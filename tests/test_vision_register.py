@@ -229,7 +229,7 @@ def test_predicted_path_on_real_video_frames() -> None:
         return register_predicted(pts, a, b, H, (w, h), (w, h), config=cfg.register, max_points=cfg.predict_max_points,
                                   max_level=cfg.predict_levels, max_shift_px=cfg.predict_max_shift_px,
                                   coarse_iterations=cfg.predict_coarse_iterations,
-                                  refine_passes=cfg.predict_refine_passes)
+                                  refine_passes=cfg.predict_refine_passes, coarse_half=cfg.predict_coarse_half)
 
     H_pred = np.eye(3)
     inliers, inliers_one = [], []

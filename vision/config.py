@@ -214,12 +214,15 @@ class TrackerConfig:
     predict_coarse_half : the predicted path's first (coarse) pass runs on half-resolution images and stops
         one pyramid level above the full resolution (``vision.register.register_predicted``'s ``coarse_half``),
         so only the second pass iterates on the full resolution; needs ``predict_refine_passes`` >= 1.
-        Default False: it cut the tracker's CPU time
-        per frame by 18 % (median 4.80 -> 3.93 ms, ``fieldroll bench registration --sections sim
-        --sim-modes keyframe``) but made it less accurate (frame-vs-keyframe roll error p95 0.0113 -> 0.0116
-        deg, max 0.022 -> 0.030 deg, NIS mean 0.84 -> 0.98, mean |drift| over 60 s 0.034 -> 0.066 deg; 4 seeds;
-        measured with the former defaults ``predict_levels`` 2 and 30 coarse iterations, not re-measured since):
-        the full-resolution warp-track-refit is what sets the accuracy, and it then runs once instead of twice.
+        Default False. First measured with the former defaults ``predict_levels`` 2 and 30 coarse iterations (4
+        seeds): tracker CPU per frame -18 % (median 4.80 -> 3.93 ms), frame-vs-keyframe roll error p95 0.0113 ->
+        0.0116 deg, max 0.022 -> 0.030 deg, NIS mean 0.84 -> 0.98, mean |drift| over 60 s 0.034 -> 0.066 deg.
+        Re-measured with the present defaults (``fieldroll bench registration --sections sim video --sim-modes keyframe
+        keyframe-half --sim-seeds 0 1 2 3 4 5 6 7``): simulator CPU per frame 3.58 -> 2.99 ms, error median / p95 /
+        max 0.0030 / 0.0104 / 0.0224 -> 0.0035 / 0.0122 / 0.0262 deg, NIS mean 0.74 -> 0.99, mean |drift| 0.049 ->
+        0.031 deg; real maize video pairs registered 250 -> 260 of 273 (60 fps) and 68 -> 80 of 91 (20 fps) at the
+        same median inliers, but through the tracker at 60 fps 238 -> 212 of 274 frames registered, 170 -> 148 on
+        the predicted path, median inliers 86 -> 67. Not a clear gain, so not the default.
     """
 
     register: RegisterConfig = field(default_factory=RegisterConfig)

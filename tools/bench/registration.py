@@ -58,6 +58,7 @@ SIM_MODES = {
     "paper": {"mode": "paper"},
     "keyframe-1pass": {"predict_refine_passes": 0, "predict_coarse_iterations": 30},  # the speed setting: the
     # predicted path without its full-resolution re-warp pass
+    "keyframe-half": {"predict_coarse_half": True},  # the first (coarse) pass on half-resolution images
 }
 """Tracker configurations compared by the simulator section (``TrackerConfig`` keyword arguments)."""
 SECTIONS = ("paper", "ratio", "graf", "speed", "sim", "video")
@@ -89,8 +90,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim-seeds", nargs="+", type=int, default=[0, 1, 2, 3], help="simulator seeds (default 0-3)")
     p.add_argument("--sim-duration-s", type=float, default=60.0, help="length of each straight simulated run, s")
     p.add_argument("--sim-modes", nargs="+", choices=list(SIM_MODES), help="tracker configurations of the simulator "
-                   "section (default all: keyframe = predicted tracking, keyframe-1pass = it without its "
-                   "full-resolution re-warp pass, keyframe-global = the first tracker, paper)")
+                   "and video sections (default all: keyframe = predicted tracking, keyframe-1pass = it without its "
+                   "full-resolution re-warp pass, keyframe-half = its first pass on half resolution, "
+                   "keyframe-global = the first tracker, paper)")
     p.add_argument("--sim-dir", metavar="DIR", help="where simulated logs are cached (default OUT/sim or a temp dir)")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise and crop offsets (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -480,7 +482,7 @@ def video_section(modes: list[str] | None = None) -> dict[str, Any]:
         return register_predicted(pts, a, b, H, (w, h), (w, h), config=cfg.register, max_points=cfg.predict_max_points,
                                   max_level=cfg.predict_levels, max_shift_px=cfg.predict_max_shift_px,
                                   coarse_iterations=cfg.predict_coarse_iterations,
-                                  refine_passes=cfg.predict_refine_passes)
+                                  refine_passes=cfg.predict_refine_passes, coarse_half=cfg.predict_coarse_half)
 
     for step in VIDEO_STEPS:
         seq = frames[::step]
