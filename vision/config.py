@@ -205,7 +205,8 @@ class TrackerConfig:
           -> 31.5 per minute (with 10 iterations: 2.76 ms, 0.0037 / 0.0125 / 0.0296 deg);
         * ``fieldroll bench fusion --heldout``: the same goals met on every row, each error's mean over the rows
           within 0.001 deg (means) and 0.006 deg (maxima) of the default's, in both directions;
-        * ``fieldroll replay`` of the 60 s bench log: 2.62-2.70 -> 2.33-2.42 s CPU (4 alternating runs);
+        * ``fieldroll bench replay-speed --warm [--config FILE.toml]``, 3 alternating runs each: replay 2.56-2.62 ->
+          2.27-2.55 s CPU, against the bare loop 1.32-1.39x -> 1.09-1.33x;
         * the real maize video, ``fieldroll bench registration --sections video`` (forward-oblique over crop rows,
           crops out of the ground plane, blur; consecutive pairs, one prediction for both): pairs registered 250 ->
           229 of 273 at 60 fps and 68 -> 20 of 91 at 20 fps, median inliers 74 -> 49 and 19 -> 0; the tracker at
