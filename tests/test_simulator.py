@@ -445,3 +445,35 @@ def test_missing_texture_is_one_line_naming_the_file(tmp_path: Path, capfd: pyte
     err = capfd.readouterr().err.strip().splitlines()
     assert err == [f"fieldroll: error: texture {tmp_path / 'none.jpg'}: no such file"]
     assert not out.exists()
+
+
+CANOPY_INLIER_DROP = 0.15  # measured: predicted-path inlier fraction 0.81 flat, 0.51 under a 0.4 m canopy
+
+
+def test_crop_canopy_breaks_the_single_ground_plane() -> None:
+    """``canopy_height_m``: a leaf layer above the ground over the rows hides part of it, and the two planes move
+    differently between frames, so one homography explains a smaller share of the tracked points (as on the real
+    maize video), while the flat field stays one plane."""
+    from vision.register import register_pair, register_predicted, track_points
+
+    flat = sim.SimConfig(speed_kmh=7.2)
+    canopy = dataclasses.replace(flat, canopy_height_m=0.4)
+    traj, tex = sim.Trajectory(flat), sim.texture_for(flat)
+    frac = {}
+    for cfg in (flat, canopy):
+        a, b = (cv2.cvtColor(sim._render_exposure(cfg, traj, tex, t, traj.sample([t]), 0), cv2.COLOR_BGR2GRAY)
+                for t in (2.0, 2.2))  # one frame period apart at 5 Hz
+        if cfg is canopy:
+            below = np.abs(a.astype(int) - cv2.cvtColor(sim._render_exposure(flat, traj, tex, 2.0, traj.sample([2.0]),
+                                                                              0), cv2.COLOR_BGR2GRAY).astype(int)) > 8
+            assert 0.2 < below[240:].mean() < 0.6  # the leaves cover part of the near field (cover 0.45 of the rows)
+        g = register_pair(a, b)
+        assert g.ok, g.reason
+        r = register_predicted(track_points(a, max_points=300), a, b, g.H_b_from_a, (640, 480), (640, 480))
+        assert r.ok, r.reason
+        frac[cfg.canopy_height_m] = r.inliers / r.matches
+    assert frac[0.4] < frac[0.0] - CANOPY_INLIER_DROP
+    with pytest.raises(ValueError, match="canopy_height_m"):
+        sim.SimConfig(canopy_height_m=1.2)  # less than 0.5 m below the 1.5 m camera
+    with pytest.raises(ValueError, match="canopy_cover"):
+        sim.SimConfig(canopy_height_m=0.4, canopy_cover=0.0)

@@ -64,6 +64,11 @@ def nonnegative_int(text: str) -> int:
     return int(_number_option(text, int, lambda v: v >= 0, ">= 0"))
 
 
+def nonnegative_float(text: str) -> float:
+    """An argparse ``type``: a finite number >= 0."""
+    return float(_number_option(text, float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"))
+
+
 def positive_float(text: str) -> float:
     """An argparse ``type``: a finite number > 0."""
     return float(_number_option(text, float, lambda v: math.isfinite(v) and v > 0, "a finite number > 0"))

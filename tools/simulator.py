@@ -109,6 +109,11 @@ class SimConfig:
         ``textures`` (empty: the embedded procedural soil/crop-row texture, generated from ``texture_seed``
         (0), independent of ``seed`` so that every run shares one field) or image files tiled over the ground
         at ``texture_m_per_px`` (0.002 m per texture pixel).
+        ``canopy_height_m`` (0: a flat field) > 0 adds a crop canopy: a leaf layer ``canopy_height_m`` above the
+        ground over the rows (the procedural rows' positions, 0.75 m apart), covering ``canopy_cover`` (0.45) of
+        the row spacing with ragged edges and gaps, that hides the ground below it. Two planes at different
+        depths move differently in the image, so no single homography fits a frame pair, as over real crops
+        (the maize video keeps a median of 74 of 300 tracked corners as inliers on consecutive frames).
     IMU (MEMS, in the IMU frame; ``imu_error_scale`` 1.0 scales every error, 0 gives an ideal IMU)
         ``imu_hz`` (200; 100..400); gyro: initial bias of magnitude uniform in ``gyro_bias_min_deg_s``..
         ``gyro_bias_max_deg_s`` (0.2..0.5) per axis with random sign, bias random walk
@@ -197,6 +202,8 @@ class SimConfig:
     textures: tuple[str, ...] = ()
     texture_seed: int = 0
     texture_m_per_px: float = 0.002
+    canopy_height_m: float = 0.0
+    canopy_cover: float = 0.45
     # IMU
     imu_hz: float = 200.0
     imu_error_scale: float = 1.0
@@ -259,6 +266,9 @@ class SimConfig:
         need(self.focal_px > 0, "focal_px", "must be > 0")
         need(1 <= self.jpeg_quality <= 100, "jpeg_quality", "must be within 1..100")
         need(self.texture_m_per_px > 0, "texture_m_per_px", "must be > 0")
+        need(0 <= self.canopy_height_m <= self.camera_height_m - 0.5, "canopy_height_m",
+             "must be >= 0 and at least 0.5 m below the camera (camera_height_m)")
+        need(0 < self.canopy_cover <= 1, "canopy_cover", "must be within (0, 1] of the row spacing")
         need(0 <= self.camera_delay_min_s <= self.camera_delay_max_s, "camera_delay_max_s",
              "need 0 <= min <= max")
         need(self.imu_delay_s >= 0 and self.imu_delay_jitter_s >= 0, "imu_delay_s", "delays must be >= 0")
@@ -719,6 +729,42 @@ def procedural_texture(seed: int = 0, *, width_px: int = 4096, height_px: int = 
 @lru_cache(maxsize=4)
 def _cached_procedural(seed: int) -> GroundTexture:
     return procedural_texture(seed)
+
+
+CANOPY_ROW_SPACING_M = 0.75
+"""Row spacing of the canopy: the procedural texture's (:func:`procedural_texture`'s default)."""
+
+
+def canopy_textures(seed: int = 0, *, cover: float = 0.45, width_px: int = 2048, height_px: int = 1024,
+                    size_y_m: float = 9.0) -> tuple[GroundTexture, GroundTexture]:
+    """``(leaves, mask)`` of the crop canopy (``SimConfig.canopy_height_m``): a leafy green texture and its
+    coverage (255 = leaf, 0 = gap), both tiling like :func:`procedural_texture` with rows at
+    ``Y = (k + 0.5) * CANOPY_ROW_SPACING_M``. Each row covers ``cover`` of the spacing; its edge is ragged (leaf
+    noise of 5-30 cm) and it has gaps between plants (a smooth along-row modulation)."""
+    import cv2
+
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, _STREAM_TEXTURE, 7]))
+    h, w = int(height_px), int(width_px)
+    m = size_y_m / h
+    y_m = (np.arange(h, dtype=np.float32) * np.float32(m))[:, None]
+    dist = np.abs(np.mod(y_m / CANOPY_ROW_SPACING_M, 1.0) - 0.5) * CANOPY_ROW_SPACING_M  # m from the row centre
+    ragged = _periodic_noise(rng, (h, w), 0.3 / m, 0.05 / m, beta=0.5)
+    plants = _smooth_periodic_noise(rng, (h, w), 0.5 / m, 0.2 / m, 1.0, 4)
+    half = np.float32(0.5 * cover * CANOPY_ROW_SPACING_M) * (1.0 + np.float32(0.25) * ragged + np.float32(0.2) * plants)
+    mask = np.where(dist < half, np.uint8(255), np.uint8(0))
+    veins = _periodic_noise(rng, (h, w), 0.06 / m, 0.004 / m, beta=0.7)
+    shade = _periodic_noise(rng, (h, w), 0.25 / m, 0.03 / m, beta=1.0)
+    lum = np.clip(0.55 + 0.18 * veins + 0.15 * shade, 0.05, 1.0)
+    leaves = np.stack([60.0 * lum, 150.0 * lum, 70.0 * lum], axis=-1)  # BGR leaf green
+    leaves = np.clip(_wrapped_blur(leaves.astype(np.float32), 0.6) + 0.5, 0, 255).astype(np.uint8)
+    mask3 = cv2.merge([mask, mask, mask])
+    return (make_texture(leaves, m, name=f"canopy(seed={seed})"),
+            make_texture(mask3, m, name=f"canopy-mask(seed={seed}, cover={cover:g})"))
+
+
+@lru_cache(maxsize=2)
+def _cached_canopy(seed: int, cover: float) -> tuple[GroundTexture, GroundTexture]:
+    return canopy_textures(seed, cover=cover)
 
 
 @lru_cache(maxsize=4)
@@ -1382,11 +1428,27 @@ def _render_exposure(cfg: SimConfig, traj: Trajectory, texture: GroundTexture, t
     for j in range(len(ts)):
         jj = i if kin is kcam else j
         R_wb = kin.R_world_from_body[jj]
-        img = render_ground_view(texture, K, R_wb @ R_bo, kin.p_base_world_m[jj] + R_wb @ p_cb, cfg.width_px,
-                                 cfg.height_px, haze_m=cfg.haze_m)
+        R_wc, p_wc = R_wb @ R_bo, kin.p_base_world_m[jj] + R_wb @ p_cb
+        img = render_ground_view(texture, K, R_wc, p_wc, cfg.width_px, cfg.height_px, haze_m=cfg.haze_m)
+        if cfg.canopy_height_m > 0:
+            img = _with_canopy(cfg, img, K, R_wc, p_wc)
         acc = img.astype(np.float32) if acc is None else acc + img
     assert acc is not None
     return np.clip(acc / len(ts) + 0.5, 0, 255).astype(np.uint8) if len(ts) > 1 else img
+
+
+def _with_canopy(cfg: SimConfig, ground_img: np.ndarray, K: np.ndarray, R_wc: np.ndarray,
+                 p_wc: np.ndarray) -> np.ndarray:
+    """``ground_img`` with the canopy layer (``cfg.canopy_height_m`` above the ground) in front of it: the leaf
+    plane rendered as a ground ``canopy_height_m`` nearer to the camera, blended by its coverage mask (the mask
+    rendered the same way, so that its edges are anti-aliased like the texture)."""
+    leaves, mask = _cached_canopy(int(cfg.texture_seed), float(cfg.canopy_cover))
+    p_c = np.asarray(p_wc, dtype=float) - np.array([0.0, 0.0, cfg.canopy_height_m])  # camera above the leaf plane
+    top = render_ground_view(leaves, K, R_wc, p_c, cfg.width_px, cfg.height_px, haze_m=cfg.haze_m)
+    alpha = render_ground_view(mask, K, R_wc, p_c, cfg.width_px, cfg.height_px, haze_m=1e12, sky=False)
+    a = alpha[..., :1].astype(np.float32) * np.float32(1.0 / 255.0)
+    out = ground_img.astype(np.float32) * (1.0 - a) + top.astype(np.float32) * a
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
 
 def _write_truth_csv(path: str, t_ns: np.ndarray, kin: Kinematics) -> None:

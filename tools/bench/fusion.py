@@ -57,8 +57,14 @@ accelerometer window sigma model (``AccelUpdate.sigma_rad``, ``norm_weight_per_m
 
 
 def sim_path(workdir: str, case: dict[str, Any], duration_s: float) -> str:
+    canopy = f"_canopy{case['canopy_height_m']:g}m" if case.get("canopy_height_m", 0.0) > 0 else ""
     return os.path.join(workdir, f"sim_seed{case['seed']}_vib{case['vibration']}_cam{case['camera_hz']}_"
-                                 f"turn{int(case['headland_turn'])}_{duration_s:g}s.mcap")
+                                 f"turn{int(case['headland_turn'])}_{duration_s:g}s{canopy}.mcap")
+
+
+def with_canopy(cases: list[dict[str, Any]], canopy_height_m: float) -> list[dict[str, Any]]:
+    """The cases under a crop canopy ``canopy_height_m`` high (``SimConfig.canopy_height_m``; 0: as they are)."""
+    return [dict(c, canopy_height_m=canopy_height_m) for c in cases] if canopy_height_m > 0 else list(cases)
 
 
 def ensure_sim(workdir: str, case: dict[str, Any], duration_s: float) -> str:
@@ -71,7 +77,7 @@ def ensure_sim(workdir: str, case: dict[str, Any], duration_s: float) -> str:
     return p
 
 
-def calibrated_config(case: dict[str, Any], duration_s: float) -> Any:
+def calibrated_config(case: dict[str, Any], duration_s: float, base: Any = None) -> Any:
     """Replay configuration with the simulated accelerometer bias subtracted (what a two-position
     calibration of the machine would give): separates the estimator from an unobservable sensor error."""
     import dataclasses
@@ -84,7 +90,7 @@ def calibrated_config(case: dict[str, Any], duration_s: float) -> Any:
     sc = SimConfig(duration_s=duration_s, **case)
     err = draw_imu_errors(sc, int(duration_s * sc.imu_hz))
     b = np.asarray(err.accel_bias_m_s2, dtype=float).reshape(-1, 3).mean(axis=0)
-    rc = ReplayConfig()
+    rc = ReplayConfig() if base is None else base
     imu = dataclasses.replace(rc.estimator.imu, accel_bias_m_s2=tuple(float(v) for v in b))
     return dataclasses.replace(rc, estimator=dataclasses.replace(rc.estimator, imu=imu)), b
 
@@ -93,7 +99,7 @@ def calibration_log_path(workdir: str, case: dict[str, Any], duration_s: float) 
     return sim_path(workdir, case, duration_s).replace(".mcap", ".calibration.mcap")
 
 
-def procedure_config(workdir: str, case: dict[str, Any], duration_s: float) -> tuple[Any, Any, str]:
+def procedure_config(workdir: str, case: dict[str, Any], duration_s: float, base: Any = None) -> tuple[Any, Any, str]:
     """Replay configuration from the installation procedure: the simulated two-position calibration log of the
     case's IMU (``fieldroll simulate --calibration``, cached) run through ``fieldroll calibrate``'s estimator.
     No truth is used: the bias comes from the calibration log's IMU samples alone."""
@@ -109,7 +115,7 @@ def procedure_config(workdir: str, case: dict[str, Any], duration_s: float) -> t
     if not os.path.exists(cal_path):
         simulate_calibration(SimConfig(duration_s=duration_s, **case), cal_path, force=True)
     cal = calibrate_log(cal_path)
-    rc = ReplayConfig()
+    rc = ReplayConfig() if base is None else base
     imu = dataclasses.replace(rc.estimator.imu, accel_bias_m_s2=cal.accel_bias_m_s2)
     return (dataclasses.replace(rc, estimator=dataclasses.replace(rc.estimator, imu=imu)),
             np.asarray(cal.accel_bias_m_s2), cal_path)
@@ -125,12 +131,13 @@ CALIBRATIONS = {
 
 
 def accuracy(workdir: str, duration_s: float, cases: list[dict[str, Any]], *, calibrated: bool = False,
-             calibration: str | None = None, levelled: bool = False) -> list[dict[str, Any]]:
+             calibration: str | None = None, levelled: bool = False, base: Any = None) -> list[dict[str, Any]]:
     """Replay + evaluate each case. ``calibration``: ``none`` (default), ``procedure`` (bias from the simulated
     calibration log, see :func:`procedure_config`) or ``oracle`` (the simulator's true bias; ``calibrated=True``
     is the same, kept for callers of the old signature). Goals are judged on ``none`` and ``procedure`` rows;
     an ``oracle`` row's goals are None. ``levelled``: also the offline vision/smoothed estimators with the chain
-    re-levelled against the accelerometer (:func:`offline_levelled`, columns ``*_levelled_*``)."""
+    re-levelled against the accelerometer (:func:`offline_levelled`, columns ``*_levelled_*``). ``base``: the replay
+    configuration the calibrations start from (default ``ReplayConfig()``)."""
     from tools.evaluate import evaluate_log
     from tools.replay import ReplayConfig, replay
 
@@ -144,11 +151,11 @@ def accuracy(workdir: str, duration_s: float, cases: list[dict[str, Any]], *, ca
         out = p.replace(".mcap", suffix)
         cal_log = None
         if mode == "oracle":
-            cfg, bias = calibrated_config(case, duration_s)
+            cfg, bias = calibrated_config(case, duration_s, base)
         elif mode == "procedure":
-            cfg, bias, cal_log = procedure_config(workdir, case, duration_s)
+            cfg, bias, cal_log = procedure_config(workdir, case, duration_s, base)
         else:
-            cfg, bias = ReplayConfig(), None
+            cfg, bias = (ReplayConfig() if base is None else base), None
         summ = replay(p, out, cfg, force=True)
         ev = evaluate_log(out, points=True)
         fl = ev.get("floor", {})
@@ -519,6 +526,8 @@ def throughput(n_samples: int = 60_000, imu_hz: float = 200.0) -> dict[str, Any]
 
 
 def configure(p: argparse.ArgumentParser) -> None:
+    from tools.common import nonnegative_float
+
     p.add_argument("--workdir", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "fieldroll-bench"),
                    help="where simulated logs are cached (default $TMPDIR/fieldroll-bench)")
     p.add_argument("--duration-s", type=float, default=60.0, help="length of each simulated log, s")
@@ -536,6 +545,11 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--first-output", action="store_true",
                    help="only the first output's (end of the start-up levelling) roll error on the default and "
                         "held-out logs, split into the vibration angle, the gyro bias's part and the rest")
+    p.add_argument("--config", metavar="FILE.toml", help="replay configuration of the accuracy rows (default: the "
+                   "defaults; the calibrations replace only its accelerometer bias), e.g. a tracker setting")
+    p.add_argument("--canopy-height-m", type=nonnegative_float, default=0.0, metavar="M",
+                   help="the accuracy rows' logs under a crop canopy this high (SimConfig.canopy_height_m; default 0: "
+                        "a flat field); the goals stay those of the flat field, the delay row stays flat")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -568,20 +582,29 @@ def run(args: argparse.Namespace) -> int:
                   f"{row['gyro_bias_part_deg']:+.3f}, rest {row['rest_deg']:+.3f}; fused first output "
                   f"{row['fused_error_deg']:+.3f} (plain-mean levelling {row['fused_error_boxcar_deg']:+.3f})")
         return 0
-    res: dict[str, Any] = {"note": "timings are CPU time of this process; the machine may be shared"}
+    cases, heldout = with_canopy(CASES[: args.cases], args.canopy_height_m), with_canopy(HELDOUT_CASES,
+                                                                                          args.canopy_height_m)
+    base = None
+    if args.config:
+        from tools.config_io import load_config
+        from tools.replay import ReplayConfig
+
+        base = load_config(args.config, ReplayConfig)
+    res: dict[str, Any] = {"note": "timings are CPU time of this process; the machine may be shared",
+                           "canopy_height_m": args.canopy_height_m, "config": args.config}
     res["throughput"] = [throughput(imu_hz=200.0), throughput(imu_hz=400.0)]
     if not args.skip_accuracy:
-        res["accuracy"] = accuracy(args.workdir, args.duration_s, CASES[: args.cases], levelled=True)
-        res["accuracy_two_position_calibration"] = accuracy(args.workdir, args.duration_s, CASES[: args.cases],
-                                                            calibration="procedure", levelled=True)
+        res["accuracy"] = accuracy(args.workdir, args.duration_s, cases, levelled=True, base=base)
+        res["accuracy_two_position_calibration"] = accuracy(args.workdir, args.duration_s, cases,
+                                                            calibration="procedure", levelled=True, base=base)
         if not args.no_oracle:
-            res["accuracy_accel_calibrated"] = accuracy(args.workdir, args.duration_s, CASES[: args.cases],
-                                                        calibration="oracle")
+            res["accuracy_accel_calibrated"] = accuracy(args.workdir, args.duration_s, cases, calibration="oracle",
+                                                        base=base)
         res["delay"] = delay_gain(args.workdir, args.duration_s)
     if args.heldout:
-        res["heldout_accuracy"] = accuracy(args.workdir, args.duration_s, HELDOUT_CASES)
-        res["heldout_accuracy_two_position_calibration"] = accuracy(args.workdir, args.duration_s, HELDOUT_CASES,
-                                                                    calibration="procedure")
+        res["heldout_accuracy"] = accuracy(args.workdir, args.duration_s, heldout, base=base)
+        res["heldout_accuracy_two_position_calibration"] = accuracy(args.workdir, args.duration_s, heldout,
+                                                                    calibration="procedure", base=base)
     if args.json:
         print_json(res)
         return 0

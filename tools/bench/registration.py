@@ -19,7 +19,8 @@ Sections (each re-runnable with one command; timing figures depend on the machin
    on straight runs (seeds 0-3, 60 s) and on runs with the 180 deg headland turn: median error of the
    roll change between frame and keyframe, NIS of ``var_rad2``, accumulated false roll over 90 deg (and
    180 deg) of yaw, keyframe changes per minute, drift of the composed roll after each straight run and
-   the tracker's CPU time per frame. ``--sections sim --sim-dir DIR`` caches the simulated logs.
+   the tracker's CPU time per frame. ``--sections sim --sim-dir DIR`` caches the simulated logs;
+   ``--sim-canopy-height-m`` runs them under a crop canopy (``SimConfig.canopy_height_m``).
 6. **Real video** (``maize_croprow_video/1.mp4``: 4.6 s at 60 fps, forward-oblique over maize rows; crops stand out
    of the ground plane, motion blur; no truth): the robustness of the predicted path of every predicted tracker
    configuration of section 5 (:func:`video_section`).
@@ -59,6 +60,7 @@ SIM_MODES = {
     "keyframe-1pass": {"predict_refine_passes": 0, "predict_coarse_iterations": 30},  # the speed setting: the
     # predicted path without its full-resolution re-warp pass
     "keyframe-half": {"predict_coarse_half": True},  # the first (coarse) pass on half-resolution images
+    "keyframe-keep60": {"min_inliers_keep": 60},  # keyframes kept down to 60 inliers (e.g. under a crop canopy)
 }
 """Tracker configurations compared by the simulator section (``TrackerConfig`` keyword arguments)."""
 SECTIONS = ("paper", "ratio", "graf", "speed", "sim", "video")
@@ -78,6 +80,8 @@ def default_images() -> list[Path]:
 
 
 def configure(p: argparse.ArgumentParser) -> None:
+    from tools.common import nonnegative_float
+
     p.add_argument("--images", nargs="+", metavar="IMG", help="field photos (default: maize stills + carrot images)")
     p.add_argument("--runs", type=int, default=100, help="runs per condition (default 100)")
     p.add_argument("--detectors", nargs="+", help="detectors to compare (default: every registered one)")
@@ -92,7 +96,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim-modes", nargs="+", choices=list(SIM_MODES), help="tracker configurations of the simulator "
                    "and video sections (default all: keyframe = predicted tracking, keyframe-1pass = it without its "
                    "full-resolution re-warp pass, keyframe-half = its first pass on half resolution, "
-                   "keyframe-global = the first tracker, paper)")
+                   "keyframe-keep60 = min_inliers_keep 60, keyframe-global = the first tracker, paper)")
+    p.add_argument("--sim-canopy-height-m", type=nonnegative_float, default=0.0, metavar="M",
+                   help="simulator section under a crop canopy this high (SimConfig.canopy_height_m; default 0: flat)")
     p.add_argument("--sim-dir", metavar="DIR", help="where simulated logs are cached (default OUT/sim or a temp dir)")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise and crop offsets (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -306,13 +312,16 @@ def speed(detector: str, runs: int, seed: int) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------- section 5
-def simulated_log(out_dir: Path, *, seed: int, turn: bool, duration_s: float) -> Path:
-    """A simulator log (cached in ``out_dir``): a straight run or one with the 180 deg headland turn."""
+def simulated_log(out_dir: Path, *, seed: int, turn: bool, duration_s: float, canopy_height_m: float = 0.0) -> Path:
+    """A simulator log (cached in ``out_dir``): a straight run or one with the 180 deg headland turn, over a flat
+    field or under a crop canopy ``canopy_height_m`` high (``SimConfig.canopy_height_m``)."""
     from tools.simulator import SimConfig, simulate
 
-    path = out_dir / f"sim_{'turn' if turn else 'straight'}_seed{seed}_{duration_s:g}s.mcap"
+    canopy = f"_canopy{canopy_height_m:g}m" if canopy_height_m > 0 else ""
+    path = out_dir / f"sim_{'turn' if turn else 'straight'}_seed{seed}_{duration_s:g}s{canopy}.mcap"
     if not path.exists():
-        simulate(SimConfig(duration_s=duration_s, seed=seed, headland_turn=turn), path, force=True)
+        simulate(SimConfig(duration_s=duration_s, seed=seed, headland_turn=turn, canopy_height_m=canopy_height_m),
+                 path, force=True)
     return path
 
 
@@ -395,7 +404,8 @@ def _false_roll_deg(tr: dict[str, np.ndarray], yaw_span_deg: float) -> float:
     return math.degrees(err[idx[0]] - err[i0])
 
 
-def sim_section(out_dir: Path, seeds: list[int], duration_s: float, modes: list[str] | None = None) -> dict[str, Any]:
+def sim_section(out_dir: Path, seeds: list[int], duration_s: float, modes: list[str] | None = None,
+                canopy_height_m: float = 0.0) -> dict[str, Any]:
     """Calibrated roll on simulator logs: frame-vs-keyframe error, NIS, false roll in the headland turn,
     keyframe changes per minute and drift of the composed roll over the straight runs."""
     import cv2
@@ -403,14 +413,16 @@ def sim_section(out_dir: Path, seeds: list[int], duration_s: float, modes: list[
     from vision.config import TrackerConfig
 
     cv2.setNumThreads(1)
-    res: dict[str, Any] = {"seeds": seeds, "straight_duration_s": duration_s, "modes": {}}
+    res: dict[str, Any] = {"seeds": seeds, "straight_duration_s": duration_s, "canopy_height_m": canopy_height_m,
+                           "modes": {}}
     for mode in modes or list(SIM_MODES):
         cfg = TrackerConfig(**SIM_MODES[mode])  # type: ignore[arg-type]
         d_err, nis, ms, cpu, kf_changes, frames, drift = [], [], [], [], 0, 0, []
         turn_kf, turn_frames, predicted, reanchors = 0, 0, [], 0
         turns: list[dict[str, float]] = []
         for seed in seeds:
-            tr = track_log(simulated_log(out_dir, seed=seed, turn=False, duration_s=duration_s), cfg)
+            tr = track_log(simulated_log(out_dir, seed=seed, turn=False, duration_s=duration_s,
+                                         canopy_height_m=canopy_height_m), cfg)
             ok = np.isfinite(tr["delta_err_rad"])
             d_err += list(tr["delta_err_rad"][ok])
             nis += list(tr["delta_err_rad"][ok] ** 2 / tr["var_rad2"][ok])
@@ -422,7 +434,8 @@ def sim_section(out_dir: Path, seeds: list[int], duration_s: float, modes: list[
             fin = tr["roll_err_rad"][np.isfinite(tr["roll_err_rad"])]
             drift.append(round(math.degrees(float(fin[-1])), 4) if fin.size else math.nan)
             frames += len(tr["t_s"])
-            tt = track_log(simulated_log(out_dir, seed=seed, turn=True, duration_s=20.0), cfg)
+            tt = track_log(simulated_log(out_dir, seed=seed, turn=True, duration_s=20.0,
+                                         canopy_height_m=canopy_height_m), cfg)
             turn_kf += int(np.count_nonzero(np.diff(tt["keyframe_id"]) != 0))
             turn_frames += len(tt["t_s"])
             cpu += list(tt["cpu_ms"])
@@ -716,7 +729,8 @@ def run(args: argparse.Namespace) -> int:
         if sim_dir is None:
             sim_dir = Path(tempfile.mkdtemp(prefix="fieldroll_sim_"))
         sim_dir.mkdir(parents=True, exist_ok=True)
-        results["sim"] = sim_section(sim_dir, list(args.sim_seeds), args.sim_duration_s, args.sim_modes)
+        results["sim"] = sim_section(sim_dir, list(args.sim_seeds), args.sim_duration_s, args.sim_modes,
+                                     args.sim_canopy_height_m)
     if "video" in args.sections:
         results["video"] = video_section(args.sim_modes)
     results["wall_s"] = time.perf_counter() - t0
