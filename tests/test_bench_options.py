@@ -49,3 +49,13 @@ def test_bad_config_fails_before_any_work(tmp_path: Path, capsys: pytest.Capture
         assert main([*cmd, "--workdir", str(tmp_path / "w"), "--config", str(bad)]) == 1
         assert "bad.toml" in capsys.readouterr().err
         assert not (tmp_path / "w").exists() or not any((tmp_path / "w").iterdir())  # nothing simulated
+
+
+def test_every_registration_mode_is_a_valid_tracker_configuration() -> None:
+    from tools.bench.registration import SIM_MODES, tracker_config
+
+    cfgs = {m: tracker_config(m) for m in SIM_MODES}  # each validated by TrackerConfig/RegisterConfig
+    assert cfgs["keyframe"] == TrackerConfig()
+    assert cfgs["keyframe-refine0.5"].register.refine_threshold_px == 0.5
+    assert cfgs["keyframe-refine0.5"].register.detector == TrackerConfig().register.detector  # the rest default
+    assert cfgs["keyframe-1pass"].predict_refine_passes == 0

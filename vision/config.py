@@ -57,7 +57,15 @@ class RegisterConfig:
         integer pixels of a pyramid level; the refinement removes that quantisation error. Needs the
         images (``register_pair`` and the tracker have them; ``register_features`` only when given).
     refine_window_px : Lucas-Kanade window side, px (default 15).
-    refine_threshold_px : inlier threshold of the refit, px (default 1.0).
+    refine_threshold_px : inlier threshold of the refit, px (default 1.0). 0.5 (``fieldroll bench registration
+        --sim-modes keyframe-refine0.5``) is better on the simulator and separates the two planes of a crop canopy
+        (``SimConfig.canopy_height_m``): on 8 flat seeds frame-vs-keyframe roll error p95 0.0104 -> 0.0085 deg, mean
+        |drift| over 60 s 0.049 -> 0.024 deg; under a 0.4 m canopy the vision-only mean of the two headland-turn logs
+        0.43 / 0.60 -> 0.16 / 0.12 deg (``fieldroll bench fusion --heldout --canopy-height-m 0.4 --config``, calibrated
+        rows: every goal met instead of all but those two). But real frames are not tracked that accurately: on the
+        maize video (``--sections video``) it registered 4 instead of 68 of 91 pairs at 20 fps and 103 instead of 170
+        frames on the tracker's predicted path; and without calibration the canopy turn log of seed 2 got worse
+        (vision mean 0.21 -> 0.56 deg). So 1.0 stays.
     refine_max_points : at most this many inliers are tracked (an evenly spaced subset; default 200):
         the refined angle is limited by the model, not by the point count, beyond ~100 points.
     """

@@ -61,8 +61,11 @@ SIM_MODES = {
     # predicted path without its full-resolution re-warp pass
     "keyframe-half": {"predict_coarse_half": True},  # the first (coarse) pass on half-resolution images
     "keyframe-keep60": {"min_inliers_keep": 60},  # keyframes kept down to 60 inliers (e.g. under a crop canopy)
+    "keyframe-refine0.5": {"register": {"refine_threshold_px": 0.5}},  # a tighter refit: one plane of two under a
+    # crop canopy; better on the simulator, worse on the real video (RegisterConfig.refine_threshold_px)
 }
-"""Tracker configurations compared by the simulator section (``TrackerConfig`` keyword arguments)."""
+"""Tracker configurations compared by the simulator section (``TrackerConfig`` keyword arguments; ``register``: a dict
+of ``RegisterConfig`` keyword arguments, see :func:`tracker_config`)."""
 SECTIONS = ("paper", "ratio", "graf", "speed", "sim", "video")
 VIDEO = DATA / "maize_croprow_video" / "1.mp4"
 VIDEO_STEPS = (1, 3)
@@ -71,6 +74,16 @@ VIDEO_HFOV_DEG = 70.0
 VIDEO_MOUNT_PITCH_DEG = 30.0
 """Assumed intrinsics (horizontal field of view, square pixels, centred) and camera pitch of the maize video, whose
 calibration is unknown: they only position the expected ground normal and the sky mask of the tracker."""
+
+
+def tracker_config(mode: str) -> Any:
+    """The ``TrackerConfig`` of a :data:`SIM_MODES` entry."""
+    from vision.config import RegisterConfig, TrackerConfig
+
+    kw = dict(SIM_MODES[mode])
+    if "register" in kw:
+        kw["register"] = RegisterConfig(**kw["register"])  # type: ignore[arg-type]
+    return TrackerConfig(**kw)  # type: ignore[arg-type]
 
 
 def default_images() -> list[Path]:
@@ -96,7 +109,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim-modes", nargs="+", choices=list(SIM_MODES), help="tracker configurations of the simulator "
                    "and video sections (default all: keyframe = predicted tracking, keyframe-1pass = it without its "
                    "full-resolution re-warp pass, keyframe-half = its first pass on half resolution, "
-                   "keyframe-keep60 = min_inliers_keep 60, keyframe-global = the first tracker, paper)")
+                   "keyframe-keep60 = min_inliers_keep 60, keyframe-refine0.5 = a 0.5 px refit threshold, "
+                   "keyframe-global = the first tracker, paper)")
     p.add_argument("--sim-canopy-height-m", type=nonnegative_float, default=0.0, metavar="M",
                    help="simulator section under a crop canopy this high (SimConfig.canopy_height_m; default 0: flat)")
     p.add_argument("--sim-dir", metavar="DIR", help="where simulated logs are cached (default OUT/sim or a temp dir)")
@@ -410,13 +424,12 @@ def sim_section(out_dir: Path, seeds: list[int], duration_s: float, modes: list[
     keyframe changes per minute and drift of the composed roll over the straight runs."""
     import cv2
 
-    from vision.config import TrackerConfig
 
     cv2.setNumThreads(1)
     res: dict[str, Any] = {"seeds": seeds, "straight_duration_s": duration_s, "canopy_height_m": canopy_height_m,
                            "modes": {}}
     for mode in modes or list(SIM_MODES):
-        cfg = TrackerConfig(**SIM_MODES[mode])  # type: ignore[arg-type]
+        cfg = tracker_config(mode)
         d_err, nis, ms, cpu, kf_changes, frames, drift = [], [], [], [], 0, 0, []
         turn_kf, turn_frames, predicted, reanchors = 0, 0, [], 0
         turns: list[dict[str, float]] = []
@@ -485,7 +498,7 @@ def video_section(modes: list[str] | None = None) -> dict[str, Any]:
     cv2.setNumThreads(1)
     names = [m for m in (modes or list(SIM_MODES)) if SIM_MODES[m].get("predict", True)
              and SIM_MODES[m].get("mode", "keyframe") == "keyframe"]
-    cfgs = {m: TrackerConfig(**SIM_MODES[m]) for m in names}  # type: ignore[arg-type]
+    cfgs = {m: tracker_config(m) for m in names}
     base = TrackerConfig()
     frames = read_video_gray(str(VIDEO), width_px=640)
     h, w = frames[0].shape
