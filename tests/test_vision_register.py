@@ -226,10 +226,7 @@ def test_predicted_path_on_real_video_frames() -> None:
     one = TrackerConfig(predict_refine_passes=0, predict_coarse_iterations=30)
 
     def predicted(cfg: TrackerConfig, pts: np.ndarray, a: np.ndarray, b: np.ndarray, H: np.ndarray):  # noqa: ANN202
-        return register_predicted(pts, a, b, H, (w, h), (w, h), config=cfg.register, max_points=cfg.predict_max_points,
-                                  max_level=cfg.predict_levels, max_shift_px=cfg.predict_max_shift_px,
-                                  coarse_iterations=cfg.predict_coarse_iterations,
-                                  refine_passes=cfg.predict_refine_passes, coarse_half=cfg.predict_coarse_half)
+        return register_predicted(pts, a, b, H, (w, h), (w, h), **cfg.predict_options())
 
     H_pred = np.eye(3)
     inliers, inliers_one = [], []

@@ -1445,7 +1445,7 @@ def _with_canopy(cfg: SimConfig, ground_img: np.ndarray, K: np.ndarray, R_wc: np
     leaves, mask = _cached_canopy(int(cfg.texture_seed), float(cfg.canopy_cover))
     p_c = np.asarray(p_wc, dtype=float) - np.array([0.0, 0.0, cfg.canopy_height_m])  # camera above the leaf plane
     top = render_ground_view(leaves, K, R_wc, p_c, cfg.width_px, cfg.height_px, haze_m=cfg.haze_m)
-    alpha = render_ground_view(mask, K, R_wc, p_c, cfg.width_px, cfg.height_px, haze_m=1e12, sky=False)
+    alpha = render_ground_view(mask, K, R_wc, p_c, cfg.width_px, cfg.height_px, sky=False)  # (no haze without sky)
     a = alpha[..., :1].astype(np.float32) * np.float32(1.0 / 255.0)
     out = ground_img.astype(np.float32) * (1.0 - a) + top.astype(np.float32) * a
     return np.clip(out + 0.5, 0, 255).astype(np.uint8)

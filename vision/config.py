@@ -253,6 +253,13 @@ class TrackerConfig:
     predict_coarse_iterations: int = 10
     predict_refine_passes: int = 1
 
+    def predict_options(self) -> dict[str, Any]:
+        """The predicted path's settings as keyword arguments of :func:`vision.register.register_predicted` (the
+        tracker adds the keyframe's geometry and caches; benchmarks and tests call it with the same settings)."""
+        return {"config": self.register, "max_points": self.predict_max_points, "max_level": self.predict_levels,
+                "max_shift_px": self.predict_max_shift_px, "coarse_half": self.predict_coarse_half,
+                "coarse_iterations": self.predict_coarse_iterations, "refine_passes": self.predict_refine_passes}
+
     def __post_init__(self) -> None:
         from fusion.config import number_problem
 

@@ -430,13 +430,8 @@ class RollTracker:
         if H_pred is not None and kf.track_xy_px is not None:
             if cfg.predict_coarse_half and kf.half is None:
                 kf.half = cv2.pyrDown(kf.gray)
-            rp = register_predicted(kf.track_xy_px, kf.gray, g, H_pred, self._size, self._size, config=cfg.register,
-                                    max_points=cfg.predict_max_points, max_level=cfg.predict_levels,
-                                    max_shift_px=cfg.predict_max_shift_px, coarse_half=cfg.predict_coarse_half,
-                                    half_a=kf.half, coarse_iterations=cfg.predict_coarse_iterations,
-                                    refine_passes=cfg.predict_refine_passes,
-                                    usable=usable,
-                                    **kw)  # type: ignore[arg-type]
+            rp = register_predicted(kf.track_xy_px, kf.gray, g, H_pred, self._size, self._size, half_a=kf.half,
+                                    usable=usable, **cfg.predict_options(), **kw)  # type: ignore[arg-type]
             if rp.ok and (accept_weak or rp.inliers >= cfg.min_inliers_keep):
                 return rp, True
         r = register_features(self._features(kf), detected(), self._size, self._size, config=cfg.register,

@@ -78,12 +78,9 @@ calibration is unknown: they only position the expected ground normal and the sk
 
 def tracker_config(mode: str) -> Any:
     """The ``TrackerConfig`` of a :data:`SIM_MODES` entry."""
-    from vision.config import RegisterConfig, TrackerConfig
+    from vision.config import TrackerConfig, config_from_dict
 
-    kw = dict(SIM_MODES[mode])
-    if "register" in kw:
-        kw["register"] = RegisterConfig(**kw["register"])  # type: ignore[arg-type]
-    return TrackerConfig(**kw)  # type: ignore[arg-type]
+    return config_from_dict(TrackerConfig, SIM_MODES[mode], where=f"SIM_MODES[{mode!r}]")
 
 
 def default_images() -> list[Path]:
@@ -424,7 +421,6 @@ def sim_section(out_dir: Path, seeds: list[int], duration_s: float, modes: list[
     keyframe changes per minute and drift of the composed roll over the straight runs."""
     import cv2
 
-
     cv2.setNumThreads(1)
     res: dict[str, Any] = {"seeds": seeds, "straight_duration_s": duration_s, "canopy_height_m": canopy_height_m,
                            "modes": {}}
@@ -505,10 +501,7 @@ def video_section(modes: list[str] | None = None) -> dict[str, Any]:
     res: dict[str, Any] = {"video": str(VIDEO), "frames": len(frames), "size_px": [w, h], "pairs": {}, "tracker": {}}
 
     def predicted(cfg: Any, pts: np.ndarray, a: np.ndarray, b: np.ndarray, H: np.ndarray) -> Any:
-        return register_predicted(pts, a, b, H, (w, h), (w, h), config=cfg.register, max_points=cfg.predict_max_points,
-                                  max_level=cfg.predict_levels, max_shift_px=cfg.predict_max_shift_px,
-                                  coarse_iterations=cfg.predict_coarse_iterations,
-                                  refine_passes=cfg.predict_refine_passes, coarse_half=cfg.predict_coarse_half)
+        return register_predicted(pts, a, b, H, (w, h), (w, h), **cfg.predict_options())
 
     for step in VIDEO_STEPS:
         seq = frames[::step]
