@@ -236,8 +236,11 @@ with LogWriter(sys.argv[1]) as w:
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
 def test_interrupted_writer_leaves_no_file_under_the_output_name(tmp_path, sig):
     out = tmp_path / "out.mcap"
+    # the child's SIGINT back to its default: a test run started in the background by a shell without job control
+    # inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler
     proc = subprocess.Popen([sys.executable, "-c", _SLOW_WRITER, str(out)], cwd=PROJECT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         assert proc.stdout.readline().strip() == "flushed"
         time.sleep(0.05)

@@ -25,6 +25,7 @@ from vision.matching import estimate_homography, estimate_similarity
 
 ANGLE_TOL_DEG = 1e-6
 ROLL_TOL_DEG = 1e-4  # exact homographies: only floating point error
+SPOT_TOL_PX = 0.02  # block-averaged spot centroid: exact but for uint8 rounding (measured <= 0.001 px; u/f: 0.25)
 SEED = 7
 K = np.array([[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]])
 R_BO = rot_y(math.radians(15.0)) @ R_CAMBODY_FROM_OPTICAL  # camera pitched 15 deg down, as in the paper
@@ -244,3 +245,25 @@ def test_read_video_gray_names_the_file(tmp_path: Path) -> None:
     junk.write_bytes(b"not a video at all" * 10)
     with pytest.raises(ImageDecodeError, match="junk.mp4: no frame decoded"):
         read_video_gray(str(junk))
+
+
+@pytest.mark.parametrize("factor", [2, 4])
+def test_downsample_moves_pixels_as_its_transform_says(factor: int) -> None:
+    """A bright spot at a sub-pixel position in the full frame lands where ``downsample_transform`` maps it in the
+    shrunk frame (the tracker scales its intrinsics with the same matrix)."""
+    from vision.images import downsample_gray, downsample_transform
+
+    h, w = 239, 321  # not multiples of the factor: the last partial blocks are dropped
+    u, v = 123.3, 77.8
+    yy, xx = np.mgrid[0:h, 0:w].astype(float)
+    img = np.clip(20 + 200 * np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 6.0 ** 2)), 0, 255).astype(np.uint8)
+    small = downsample_gray(img, factor)
+    assert small.shape == (h // factor, w // factor)
+    wgt = small.astype(float) - 20.0
+    ys, xs = np.mgrid[0:small.shape[0], 0:small.shape[1]]
+    got = np.array([np.sum(wgt * xs), np.sum(wgt * ys)]) / np.sum(wgt)
+    want = (downsample_transform(factor) @ [u, v, 1.0])[:2]
+    assert np.abs(got - want).max() < SPOT_TOL_PX
+    assert downsample_gray(img, 1) is img
+    with pytest.raises(ValueError, match="downsample"):
+        downsample_gray(img, 3)

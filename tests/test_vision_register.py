@@ -207,42 +207,42 @@ def test_predicted_registration_recovers_the_rotation_without_detecting_b(maize:
 
 VIDEO_FRAMES = 150  # 2.5 s of the real maize video at 60 fps
 VIDEO_OK_FRACTION = 0.8  # measured 0.93 of the 149 consecutive pairs with the tracker's settings
-VIDEO_MEDIAN_INLIERS = 50  # measured 80 (the single-pass speed setting: 49)
+VIDEO_MEDIAN_INLIERS = 50  # measured 80 (the single-pass speed setting: 49; on half-resolution frames: 147)
 
 
 def test_predicted_path_on_real_video_frames() -> None:
     """The tracker's predicted path on consecutive frames of a real field video (forward-oblique camera over maize
     rows; crops stand out of the ground plane, motion blur): each pair registered from the constant-velocity
     prediction (the previous pair's homography), with the tracker's settings, without detecting the second frame.
-    On the same pairs and predictions the single-pass speed setting (no full-resolution re-warp pass) keeps fewer
-    points: the reason it is not the default (``TrackerConfig.predict_refine_passes``)."""
+    On the same pairs and predictions the single-pass speed setting (no re-warp pass) keeps fewer points, the reason
+    it is not the default (``TrackerConfig.predict_refine_passes``), and frames shrunk to half their size
+    (``TrackerConfig.downsample = 2``) keep more: the option for blurred real frames."""
     from vision.config import TrackerConfig
-    from vision.register import register_predicted, track_points
+    from vision.tracker import register_pair_predicted
 
     frames = read_video_gray(str(DATA / "maize_croprow_video" / "1.mp4"), width_px=640, max_frames=VIDEO_FRAMES)
     assert len(frames) == VIDEO_FRAMES
-    h, w = frames[0].shape
     tc = TrackerConfig()
-    one = TrackerConfig(predict_refine_passes=0, predict_coarse_iterations=30)
-
-    def predicted(cfg: TrackerConfig, pts: np.ndarray, a: np.ndarray, b: np.ndarray, H: np.ndarray):  # noqa: ANN202
-        return register_predicted(pts, a, b, H, (w, h), (w, h), **cfg.predict_options())
-
+    others = {"one pass": TrackerConfig(predict_refine_passes=0, predict_coarse_iterations=30),
+              "half resolution": TrackerConfig(downsample=2)}
     H_pred = np.eye(3)
-    inliers, inliers_one = [], []
+    inliers: list[int] = []
+    inliers_other: dict[str, list[int]] = {k: [] for k in others}
     for a, b in zip(frames[:-1], frames[1:], strict=True):
-        pts = track_points(a, max_points=tc.predict_max_points)
-        r = predicted(tc, pts, a, b, H_pred)
-        r1 = predicted(one, pts, a, b, H_pred)
+        r, H = register_pair_predicted(tc, a, b, H_pred)
         inliers.append(r.inliers if r.ok else 0)
-        inliers_one.append(r1.inliers if r1.ok else 0)
+        for k, cfg in others.items():
+            ro, _ = register_pair_predicted(cfg, a, b, H_pred)
+            inliers_other[k].append(ro.inliers if ro.ok else 0)
         if r.ok:
             assert r.features_b == 0 and r.refined_points == r.inliers <= r.matches
-            H_pred = r.H_b_from_a
+            H_pred = H
     n = len(inliers)
     assert sum(i > 0 for i in inliers) >= VIDEO_OK_FRACTION * n
     assert np.median(inliers) >= VIDEO_MEDIAN_INLIERS
-    assert np.median(inliers_one) < np.median(inliers)
+    assert np.median(inliers_other["one pass"]) < np.median(inliers)
+    half = inliers_other["half resolution"]
+    assert np.median(half) > np.median(inliers) and sum(i > 0 for i in half) >= sum(i > 0 for i in inliers)
 
 
 def test_track_points_spread_over_the_low_contrast_part(maize: np.ndarray) -> None:

@@ -128,17 +128,26 @@ def test_keyframe_mode_needs_intrinsics() -> None:
     with pytest.raises(ValueError, match="predict_coarse_half.*predict_refine_passes >= 1"):
         TrackerConfig(predict_coarse_half=True, predict_refine_passes=0)
     assert TrackerConfig(predict_coarse_half=True).predict_coarse_half
+    for bad in (0, 3, 8, -2):
+        with pytest.raises(ValueError, match="downsample"):
+            TrackerConfig(downsample=bad)
+    with pytest.raises(ValueError, match="max_tilt_change_rad"):
+        TrackerConfig(max_tilt_change_rad=math.nan)
+    with pytest.raises(ValueError, match="cannot be downsampled"):
+        RollTracker(TrackerConfig(downsample=4), K=CFG.K(), D=None, image_size=(3, 480), R_base_from_optical=np.eye(3))
 
 
-def test_predicted_tracking_keeps_the_keyframe(sim: tuple) -> None:
+@pytest.mark.parametrize("downsample", [1, 2])
+def test_predicted_tracking_keeps_the_keyframe(sim: tuple, downsample: int) -> None:
     """2 s of driving: the predicted path holds one keyframe (the global ratio test changed it every ~2
-    frames), registering frames without detecting them, at the same accuracy."""
+    frames), registering frames without detecting them, at the same accuracy; on the frames as rendered and on
+    frames shrunk to half their size (``TrackerConfig.downsample``: intrinsics and corner grid scaled with them)."""
     traj, R_bo, frames = sim
     kin0 = traj.sample([(frames[0][0] - CFG.start_ns) / NS_PER_S])
     ids: dict[bool, list[int]] = {}
     for predict in (True, False):
-        tr = RollTracker(TrackerConfig(predict=predict), K=CFG.K(), D=None, image_size=(640, 480),
-                         R_base_from_optical=R_bo, initial_roll_rad=float(kin0.roll_inst_rad[0]),
+        tr = RollTracker(TrackerConfig(predict=predict, downsample=downsample), K=CFG.K(), D=None,
+                         image_size=(640, 480), R_base_from_optical=R_bo, initial_roll_rad=float(kin0.roll_inst_rad[0]),
                          initial_pitch_rad=float(kin0.pitch_inst_rad[0]))
         ids[predict] = []
         for k, (t_ns, g) in enumerate(frames):
@@ -359,3 +368,23 @@ def test_a_camera_clock_reset_is_registered(sim: tuple) -> None:
         assert tr.feed(*f).ok
     back = 10 * CLOCK_RESET_NS
     assert all(tr.feed(t - back, g).ok for t, g in frames[3:6])
+
+
+@pytest.mark.parametrize("downsample", [1, 2])
+def test_a_ground_matched_upside_down_is_refused_by_the_tilt_check(sim: tuple, downsample: int) -> None:
+    """The same ground turned by 180 deg in the image (ORB is rotation invariant, so it matches) decomposes into a
+    body that rolled over: ``max_tilt_change_rad`` refuses it, so the chain keeps its keyframe; without the check
+    it would be accepted as a new attitude."""
+    _, R_bo, frames = sim
+    flipped = np.ascontiguousarray(frames[3][1][::-1, ::-1])
+    got = {}
+    for limit in (TrackerConfig().max_tilt_change_rad, math.pi):
+        tr = RollTracker(TrackerConfig(downsample=downsample, max_tilt_change_rad=limit), K=CFG.K(), D=None,
+                         image_size=(640, 480), R_base_from_optical=R_bo)
+        for f in frames[:2]:
+            assert tr.feed(*f).ok
+        got[limit] = tr.feed(frames[2][0], flipped), tr.keyframe_id
+    refused, kf_id = got[TrackerConfig().max_tilt_change_rad]
+    assert not refused.ok and kf_id == 0
+    unchecked, _ = got[math.pi]
+    assert unchecked.ok and abs(math.degrees(unchecked.delta_roll_rad)) > 90.0

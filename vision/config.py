@@ -25,6 +25,8 @@ MODELS = ("homography", "similarity")
 ESTIMATORS = ("msac", "magsac", "ransac")
 TRACKER_MODES = ("keyframe", "paper")
 MEDIAN_MODES = ("auto", "on", "off")
+DOWNSAMPLE_FACTORS = (1, 2, 4)
+"""Integer factors by which the tracker may shrink its frames (``TrackerConfig.downsample``)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,6 +171,12 @@ class TrackerConfig:
     sky_margin_rad : pixels whose ray is less than this below the horizon are masked (default 3 deg).
     normal_check_rad : a homography whose ground normal deviates more than this from the expected one
         is rejected as degenerate (default 20 deg).
+    max_tilt_change_rad : a registration whose body rotation against the keyframe tilts the body's up axis by more
+        than this is rejected (default 30 deg; any heading change is allowed): no field vehicle tilts that much
+        within a keyframe's few seconds, but a ground with repeated texture can be matched rotated by 180 deg
+        (rotation-invariant descriptors), and such a registration, taken as a new keyframe, would carry the chain
+        off with it until a re-anchor. The normal check cannot see it: the ground normal in the keyframe's camera
+        does not depend on the frame's rotation.
     paper_t1_s : frame interval of the paper mode (T1, default 0: every frame fed).
     paper_t2_s : new original image interval of the paper mode (T2, default 10 s).
     variance : model of ``var_rad2``.
@@ -232,6 +240,25 @@ class TrackerConfig:
         0.031 deg; real maize video pairs registered 250 -> 260 of 273 (60 fps) and 68 -> 80 of 91 (20 fps) at the
         same median inliers, but through the tracker at 60 fps 238 -> 212 of 274 frames registered, 170 -> 148 on
         the predicted path, median inliers 86 -> 67. Not a clear gain, so not the default.
+    downsample : the tracker shrinks every frame by this integer factor (1, 2 or 4; default 1) before anything
+        else (``vision.images.downsample_gray``: block means), and works on the shrunk frame: intrinsics scaled with
+        it (``vision.images.downsample_transform``), the corner grid too (``vision.register.TRACK_CELL_PX``), every
+        other pixel setting (windows, thresholds, shifts) in the shrunk frame's pixels. For cameras whose frames are
+        sharper than the ground they see is textured, or blurred (motion, compression): on the real maize video
+        (``fieldroll bench registration --sections video --sim-modes keyframe keyframe-ds2 keyframe-ds4``) 2 keeps
+        the predicted path locked where the full resolution loses it: consecutive pairs registered 250 -> 273 of 273
+        at 60 fps, 68 -> 88 of 91 at 20 fps, 15 -> 21 of 22 at 5 fps, median inliers about doubled (74 -> 145 at 60
+        fps); through the tracker 238 -> 273 of 274 frames registered, 170 -> 265 on the predicted path, 226 -> 178
+        keyframes (4: 248, 241, 208). The video has no truth, though, and on the simulator (sharp frames, truth;
+        ``--sections sim --sim-modes keyframe keyframe-ds2 --sim-seeds 0 1 2 3 4 5 6 7``) 2 is less accurate:
+        frame-vs-keyframe roll error median / p95 / max 0.0030 / 0.0104 / 0.0224 -> 0.0060 / 0.0206 / 0.0532 deg,
+        NIS mean 0.74 -> 1.56 (``VarianceModel.predicted_gain`` 3.3 instead of 2.5 gives 1.0), mean |drift| over 60
+        s 0.049 -> 0.060 deg, false roll accumulated over a 180 deg headland turn mean / max 0.041 / 0.128 -> 0.136
+        / 0.370 deg; tracker CPU per frame 3.36 -> 2.47 ms. In ``fieldroll bench fusion --heldout`` every goal of
+        the calibrated rows still holds (16/16, 20/20), but the plain rows lose two (12 -> 11 of 16: seed 3's fused
+        maximum 0.297 deg, limit 0.291; 16 -> 15 of 20: seed 9's fused mean 0.153 deg, limit 0.152), both through
+        the headland turns and the accelerometer bias. So the default stays 1, and 2 is the setting for blurred
+        real cameras (and replays about 15 % faster: ``fieldroll bench replay-speed``).
     """
 
     register: RegisterConfig = field(default_factory=RegisterConfig)
@@ -242,6 +269,7 @@ class TrackerConfig:
     max_failures_before_reset: int = 5
     sky_margin_rad: float = math.radians(3.0)
     normal_check_rad: float = math.radians(20.0)
+    max_tilt_change_rad: float = math.radians(30.0)
     paper_t1_s: float = 0.0
     paper_t2_s: float = 10.0
     variance: VarianceModel = field(default_factory=VarianceModel)
@@ -252,6 +280,7 @@ class TrackerConfig:
     predict_coarse_half: bool = False
     predict_coarse_iterations: int = 10
     predict_refine_passes: int = 1
+    downsample: int = 1
 
     def predict_options(self) -> dict[str, Any]:
         """The predicted path's settings as keyword arguments of :func:`vision.register.register_predicted` (the
@@ -280,6 +309,8 @@ class TrackerConfig:
         if self.predict_coarse_half and self.predict_refine_passes < 1:
             raise ValueError("predict_coarse_half: the half-resolution first pass only seeds a full-resolution pass; "
                              "set predict_refine_passes >= 1")
+        if self.downsample not in DOWNSAMPLE_FACTORS or int(self.downsample) != self.downsample:
+            raise ValueError(f"downsample: {self.downsample} is not one of {', '.join(map(str, DOWNSAMPLE_FACTORS))}")
         if self.predict_max_points < 4:
             raise ValueError(f"predict_max_points: {self.predict_max_points} must be >= 4")
         if self.mode not in TRACKER_MODES:

@@ -8,6 +8,7 @@ import os
 import cv2
 import numpy as np
 
+from vision.config import DOWNSAMPLE_FACTORS
 from vision.errors import ImageDecodeError
 
 _RAW_CHANNELS = {"mono8": 1, "8uc1": 1, "bgr8": 3, "rgb8": 3, "bgra8": 4, "rgba8": 4, "8uc3": 3}
@@ -112,6 +113,31 @@ IMPULSE_FRACTION = 0.002
 """``median_prefilter="auto"`` filters a frame when more than this fraction of its pixels are impulses."""
 IMPULSE_DN = 60
 """An impulse is a 0 or 255 pixel that differs from its 3x3 median by more than this many grey levels."""
+
+
+def downsample_gray(gray: np.ndarray, factor: int) -> np.ndarray:
+    """``gray`` shrunk by the integer ``factor`` (1: unchanged): each output pixel the mean of a ``factor`` x
+    ``factor`` block (``cv2.INTER_AREA`` at an exact integer ratio; a last partial row or column of blocks is
+    dropped). Pixel coordinates map by :func:`downsample_transform`."""
+    f = int(factor)
+    if f not in DOWNSAMPLE_FACTORS:
+        raise ValueError(f"downsample: {factor} is not one of {', '.join(map(str, DOWNSAMPLE_FACTORS))}")
+    if f == 1:
+        return gray
+    h, w = gray.shape[:2]
+    if h < f or w < f:
+        raise ValueError(f"downsample: a {w}x{h} px image cannot be shrunk by {f}")
+    g = gray[: h // f * f, : w // f * f]
+    return cv2.resize(g, (w // f, h // f), interpolation=cv2.INTER_AREA)
+
+
+def downsample_transform(factor: int) -> np.ndarray:
+    """3x3 map of pixel coordinates (pixel centres at integers) from a frame to :func:`downsample_gray`'s image:
+    the block of full-resolution pixels ``f*i .. f*i + f - 1`` becomes pixel ``i``, so ``u' = (u - (f - 1) / 2) / f``.
+    Intrinsics transform as ``K' = S @ K``, homographies as ``H' = S @ H @ inv(S)``."""
+    f = float(factor)
+    c = (1.0 / f - 1.0) / 2.0
+    return np.array([[1.0 / f, 0.0, c], [0.0, 1.0 / f, c], [0.0, 0.0, 1.0]])
 
 
 def impulse_fraction(gray: np.ndarray, median: np.ndarray | None = None) -> float:

@@ -129,14 +129,16 @@ def register_features(fa: Features, fb: Features, size_a: tuple[int, int], size_
                       config: RegisterConfig | None = None, K: np.ndarray | None = None,
                       D: np.ndarray | None = None, R_body_from_cam: np.ndarray | None = None,
                       attitude_a_rad: tuple[float, float] = (0.0, 0.0),
-                      max_normal_error_rad: float = math.pi,
+                      max_normal_error_rad: float = math.pi, max_tilt_change_rad: float = math.pi,
                       images: tuple[np.ndarray, np.ndarray] | None = None) -> Registration:
     """Register precomputed features of A (``size_a`` = (width, height) px) to those of B.
 
     Calibrated output (``roll/pitch/yaw_rad``) needs ``K`` and the homography model; ``D`` undistorts the
     matched points first; ``R_body_from_cam`` (``R_base_from_optical``, default: a level camera looking
     along body x, ``fusion.conventions.R_CAMBODY_FROM_OPTICAL``) and ``attitude_a_rad`` (roll, pitch of
-    body A) give the expected ground normal that selects the decomposition. ``images`` = the two
+    body A) give the expected ground normal that selects the decomposition; a decomposition that tilts the body
+    by more than ``max_tilt_change_rad`` (the angle between the up axes of bodies A and B, whatever the heading
+    change) is a failed registration. ``images`` = the two
     *preprocessed* grays (:func:`prepare`) enable the photometric refinement (``config.refine``; with a
     non-zero ``D`` it runs on undistorted copies of the images, :func:`vision.images.undistort_image`,
     because the fitted model maps undistorted pixels).
@@ -194,13 +196,14 @@ def register_features(fa: Features, fb: Features, size_a: tuple[int, int], size_
     return _finish(base, t0, H, size_a, size_b, matches=len(m), inliers=fit.inliers, rms_px=fit.rms_px,
                    refined=refined, xa_inl=xa[inl], xb_inl=xb[inl], box_a=box_a, K=K, model=cfg.model,
                    R_body_from_cam=R_body_from_cam, attitude_a_rad=attitude_a_rad,
-                   max_normal_error_rad=max_normal_error_rad)
+                   max_normal_error_rad=max_normal_error_rad, max_tilt_change_rad=max_tilt_change_rad)
 
 
 def _finish(base: dict[str, object], t0: float, H: np.ndarray, size_a: tuple[int, int], size_b: tuple[int, int], *,
             matches: int, inliers: int, rms_px: float, refined: int, xa_inl: np.ndarray, xb_inl: np.ndarray,
             box_a: np.ndarray | None, K: np.ndarray | None, model: str, R_body_from_cam: np.ndarray | None,
-            attitude_a_rad: tuple[float, float], max_normal_error_rad: float) -> Registration:
+            attitude_a_rad: tuple[float, float], max_normal_error_rad: float,
+            max_tilt_change_rad: float = math.pi) -> Registration:
     """In-plane angle, overlap and (calibrated) decomposition of a fitted model: the common tail."""
     centre = (0.5 * (size_a[0] - 1), 0.5 * (size_a[1] - 1))
     rot = inplane_rotation_rad(H, centre)
@@ -218,6 +221,12 @@ def _finish(base: dict[str, object], t0: float, H: np.ndarray, size_a: tuple[int
         return Registration(False, dec.reason, **base, **common,  # type: ignore[arg-type]
                             normal_error_rad=dec.normal_error_rad, time_s=time.perf_counter() - t0)
     R_ab = body_rotation_from_camera(dec.R_camB_from_camA, Rbo)
+    tilt = math.acos(max(-1.0, min(1.0, float(R_ab[2, 2]))))  # angle between the up axes of bodies A and B
+    if tilt > max_tilt_change_rad:
+        reason = (f"tilt change {math.degrees(tilt):.1f} deg against A > {math.degrees(max_tilt_change_rad):.1f} deg: "
+                  "not a vehicle's motion")
+        return Registration(False, reason, **base, **common,  # type: ignore[arg-type]
+                            normal_error_rad=dec.normal_error_rad, time_s=time.perf_counter() - t0)
     roll, pitch, yaw = euler_change_rad(R_ab)
     R_ab.setflags(write=False)
     return Registration(True, "", **base, **common, roll_rad=roll, pitch_rad=pitch,  # type: ignore[arg-type]
@@ -229,9 +238,9 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
                        size_a: tuple[int, int], size_b: tuple[int, int], *, config: RegisterConfig | None = None,
                        K: np.ndarray | None = None, R_body_from_cam: np.ndarray | None = None,
                        attitude_a_rad: tuple[float, float] = (0.0, 0.0), max_normal_error_rad: float = math.pi,
-                       max_points: int = 300, max_level: int = 2, max_shift_px: float = 12.0,
-                       refine_passes: int = 1, max_point_scale: float = 2.0, coarse_half: bool = False,
-                       half_a: np.ndarray | None = None, coarse_iterations: int = 30,
+                       max_tilt_change_rad: float = math.pi, max_points: int = 300, max_level: int = 2,
+                       max_shift_px: float = 12.0, refine_passes: int = 1, max_point_scale: float = 2.0,
+                       coarse_half: bool = False, half_a: np.ndarray | None = None, coarse_iterations: int = 30,
                        usable: tuple[int, np.ndarray] | None = None) -> Registration:
     """Register B to A starting from a predicted homography, without detecting or matching features in B.
 
@@ -245,6 +254,7 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
     Points where the predicted mapping scales the image by more than ``max_point_scale`` (linear, either
     way; 0 = no limit) are not tracked: warping B back there is a strong downsampling whose aliasing
     biases the track. ``usable``: :func:`usable_points` of ``xy_a_px`` for this prediction, when the caller has it.
+    ``max_normal_error_rad``, ``max_tilt_change_rad``: as in :func:`register_features`.
     ``coarse_half`` (with ``max_level >= 1`` and ``refine_passes >= 1``): the first, coarse pass runs on the
     half-resolution images (``cv2.pyrDown``; ``half_a`` = that of A when the caller caches it) with one pyramid
     level less, i.e. it stops at the full image's first pyramid level instead of iterating on the full
@@ -318,7 +328,7 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
     return _finish(base, t0, H, size_a, size_b, matches=len(pts), inliers=ref.inliers, rms_px=ref.rms_px,
                    refined=ref.inliers, xa_inl=pts, xb_inl=np.zeros((0, 2), np.float32), box_a=box_a, K=K,
                    model=cfg.model, R_body_from_cam=R_body_from_cam, attitude_a_rad=attitude_a_rad,
-                   max_normal_error_rad=max_normal_error_rad)
+                   max_normal_error_rad=max_normal_error_rad, max_tilt_change_rad=max_tilt_change_rad)
 
 
 def usable_points(xy_a_px: np.ndarray, H_pred_b_from_a: np.ndarray, size_b: tuple[int, int], *, margin_px: float,
@@ -342,8 +352,13 @@ def usable_points(xy_a_px: np.ndarray, H_pred_b_from_a: np.ndarray, size_b: tupl
     return n_view, pts
 
 
+TRACK_CELL_PX = 80
+"""Side of :func:`track_points`' grid cells on a full-resolution frame, px (the tracker divides it by its
+``downsample`` factor: the same grid over the view at every resolution)."""
+
+
 def track_points(gray: np.ndarray, *, mask: np.ndarray | None = None, max_points: int = 300,
-                 cell_px: int = 80) -> np.ndarray:
+                 cell_px: int = TRACK_CELL_PX) -> np.ndarray:
     """Corners to track from a keyframe (N, 2) float32 px: Shi-Tomasi (``cv2.goodFeaturesToTrack``,
     5 px block) bucketed on a grid of ``cell_px`` cells, each cell with its own quality threshold (1 % of
     its strongest corner) and an equal share of ``max_points``, so that the corners spread over the

@@ -45,8 +45,9 @@ from fusion.types import RollMeasurement
 from vision.config import TrackerConfig, VarianceModel
 from vision.features import Features
 from vision.geometry import orthonormalize
-from vision.images import ground_fraction, ground_mask, to_gray, undistort_image
+from vision.images import downsample_gray, downsample_transform, ground_fraction, ground_mask, to_gray, undistort_image
 from vision.register import (
+    TRACK_CELL_PX,
     Registration,
     detect_features,
     prepare,
@@ -67,6 +68,24 @@ def registration_variance_rad2(model: VarianceModel, reprojection_rms_px: float,
         return math.nan
     s = model.gain * reprojection_rms_px / (focal_px * math.sqrt(inliers))
     return model.floor_rad ** 2 + s * s
+
+
+def register_pair_predicted(config: TrackerConfig, gray_a: np.ndarray, gray_b: np.ndarray,
+                            H_pred_b_from_a: np.ndarray) -> tuple[Registration, np.ndarray]:
+    """Frame B registered to frame A on the tracker's predicted path with ``config``'s settings, uncalibrated (no
+    intrinsics: the homography only), as :class:`RollTracker` does it against a keyframe: both frames shrunk by
+    ``config.downsample``, A's corners found (:func:`vision.register.track_points`, the tracker's grid), B not
+    detected. ``H_pred_b_from_a`` and the returned homography are in the frames' own (full-resolution) pixels; the
+    returned one is the prediction again when the registration failed. For benchmarks and tests on pairs of real
+    frames without calibration."""
+    f = config.downsample
+    S = downsample_transform(f)
+    a, b = downsample_gray(to_gray(gray_a), f), downsample_gray(to_gray(gray_b), f)
+    pts = track_points(a, max_points=config.predict_max_points, cell_px=TRACK_CELL_PX // f)
+    size = (a.shape[1], a.shape[0])
+    r = register_predicted(pts, a, b, S @ np.asarray(H_pred_b_from_a, float) @ np.linalg.inv(S), size, size,
+                           **config.predict_options())
+    return r, (np.linalg.inv(S) @ r.H_b_from_a @ S if r.ok else np.asarray(H_pred_b_from_a, float))
 
 
 class _LazyMask:
@@ -117,7 +136,7 @@ class RollTracker:
     D : distortion coefficients (plumb-bob / OpenCV order) or None. With a non-zero ``D`` every frame is
         undistorted first (:func:`vision.images.undistort_image`, same ``K``), so that detection, the sky
         mask, the prediction and the photometric refinement all work in one pinhole pixel frame.
-    image_size : (width, height) px of the frames that will be fed.
+    image_size : (width, height) px of the frames that will be fed (before ``config.downsample``).
     R_base_from_optical : camera mount, from ``/tf_static`` (``base_link`` -> optical frame).
     initial_roll_rad, initial_pitch_rad : attitude of the first keyframe (yaw starts at 0).
 
@@ -140,7 +159,14 @@ class RollTracker:
         self._D = None if D is None or not np.any(np.asarray(D, float) != 0) else np.asarray(D, float).ravel()
         if self._K is None:
             self._D = None  # nothing to undistort with
-        self._size = (int(image_size[0]), int(image_size[1]))
+        self._size_in = (int(image_size[0]), int(image_size[1]))
+        f = int(config.downsample)  # frames are shrunk first; everything after works in the shrunk pixel frame
+        if self._size_in[0] < f or self._size_in[1] < f:
+            raise ValueError(f"RollTracker: a {self._size_in[0]}x{self._size_in[1]} px frame cannot be downsampled "
+                             f"by {f}")
+        self._size = (self._size_in[0] // f, self._size_in[1] // f)
+        if f > 1 and self._K is not None:
+            self._K = downsample_transform(f) @ self._K
         self._Rbo = np.asarray(R_base_from_optical, float).reshape(3, 3)
         self._focal_px = float(self._K[0, 0]) if self._K is not None else float(max(self._size))
         self._R_wb_last = R_world_from_body(initial_roll_rad, initial_pitch_rad, 0.0)
@@ -210,7 +236,8 @@ class RollTracker:
         if not (self.config.predict and self.config.mode == "keyframe"):
             return None
         return track_points(gray, mask=mask.get() if mask is not None else None,
-                            max_points=self.config.predict_max_points)
+                            max_points=self.config.predict_max_points,
+                            cell_px=TRACK_CELL_PX // self.config.downsample)
 
     def _new_keyframe(self, t_ns: int, feats: Features, gray: np.ndarray, R_wb: np.ndarray,
                       rp: tuple[float, float], mask: _LazyMask | None = None) -> None:
@@ -267,9 +294,10 @@ class RollTracker:
             return self._fail(t_ns, f"stamp not after the previous frame's ({self._t_fed_ns} ns): duplicate or out "
                                     "of order, not registered")
         g = to_gray(gray)
-        if (g.shape[1], g.shape[0]) != self._size:
+        if (g.shape[1], g.shape[0]) != self._size_in:
             raise ValueError(f"frame at t={t_ns} ns: size {g.shape[1]}x{g.shape[0]} != configured "
-                             f"{self._size[0]}x{self._size[1]}")
+                             f"{self._size_in[0]}x{self._size_in[1]}")
+        g = downsample_gray(g, self.config.downsample)
         if attitude_hint is not None and all(math.isfinite(float(x)) for x in attitude_hint):
             rp = (float(attitude_hint[0]), float(attitude_hint[1]))
         else:
@@ -425,7 +453,7 @@ class RollTracker:
         ``kf``'s corners under ``H_pred``, when already computed. Returns (result, predicted)."""
         cfg = self.config
         kw = {"K": self._K, "R_body_from_cam": self._Rbo, "attitude_a_rad": kf.roll_pitch_rad,
-              "max_normal_error_rad": cfg.normal_check_rad}
+              "max_normal_error_rad": cfg.normal_check_rad, "max_tilt_change_rad": cfg.max_tilt_change_rad}
         rp = None
         if H_pred is not None and kf.track_xy_px is not None:
             if cfg.predict_coarse_half and kf.half is None:

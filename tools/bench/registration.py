@@ -63,13 +63,15 @@ SIM_MODES = {
     "keyframe-keep60": {"min_inliers_keep": 60},  # keyframes kept down to 60 inliers (e.g. under a crop canopy)
     "keyframe-refine0.5": {"register": {"refine_threshold_px": 0.5}},  # a tighter refit: one plane of two under a
     # crop canopy; better on the simulator, worse on the real video (RegisterConfig.refine_threshold_px)
+    "keyframe-ds2": {"downsample": 2},  # frames shrunk to half their size first (TrackerConfig.downsample)
+    "keyframe-ds4": {"downsample": 4},  # to a quarter
 }
 """Tracker configurations compared by the simulator section (``TrackerConfig`` keyword arguments; ``register``: a dict
 of ``RegisterConfig`` keyword arguments, see :func:`tracker_config`)."""
 SECTIONS = ("paper", "ratio", "graf", "speed", "sim", "video")
 VIDEO = DATA / "maize_croprow_video" / "1.mp4"
-VIDEO_STEPS = (1, 3)
-"""Frame steps of the video section's pairs: 60 and 20 fps."""
+VIDEO_STEPS = (1, 3, 12)
+"""Frame steps of the video section's pairs: 60, 20 and 5 fps (5 fps: the simulated logs' default camera rate)."""
 VIDEO_HFOV_DEG = 70.0
 VIDEO_MOUNT_PITCH_DEG = 30.0
 """Assumed intrinsics (horizontal field of view, square pixels, centred) and camera pitch of the maize video, whose
@@ -104,8 +106,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim-seeds", nargs="+", type=int, default=[0, 1, 2, 3], help="simulator seeds (default 0-3)")
     p.add_argument("--sim-duration-s", type=float, default=60.0, help="length of each straight simulated run, s")
     p.add_argument("--sim-modes", nargs="+", choices=list(SIM_MODES), help="tracker configurations of the simulator "
-                   "and video sections (default all: keyframe = predicted tracking, keyframe-1pass = it without its "
-                   "full-resolution re-warp pass, keyframe-half = its first pass on half resolution, "
+                   "and video sections (default all: keyframe = predicted tracking, keyframe-ds2 / keyframe-ds4 = "
+                   "it on frames shrunk to a half / a quarter, keyframe-1pass = it without its re-warp pass, "
+                   "keyframe-half = its first pass on half resolution, "
                    "keyframe-keep60 = min_inliers_keep 60, keyframe-refine0.5 = a 0.5 px refit threshold, "
                    "keyframe-global = the first tracker, paper)")
     p.add_argument("--sim-canopy-height-m", type=nonnegative_float, default=0.0, metavar="M",
@@ -476,9 +479,10 @@ def video_section(modes: list[str] | None = None) -> dict[str, Any]:
     """The predicted path on real frames (:data:`VIDEO`, resized to 640 px wide). Without truth, robustness only:
 
     * ``pairs``: consecutive pairs of every ``step``-th frame (:data:`VIDEO_STEPS`), each registered by
-      :func:`vision.register.register_predicted` with each mode's predicted-path settings from one prediction, the
-      previous pair's homography with the default settings (constant velocity, as the tracker predicts): pairs
-      registered, median inliers (0 for a failed pair), median CPU ms per pair;
+      :func:`vision.tracker.register_pair_predicted` with each mode's settings (its ``downsample`` included) from
+      one prediction, the previous pair's homography with the default settings (constant velocity, as the tracker
+      predicts): pairs registered, median inliers (0 for a failed pair), median CPU ms per pair (corner detection
+      included);
     * ``tracker``: :class:`vision.tracker.RollTracker` over every frame (60 fps) with the assumed intrinsics and
       mount (:data:`VIDEO_HFOV_DEG`, :data:`VIDEO_MOUNT_PITCH_DEG`): frames registered, of them on the predicted
       path, median inliers of the registered frames, keyframes.
@@ -488,8 +492,7 @@ def video_section(modes: list[str] | None = None) -> dict[str, Any]:
     from fusion.conventions import R_CAMBODY_FROM_OPTICAL, rot_y
     from vision.config import TrackerConfig
     from vision.images import read_video_gray
-    from vision.register import register_predicted, track_points
-    from vision.tracker import RollTracker
+    from vision.tracker import RollTracker, register_pair_predicted
 
     cv2.setNumThreads(1)
     names = [m for m in (modes or list(SIM_MODES)) if SIM_MODES[m].get("predict", True)
@@ -500,25 +503,21 @@ def video_section(modes: list[str] | None = None) -> dict[str, Any]:
     h, w = frames[0].shape
     res: dict[str, Any] = {"video": str(VIDEO), "frames": len(frames), "size_px": [w, h], "pairs": {}, "tracker": {}}
 
-    def predicted(cfg: Any, pts: np.ndarray, a: np.ndarray, b: np.ndarray, H: np.ndarray) -> Any:
-        return register_predicted(pts, a, b, H, (w, h), (w, h), **cfg.predict_options())
-
     for step in VIDEO_STEPS:
         seq = frames[::step]
         H_pred = np.eye(3)
         inl: dict[str, list[int]] = {m: [] for m in names}
         cpu: dict[str, list[float]] = {m: [] for m in names}
         for a, b in zip(seq[:-1], seq[1:], strict=True):
-            pts = track_points(a, max_points=base.predict_max_points)
             got = {}
             for m, cfg in cfgs.items():
                 c0 = time.process_time()
-                got[m] = r = predicted(cfg, pts, a, b, H_pred)
+                got[m] = r, _ = register_pair_predicted(cfg, a, b, H_pred)
                 cpu[m].append(1e3 * (time.process_time() - c0))
                 inl[m].append(r.inliers if r.ok else 0)
-            ref = got["keyframe"] if "keyframe" in got else predicted(base, pts, a, b, H_pred)  # the default's result
-            if ref.ok:
-                H_pred = ref.H_b_from_a
+            ref = got["keyframe"] if "keyframe" in got else register_pair_predicted(base, a, b, H_pred)  # default's
+            if ref[0].ok:
+                H_pred = ref[1]
         res["pairs"][f"step{step}"] = {
             "fps": 60.0 / step, "pairs": len(seq) - 1,
             "modes": {m: {"registered": int(np.count_nonzero(inl[m])), "inliers_median": float(np.median(inl[m])),
