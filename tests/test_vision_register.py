@@ -206,25 +206,25 @@ def test_predicted_registration_recovers_the_rotation_without_detecting_b(maize:
 
 
 VIDEO_FRAMES = 150  # 2.5 s of the real maize video at 60 fps
-VIDEO_OK_FRACTION = 0.8  # measured 0.93 of the 149 consecutive pairs with the tracker's settings
-VIDEO_MEDIAN_INLIERS = 50  # measured 80 (the single-pass speed setting: 49; on half-resolution frames: 147)
+VIDEO_OK_FRACTION = 0.9  # measured 148 of the 149 consecutive pairs with the tracker's settings (as recorded: 135)
+VIDEO_MEDIAN_INLIERS = 100  # measured 146 (on the frames as recorded: 78; the single-pass setting: 125)
 
 
 def test_predicted_path_on_real_video_frames() -> None:
     """The tracker's predicted path on consecutive frames of a real field video (forward-oblique camera over maize
     rows; crops stand out of the ground plane, motion blur): each pair registered from the constant-velocity
     prediction (the previous pair's homography), with the tracker's settings, without detecting the second frame.
-    On the same pairs and predictions the single-pass speed setting (no re-warp pass) keeps fewer points, the reason
-    it is not the default (``TrackerConfig.predict_refine_passes``), and frames shrunk to half their size
-    (``TrackerConfig.downsample = 2``) keep more: the option for blurred real frames."""
+    On the same pairs and predictions the frames as recorded (``TrackerConfig.downsample = 1``, the default before)
+    keep fewer points and register fewer pairs, and the single-pass speed setting (no re-warp pass) keeps fewer
+    points: the reasons for the defaults ``downsample = 2`` and ``predict_refine_passes = 1``."""
     from vision.config import TrackerConfig
     from vision.tracker import register_pair_predicted
 
     frames = read_video_gray(str(DATA / "maize_croprow_video" / "1.mp4"), width_px=640, max_frames=VIDEO_FRAMES)
     assert len(frames) == VIDEO_FRAMES
     tc = TrackerConfig()
-    others = {"one pass": TrackerConfig(predict_refine_passes=0, predict_coarse_iterations=30),
-              "half resolution": TrackerConfig(downsample=2)}
+    others = {"as recorded": TrackerConfig(downsample=1),
+              "one pass": TrackerConfig(predict_refine_passes=0, predict_coarse_iterations=30)}
     H_pred = np.eye(3)
     inliers: list[int] = []
     inliers_other: dict[str, list[int]] = {k: [] for k in others}
@@ -240,9 +240,9 @@ def test_predicted_path_on_real_video_frames() -> None:
     n = len(inliers)
     assert sum(i > 0 for i in inliers) >= VIDEO_OK_FRACTION * n
     assert np.median(inliers) >= VIDEO_MEDIAN_INLIERS
+    recorded = inliers_other["as recorded"]
+    assert np.median(recorded) < np.median(inliers) and sum(i > 0 for i in recorded) < sum(i > 0 for i in inliers)
     assert np.median(inliers_other["one pass"]) < np.median(inliers)
-    half = inliers_other["half resolution"]
-    assert np.median(half) > np.median(inliers) and sum(i > 0 for i in half) >= sum(i > 0 for i in inliers)
 
 
 def test_track_points_spread_over_the_low_contrast_part(maize: np.ndarray) -> None:

@@ -240,25 +240,41 @@ class TrackerConfig:
         0.031 deg; real maize video pairs registered 250 -> 260 of 273 (60 fps) and 68 -> 80 of 91 (20 fps) at the
         same median inliers, but through the tracker at 60 fps 238 -> 212 of 274 frames registered, 170 -> 148 on
         the predicted path, median inliers 86 -> 67. Not a clear gain, so not the default.
-    downsample : the tracker shrinks every frame by this integer factor (1, 2 or 4; default 1) before anything
-        else (``vision.images.downsample_gray``: block means), and works on the shrunk frame: intrinsics scaled with
+    downsample : the tracker shrinks every frame by this integer factor (1, 2 or 4; default 2) before anything
+        else (``vision.images.downsample_gray``: block means) and tracks on the shrunk frame: intrinsics scaled with
         it (``vision.images.downsample_transform``), the corner grid too (``vision.register.TRACK_CELL_PX``), every
-        other pixel setting (windows, thresholds, shifts) in the shrunk frame's pixels. For cameras whose frames are
-        sharper than the ground they see is textured, or blurred (motion, compression): on the real maize video
-        (``fieldroll bench registration --sections video --sim-modes keyframe keyframe-ds2 keyframe-ds4``) 2 keeps
-        the predicted path locked where the full resolution loses it: consecutive pairs registered 250 -> 273 of 273
-        at 60 fps, 68 -> 88 of 91 at 20 fps, 15 -> 21 of 22 at 5 fps, median inliers about doubled (74 -> 145 at 60
-        fps); through the tracker 238 -> 273 of 274 frames registered, 170 -> 265 on the predicted path, 226 -> 178
-        keyframes (4: 248, 241, 208). The video has no truth, though, and on the simulator (sharp frames, truth;
-        ``--sections sim --sim-modes keyframe keyframe-ds2 --sim-seeds 0 1 2 3 4 5 6 7``) 2 is less accurate:
-        frame-vs-keyframe roll error median / p95 / max 0.0030 / 0.0104 / 0.0224 -> 0.0060 / 0.0206 / 0.0532 deg,
-        NIS mean 0.74 -> 1.56 (``VarianceModel.predicted_gain`` 3.3 instead of 2.5 gives 1.0), mean |drift| over 60
-        s 0.049 -> 0.060 deg, false roll accumulated over a 180 deg headland turn mean / max 0.041 / 0.128 -> 0.136
-        / 0.370 deg; tracker CPU per frame 3.36 -> 2.47 ms. In ``fieldroll bench fusion --heldout`` every goal of
-        the calibrated rows still holds (16/16, 20/20), but the plain rows lose two (12 -> 11 of 16: seed 3's fused
-        maximum 0.297 deg, limit 0.291; 16 -> 15 of 20: seed 9's fused mean 0.153 deg, limit 0.152), both through
-        the headland turns and the accelerometer bias. So the default stays 1, and 2 is the setting for blurred
-        real cameras (and replays about 15 % faster: ``fieldroll bench replay-speed``).
+        other pixel setting (windows, thresholds, shifts) in the shrunk frame's pixels; then, with
+        ``full_resolution_pass``, one last Lucas-Kanade pass on the frames as fed refines the fit where they are
+        sharp enough. Applies to the paper mode too (without the last pass). The figures of the other settings in
+        this docstring were measured before ``downsample`` existed, on the frames as fed.
+    full_resolution_pass : after the predicted path on the shrunk frames, one more warp-and-track pass on the
+        full-resolution frames (``vision.register.register_predicted``'s ``full``; its refit threshold the same
+        ``refine_threshold_px`` of shrunk pixels, i.e. times ``downsample`` in full-resolution ones), taken when it
+        keeps at least ``vision.register.FULL_PASS_MIN_FRACTION`` (0.7, chosen, not tuned) of the inliers (default
+        True; no effect with ``downsample = 1``). Shrunk frames keep the tracker locked on blurred real frames; the
+        last pass gives back most of the precision of sharp ones. Measured with ``fieldroll bench registration
+        --sections sim video --sim-modes keyframe keyframe-fullres keyframe-ds2 --sim-seeds 0 1 2 3 4 5 6 7``; the
+        frames as fed (``downsample = 1``, the default before) -> half resolution alone -> half with the last pass
+        (the default):
+
+        * simulator (sharp frames, truth): frame-vs-keyframe roll error median / p95 / max 0.0030 / 0.0104 / 0.0224
+          -> 0.0060 / 0.0206 / 0.0532 -> 0.0041 / 0.0132 / 0.0345 deg; NIS mean 0.74 -> 1.56 -> 1.03; mean |drift|
+          over 60 s 0.049 -> 0.060 -> 0.029 deg; false roll accumulated over a 180 deg headland turn, mean / max over
+          the 8 seeds, 0.041 / 0.128 -> 0.136 / 0.370 -> 0.053 / 0.152 deg; tracker CPU per frame 3.36 -> 2.47 ->
+          3.60 ms. The last pass is taken on every frame there (798 of 798 on four logs);
+        * real maize video (blurred, no truth), through the tracker at 60 fps: frames registered 238 -> 273 -> 273
+          of 274, on the predicted path 170 -> 265 -> 267, median inliers 86 -> 120 -> 119, keyframes 226 -> 178 ->
+          180 (the last pass taken in 805 of 813 registrations);
+        * ``fieldroll bench fusion --heldout``: the same goals met on every row as with the frames as fed (12/16,
+          16/16, 16/20, 20/20; half resolution alone lost two uncalibrated ones, 11/16 and 15/20); averaged over the
+          rows, fused means within +0.006 deg and maxima within +0.011 deg of the frames-as-fed ones;
+        * under a 0.4 m crop canopy (``--canopy-height-m 0.4``) every calibrated goal is met (16/16 and 20/20,
+          against 15/16 and 19/20: the vision-only means of the two headland-turn logs 0.43 / 0.60 -> 0.19 / 0.17
+          deg); uncalibrated the same counts (11/16, 14/20), seed 9's turn log worse (fused mean 0.175 -> 0.234 deg).
+
+        With the tighter threshold of 1 full-resolution px the flat simulator gained a little (p95 0.0117 deg, max
+        0.0248, turn false roll 0.047 / 0.100 deg) but the last pass then picked one of the canopy's two planes: on
+        the canopy turn log of seed 6, vision-only / smoothed mean 0.36 / 0.17 deg against 0.16 / 0.06 deg.
     """
 
     register: RegisterConfig = field(default_factory=RegisterConfig)
@@ -280,7 +296,8 @@ class TrackerConfig:
     predict_coarse_half: bool = False
     predict_coarse_iterations: int = 10
     predict_refine_passes: int = 1
-    downsample: int = 1
+    downsample: int = 2
+    full_resolution_pass: bool = True
 
     def predict_options(self) -> dict[str, Any]:
         """The predicted path's settings as keyword arguments of :func:`vision.register.register_predicted` (the

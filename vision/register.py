@@ -241,7 +241,8 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
                        max_tilt_change_rad: float = math.pi, max_points: int = 300, max_level: int = 2,
                        max_shift_px: float = 12.0, refine_passes: int = 1, max_point_scale: float = 2.0,
                        coarse_half: bool = False, half_a: np.ndarray | None = None, coarse_iterations: int = 30,
-                       usable: tuple[int, np.ndarray] | None = None) -> Registration:
+                       usable: tuple[int, np.ndarray] | None = None,
+                       full: tuple[np.ndarray, np.ndarray, int] | None = None) -> Registration:
     """Register B to A starting from a predicted homography, without detecting or matching features in B.
 
     The points ``xy_a_px`` (N, 2) of A (e.g. :func:`track_points`) that the prediction maps inside B (at
@@ -264,6 +265,12 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
     when ``refine_passes >= 1`` the first pass only seeds the full-resolution pass, which starts from its fit.
     The images are the *preprocessed* grays (:func:`prepare`), undistorted: ``H`` maps pixel coordinates
     of undistorted images (the tracker undistorts its frames first).
+    ``full`` = ``(full_a, full_b, f)``: the images are ``full_a`` and ``full_b`` shrunk by ``f``
+    (:func:`vision.images.downsample_gray`); after the passes above, one more pass warps and tracks on them, the
+    full resolution (the same points, ``refine_threshold_px`` times ``f`` in full-resolution pixels, i.e. the same
+    tolerance), and its fit replaces the
+    shrunk one (in the shrunk pixels: the result keeps the shrunk frames' geometry and inlier count) when it keeps at
+    least :data:`FULL_PASS_MIN_FRACTION` of the inliers; otherwise (blurred frames) the shrunk fit stays.
 
     This is the tracker's fast path (a frame against its keyframe, predicted from the previous frame):
     the search is local, so the keyframe's points keep being found long after a global ratio test on
@@ -319,16 +326,41 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
             if not ref2.ok:
                 break
             ref = ref2
-    H = ref.H_b_from_a
+    H, rms_px = ref.H_b_from_a, ref.rms_px
+    if full is not None:
+        H, rms_px = _full_resolution_pass(full, H, rms_px, pts, ref.inliers, cfg)
     box_a = points_box_px(pts)  # the tracked points in view (ground the keyframe and B share)
     problem = homography_problem(H, size_a, corners_a_px=box_a)
     if problem:
         return Registration(False, f"prediction: {problem}", **base, matches=len(pts),  # type: ignore[arg-type]
                             inliers=ref.inliers, H_b_from_a=H, time_s=time.perf_counter() - t0)
-    return _finish(base, t0, H, size_a, size_b, matches=len(pts), inliers=ref.inliers, rms_px=ref.rms_px,
+    return _finish(base, t0, H, size_a, size_b, matches=len(pts), inliers=ref.inliers, rms_px=rms_px,
                    refined=ref.inliers, xa_inl=pts, xb_inl=np.zeros((0, 2), np.float32), box_a=box_a, K=K,
                    model=cfg.model, R_body_from_cam=R_body_from_cam, attitude_a_rad=attitude_a_rad,
                    max_normal_error_rad=max_normal_error_rad, max_tilt_change_rad=max_tilt_change_rad)
+
+
+FULL_PASS_MIN_FRACTION = 0.7
+""":func:`register_predicted`'s full-resolution pass replaces the shrunk fit when it keeps at least this fraction of
+its inliers."""
+
+
+def _full_resolution_pass(full: tuple[np.ndarray, np.ndarray, int], H_small: np.ndarray, rms_small_px: float,
+                          pts_small: np.ndarray, inliers: int, cfg: RegisterConfig) -> tuple[np.ndarray, float]:
+    """(H, reprojection RMS) in the shrunk frames' pixels after one Lucas-Kanade pass on the full-resolution images
+    (:func:`register_predicted`'s ``full``), or the shrunk fit's when that pass keeps too few points."""
+    from vision.images import downsample_transform
+
+    full_a, full_b, f = full
+    S = downsample_transform(f)
+    S_inv = np.linalg.inv(S)
+    p = np.asarray(pts_small, np.float64) * f + 0.5 * (f - 1)  # S^-1 of each point
+    r = refine_homography_lk(full_a, full_b, S_inv @ H_small @ S, p, window_px=cfg.refine_window_px,
+                             threshold_px=cfg.refine_threshold_px * f, seed=cfg.seed, min_inliers=cfg.min_inliers,
+                             model=cfg.model, max_level=0)
+    if not r.ok or r.inliers < FULL_PASS_MIN_FRACTION * inliers:
+        return H_small, rms_small_px
+    return S @ r.H_b_from_a @ S_inv, r.rms_px / f
 
 
 def usable_points(xy_a_px: np.ndarray, H_pred_b_from_a: np.ndarray, size_b: tuple[int, int], *, margin_px: float,

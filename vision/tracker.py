@@ -80,11 +80,13 @@ def register_pair_predicted(config: TrackerConfig, gray_a: np.ndarray, gray_b: n
     frames without calibration."""
     f = config.downsample
     S = downsample_transform(f)
-    a, b = downsample_gray(to_gray(gray_a), f), downsample_gray(to_gray(gray_b), f)
+    fa, fb = to_gray(gray_a), to_gray(gray_b)
+    a, b = downsample_gray(fa, f), downsample_gray(fb, f)
     pts = track_points(a, max_points=config.predict_max_points, cell_px=TRACK_CELL_PX // f)
     size = (a.shape[1], a.shape[0])
+    full = (fa, fb, f) if config.full_resolution_pass and f > 1 else None
     r = register_predicted(pts, a, b, S @ np.asarray(H_pred_b_from_a, float) @ np.linalg.inv(S), size, size,
-                           **config.predict_options())
+                           full=full, **config.predict_options())
     return r, (np.linalg.inv(S) @ r.H_b_from_a @ S if r.ok else np.asarray(H_pred_b_from_a, float))
 
 
@@ -124,6 +126,7 @@ class _Keyframe:
     mask: _LazyMask | None = None  # sky mask of the frame (for a lazy detection)
     track_xy_px: np.ndarray | None = None  # corners tracked on the predicted path (track_points)
     half: np.ndarray | None = None  # cv2.pyrDown(gray), made on first use by the predicted path's coarse pass
+    full: np.ndarray | None = None  # the frame before downsample (TrackerConfig.full_resolution_pass)
 
 
 class RollTracker:
@@ -165,8 +168,10 @@ class RollTracker:
             raise ValueError(f"RollTracker: a {self._size_in[0]}x{self._size_in[1]} px frame cannot be downsampled "
                              f"by {f}")
         self._size = (self._size_in[0] // f, self._size_in[1] // f)
+        self._K_full = self._K  # intrinsics of the frames as fed
         if f > 1 and self._K is not None:
             self._K = downsample_transform(f) @ self._K
+        self._g_full: np.ndarray | None = None  # the current frame before downsample (full_resolution_pass)
         self._Rbo = np.asarray(R_base_from_optical, float).reshape(3, 3)
         self._focal_px = float(self._K[0, 0]) if self._K is not None else float(max(self._size))
         self._R_wb_last = R_world_from_body(initial_roll_rad, initial_pitch_rad, 0.0)
@@ -242,13 +247,13 @@ class RollTracker:
     def _new_keyframe(self, t_ns: int, feats: Features, gray: np.ndarray, R_wb: np.ndarray,
                       rp: tuple[float, float], mask: _LazyMask | None = None) -> None:
         self._kf = _Keyframe(self._next_id, int(t_ns), feats, gray, orthonormalize(R_wb), rp, mask,
-                             self._track_points(gray, mask))
+                             self._track_points(gray, mask), full=self._g_full)
         self._next_id += 1
 
     def _promote(self, cand: _Keyframe) -> _Keyframe:
         """``cand`` as a keyframe with the next id (taken when adopted); its features stay lazy (:meth:`_features`)."""
         return _Keyframe(self._next_id, cand.t_ns, cand.features, cand.gray, cand.R_world_from_body,
-                         cand.roll_pitch_rad, cand.mask, self._track_points(cand.gray, cand.mask))
+                         cand.roll_pitch_rad, cand.mask, self._track_points(cand.gray, cand.mask), full=cand.full)
 
     @property
     def chain_t_ns(self) -> int | None:
@@ -297,6 +302,12 @@ class RollTracker:
         if (g.shape[1], g.shape[0]) != self._size_in:
             raise ValueError(f"frame at t={t_ns} ns: size {g.shape[1]}x{g.shape[0]} != configured "
                              f"{self._size_in[0]}x{self._size_in[1]}")
+        full_pass = self.config.full_resolution_pass and self.config.downsample > 1
+        if full_pass:  # the full-resolution frame, undistorted and prepared, for the last pass; then shrunk
+            if self._D is not None:
+                g = undistort_image(g, self._K_full, self._D)
+            g = prepare(g, self.config.register)
+            self._g_full = g
         g = downsample_gray(g, self.config.downsample)
         if attitude_hint is not None and all(math.isfinite(float(x)) for x in attitude_hint):
             rp = (float(attitude_hint[0]), float(attitude_hint[1]))
@@ -307,10 +318,11 @@ class RollTracker:
         if self._ground_fraction(*rp) < MIN_GROUND_FRACTION:
             return self._fail(t_ns, "no ground below the horizon in view (sky mask)")
         self._t_fed_ns = int(t_ns)  # from here on the frame is registered (changes the tracker's state)
-        if self._D is not None:
-            assert self._K is not None
-            g = undistort_image(g, self._K, self._D)
-        g = prepare(g, self.config.register)
+        if not full_pass:
+            if self._D is not None:
+                assert self._K is not None
+                g = undistort_image(g, self._K, self._D)
+            g = prepare(g, self.config.register)
         if self.config.mode == "paper":
             feats = detect_features(g, self.config.register, mask=mask.get(), prepared=True)
             m = self._feed_paper(t_ns, feats, g)
@@ -433,7 +445,8 @@ class RollTracker:
             keyframe_t_ns=kf.t_ns, matches=r.matches, inliers=r.inliers, reprojection_rms_px=r.reprojection_rms_px,
             keyframe_age_s=age_s, method=self._method(), extra=extra,
         )
-        this = _Keyframe(-1, int(t_ns), feats, g, orthonormalize(R_wb), (roll, pitch) if not hinted else rp, mask)
+        this = _Keyframe(-1, int(t_ns), feats, g, orthonormalize(R_wb), (roll, pitch) if not hinted else rp, mask,
+                         full=self._g_full)
         if self._weak(r, t_ns, kf):
             # even against the freshest keyframe the link is weak: this frame becomes the keyframe
             self._kf = self._promote(this)
@@ -458,8 +471,11 @@ class RollTracker:
         if H_pred is not None and kf.track_xy_px is not None:
             if cfg.predict_coarse_half and kf.half is None:
                 kf.half = cv2.pyrDown(kf.gray)
+            full = None
+            if kf.full is not None and self._g_full is not None:
+                full = (kf.full, self._g_full, cfg.downsample)
             rp = register_predicted(kf.track_xy_px, kf.gray, g, H_pred, self._size, self._size, half_a=kf.half,
-                                    usable=usable, **cfg.predict_options(), **kw)  # type: ignore[arg-type]
+                                    usable=usable, full=full, **cfg.predict_options(), **kw)  # type: ignore[arg-type]
             if rp.ok and (accept_weak or rp.inliers >= cfg.min_inliers_keep):
                 return rp, True
         r = register_features(self._features(kf), detected(), self._size, self._size, config=cfg.register,

@@ -54,17 +54,19 @@ DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 
 SIM_MODES = {
     "keyframe": {},  # default: predicted (local) tracking against the keyframe, global matching as fallback
-    "keyframe-global": {"predict": False, "min_inliers_keep": 60},  # the first tracker: every frame detected
-    # and ratio-test matched, its keyframe threshold
-    "paper": {"mode": "paper"},
+    "keyframe-global": {"predict": False, "min_inliers_keep": 60, "downsample": 1},  # the first tracker: every
+    # frame detected and ratio-test matched, its keyframe threshold, the frames as rendered
+    "paper": {"mode": "paper", "downsample": 1},  # the paper's chain on the frames as rendered
+    "keyframe-fullres": {"downsample": 1},  # the predicted path on the frames as rendered (the default until
+    # TrackerConfig.downsample)
+    "keyframe-ds2": {"full_resolution_pass": False},  # on half-resolution frames only, without the last pass
+    "keyframe-ds4": {"downsample": 4},  # on quarter-resolution frames, then the last full-resolution pass
     "keyframe-1pass": {"predict_refine_passes": 0, "predict_coarse_iterations": 30},  # the speed setting: the
-    # predicted path without its full-resolution re-warp pass
-    "keyframe-half": {"predict_coarse_half": True},  # the first (coarse) pass on half-resolution images
+    # predicted path without its re-warp pass
+    "keyframe-half": {"predict_coarse_half": True},  # the first (coarse) pass on half of the tracked resolution
     "keyframe-keep60": {"min_inliers_keep": 60},  # keyframes kept down to 60 inliers (e.g. under a crop canopy)
     "keyframe-refine0.5": {"register": {"refine_threshold_px": 0.5}},  # a tighter refit: one plane of two under a
     # crop canopy; better on the simulator, worse on the real video (RegisterConfig.refine_threshold_px)
-    "keyframe-ds2": {"downsample": 2},  # frames shrunk to half their size first (TrackerConfig.downsample)
-    "keyframe-ds4": {"downsample": 4},  # to a quarter
 }
 """Tracker configurations compared by the simulator section (``TrackerConfig`` keyword arguments; ``register``: a dict
 of ``RegisterConfig`` keyword arguments, see :func:`tracker_config`)."""
@@ -106,9 +108,10 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim-seeds", nargs="+", type=int, default=[0, 1, 2, 3], help="simulator seeds (default 0-3)")
     p.add_argument("--sim-duration-s", type=float, default=60.0, help="length of each straight simulated run, s")
     p.add_argument("--sim-modes", nargs="+", choices=list(SIM_MODES), help="tracker configurations of the simulator "
-                   "and video sections (default all: keyframe = predicted tracking, keyframe-ds2 / keyframe-ds4 = "
-                   "it on frames shrunk to a half / a quarter, keyframe-1pass = it without its re-warp pass, "
-                   "keyframe-half = its first pass on half resolution, "
+                   "and video sections (default all: keyframe = predicted tracking on half-resolution frames with a "
+                   "last full-resolution pass, keyframe-fullres = on the frames as rendered, keyframe-ds2 = without "
+                   "the last pass, keyframe-ds4 = on quarter resolution, keyframe-1pass = without its re-warp pass, "
+                   "keyframe-half = its first pass on half of the tracked resolution, "
                    "keyframe-keep60 = min_inliers_keep 60, keyframe-refine0.5 = a 0.5 px refit threshold, "
                    "keyframe-global = the first tracker, paper)")
     p.add_argument("--sim-canopy-height-m", type=nonnegative_float, default=0.0, metavar="M",
