@@ -205,6 +205,37 @@ def test_predicted_registration_recovers_the_rotation_without_detecting_b(maize:
     assert not bad.ok and bad.reason.startswith("prediction")
 
 
+@pytest.mark.parametrize("angle_deg", [2.0, -2.0])
+def test_the_full_resolution_pass_refines_a_half_resolution_registration(maize: np.ndarray, angle_deg: float) -> None:
+    """The tracker's default: the predicted path on the frames shrunk by 2, then one pass on the full-resolution
+    frames (``full``). On the real still rotated by 2 deg it recovers the rotation at least as well as the shrunk
+    registration alone; given full-resolution frames that do not match (it cannot track them), it keeps the shrunk
+    fit exactly."""
+    from vision.images import downsample_gray, downsample_transform
+    from vision.register import register_predicted, track_points
+
+    h, w = maize.shape
+    c = ((w - 1) / 2, (h - 1) / 2)
+    M = cv2.getRotationMatrix2D(c, angle_deg, 1.0)
+    M[:, 2] += (6.0, -4.0)
+    b = cv2.warpAffine(maize, M, (w, h))
+    S = downsample_transform(2)
+    a2, b2 = downsample_gray(maize, 2), downsample_gray(b, 2)
+    size = (a2.shape[1], a2.shape[0])
+    Mp = cv2.getRotationMatrix2D(c, angle_deg + PRED_ERR_DEG, 1.0)
+    Mp[:, 2] = M[:, 2] + (PRED_ERR_PX, -PRED_ERR_PX)
+    Hp = S @ np.vstack([Mp, [0, 0, 1]]) @ np.linalg.inv(S)
+    pts = track_points(a2, max_points=300, cell_px=40)
+    shrunk = register_predicted(pts, a2, b2, Hp, size, size, coarse_iterations=10)
+    full = register_predicted(pts, a2, b2, Hp, size, size, coarse_iterations=10, full=(maize, b, 2))
+    assert shrunk.ok and full.ok and full.inliers == shrunk.inliers  # the shrunk frames' count is kept
+    err = {k: abs(math.degrees(r.rotation_rad) - angle_deg) for k, r in (("shrunk", shrunk), ("full", full))}
+    assert err["full"] <= ROT_TOL_DEG and err["full"] <= err["shrunk"] + 1e-4, err
+    junk = np.random.default_rng(SEED).integers(0, 256, maize.shape, dtype=np.uint8)
+    kept = register_predicted(pts, a2, b2, Hp, size, size, coarse_iterations=10, full=(maize, junk, 2))
+    np.testing.assert_array_equal(kept.H_b_from_a, shrunk.H_b_from_a)
+
+
 VIDEO_FRAMES = 150  # 2.5 s of the real maize video at 60 fps
 VIDEO_OK_FRACTION = 0.9  # measured 148 of the 149 consecutive pairs with the tracker's settings (as recorded: 135)
 VIDEO_MEDIAN_INLIERS = 100  # measured 146 (on the frames as recorded: 78; the single-pass setting: 125)
