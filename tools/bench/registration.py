@@ -268,19 +268,32 @@ def speed(detector: str, runs: int, seed: int) -> dict[str, Any]:
     """Median ms to register a new 640x480 frame against a cached keyframe (and whole pairs).
 
     ``frame``: the global path (detect the new frame, ratio-test matching, MSAC, LK refinement:
-    :func:`vision.register.register_features`). ``predicted``: the tracker's path
-    (:func:`vision.register.register_predicted`: no detection in the new frame; the keyframe's corners
-    are tracked from a prediction that is off by up to ``PREDICTION_ERROR_DEG`` / ``PREDICTION_ERROR_PX``),
-    with the keyframe's corners (:func:`vision.register.track_points`) cached like its features.
+    :func:`vision.register.register_features`). ``predicted``: the tracker's path with its default settings
+    (:func:`vision.register.register_predicted`: no detection in the new frame, which is shrunk by
+    ``TrackerConfig.downsample`` and given the last full-resolution pass; the keyframe's corners are tracked from a
+    prediction that is off by up to ``PREDICTION_ERROR_DEG`` / ``PREDICTION_ERROR_PX``), with the keyframe's shrunk
+    image and corners (:func:`vision.register.track_points`) cached like its features.
     """
     import cv2
 
     from vision.config import RegisterConfig, TrackerConfig
-    from vision.register import detect_features, prepare, register_features, register_predicted, track_points
+    from vision.images import downsample_gray, downsample_transform
+    from vision.register import (
+        TRACK_CELL_PX,
+        detect_features,
+        prepare,
+        register_features,
+        register_predicted,
+        track_points,
+    )
 
     cv2.setNumThreads(1)
     cfg = RegisterConfig(detector=detector)
     tcfg = TrackerConfig(register=cfg)
+    f = tcfg.downsample
+    S = downsample_transform(f)
+    size = (640 // f, 480 // f)
+    full_pass = tcfg.full_resolution_pass and f > 1
     imgs = [cv2.resize(g, (640, 480), interpolation=cv2.INTER_AREA)
             for _, g in load_images(default_images(), 640)]
     rng = np.random.default_rng(seed)
@@ -303,17 +316,18 @@ def speed(detector: str, runs: int, seed: int) -> dict[str, Any]:
         cpu.append(1e3 * (c2 - c1))
         pair.append(1e3 * (t2 - t0))
         oks += int(r.ok)
-        # predicted path: keyframe corners cached with the keyframe; the prediction is off a little
-        pts = track_points(ga, max_points=tcfg.predict_max_points)
+        # predicted path as the tracker runs it (TrackerConfig.downsample, full_resolution_pass): the keyframe's shrunk
+        # image and corners cached with the keyframe; the prediction is off a little
+        ga_s = downsample_gray(ga, f)
+        pts = track_points(ga_s, max_points=tcfg.predict_max_points, cell_px=TRACK_CELL_PX // f)
         Mp = cv2.getRotationMatrix2D((319.5, 239.5), ang + float(rng.uniform(-1, 1)) * PREDICTION_ERROR_DEG, 1.0)
         Mp[:, 2] = M[:, 2] + rng.uniform(-1, 1, 2) * PREDICTION_ERROR_PX
-        H_pred = np.vstack([Mp, [0.0, 0.0, 1.0]])
+        H_pred = S @ np.vstack([Mp, [0.0, 0.0, 1.0]]) @ np.linalg.inv(S)
         t3, c3 = time.perf_counter(), time.thread_time()
         gb = prepare(b, cfg)
-        rp = register_predicted(pts, ga, gb, H_pred, (640, 480), (640, 480), config=cfg,
-                                max_points=tcfg.predict_max_points, max_level=tcfg.predict_levels,
-                                max_shift_px=tcfg.predict_max_shift_px, coarse_half=tcfg.predict_coarse_half,
-                                coarse_iterations=tcfg.predict_coarse_iterations)
+        gb_s = downsample_gray(gb, f)
+        rp = register_predicted(pts, ga_s, gb_s, H_pred, size, size, full=(ga, gb, f) if full_pass else None,
+                                **tcfg.predict_options())
         t4, c4 = time.perf_counter(), time.thread_time()
         pwall.append(1e3 * (t4 - t3))
         pcpu.append(1e3 * (c4 - c3))
