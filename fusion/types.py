@@ -39,7 +39,9 @@ class RollMeasurement:
     registration rotations along the keyframe chain from the first frame (the paper's delta_i); they
     drift only when the keyframe changes. ``delta_*_rad`` are the rotation between the current
     keyframe and this frame. ``var_rad2`` is the variance of ``roll_rad`` against the current keyframe
-    (the within-keyframe error); keyframe changes are modelled by the estimator.
+    (the within-keyframe error); keyframe changes are modelled by the estimator. ``matches``, ``inliers`` and
+    ``reprojection_rms_px`` are those of the images the tracker registered (px of its downsampled frames,
+    ``vision.config.TrackerConfig.downsample``).
     A failed registration has ``ok=False``, NaN angles and a ``reason``.
     """
 

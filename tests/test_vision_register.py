@@ -229,10 +229,14 @@ def test_the_full_resolution_pass_refines_a_half_resolution_registration(maize: 
     shrunk = register_predicted(pts, a2, b2, Hp, size, size, coarse_iterations=10)
     full = register_predicted(pts, a2, b2, Hp, size, size, coarse_iterations=10, full=(maize, b, 2))
     assert shrunk.ok and full.ok and full.inliers == shrunk.inliers  # the shrunk frames' count is kept
+    assert full.full_resolution and not shrunk.full_resolution
     err = {k: abs(math.degrees(r.rotation_rad) - angle_deg) for k, r in (("shrunk", shrunk), ("full", full))}
-    assert err["full"] <= ROT_TOL_DEG and err["full"] <= err["shrunk"] + 1e-4, err
+    # measured 0.0021 -> 0.0008 and 0.0024 -> 0.0003 deg, RMS 0.052 -> 0.021 px
+    assert err["full"] <= ROT_TOL_DEG and err["full"] < 0.5 * err["shrunk"], err
+    assert full.reprojection_rms_px < shrunk.reprojection_rms_px
     junk = np.random.default_rng(SEED).integers(0, 256, maize.shape, dtype=np.uint8)
     kept = register_predicted(pts, a2, b2, Hp, size, size, coarse_iterations=10, full=(maize, junk, 2))
+    assert kept.ok and not kept.full_resolution
     np.testing.assert_array_equal(kept.H_b_from_a, shrunk.H_b_from_a)
 
 

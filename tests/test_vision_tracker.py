@@ -176,11 +176,13 @@ def _distort(img: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
 LENS_D = np.array([-0.25, 0.08, 0.0, 0.0, 0.0])  # barrel distortion of a wide-angle lens
 
 
-def test_tracker_with_lens_distortion_follows_the_roll(sim: tuple) -> None:
+@pytest.mark.parametrize(("downsample", "full_pass"), [(2, True), (2, False), (1, True), (4, True)])
+def test_tracker_with_lens_distortion_follows_the_roll(sim: tuple, downsample: int, full_pass: bool) -> None:
     traj, R_bo, frames = sim
     K = CFG.K()
     kin0 = traj.sample([(frames[0][0] - CFG.start_ns) / NS_PER_S])
-    tr = RollTracker(TrackerConfig(), K=K, D=LENS_D, image_size=(640, 480), R_base_from_optical=R_bo,
+    cfg = TrackerConfig(downsample=downsample, full_resolution_pass=full_pass)
+    tr = RollTracker(cfg, K=K, D=LENS_D, image_size=(640, 480), R_base_from_optical=R_bo,
                      initial_roll_rad=float(kin0.roll_inst_rad[0]), initial_pitch_rad=float(kin0.pitch_inst_rad[0]))
     refined = []
     for t_ns, g in frames[:6]:
@@ -189,7 +191,35 @@ def test_tracker_with_lens_distortion_follows_the_roll(sim: tuple) -> None:
         roll_true = euler_from_R(_truth(traj, t_ns))[0]
         assert math.degrees(m.roll_rad - roll_true) == pytest.approx(0.0, abs=ROLL_TOL_DEG)
         refined.append(m.extra.get("refined_points", 0.0))
+        if m.extra.get("path") == 1.0:  # the last full-resolution pass, where configured, on the sharp frames
+            assert m.extra["full_pass"] == (1.0 if full_pass and downsample > 1 else 0.0)
     assert min(refined[1:]) >= 50
+
+
+IMPULSE_FRACTION_EACH = 0.03  # 3 % of the pixels set to 0 and 3 % to 255: salt-and-pepper noise
+
+
+@pytest.mark.parametrize(("downsample", "full_pass"), [(2, True), (2, False), (1, True)])
+def test_impulse_noise_is_filtered_before_the_frames_are_shrunk(sim: tuple, downsample: int,
+                                                                 full_pass: bool) -> None:
+    """Salt-and-pepper frames: the automatic median prefilter finds the impulses only on the frame as fed (block
+    means smear them below its threshold), so the tracker filters before it shrinks, with or without the last
+    pass; it follows the roll as on clean frames."""
+    traj, R_bo, frames = sim
+    kin0 = traj.sample([(frames[0][0] - CFG.start_ns) / NS_PER_S])
+    tr = RollTracker(TrackerConfig(downsample=downsample, full_resolution_pass=full_pass), K=CFG.K(), D=None,
+                     image_size=(640, 480), R_base_from_optical=R_bo, initial_roll_rad=float(kin0.roll_inst_rad[0]),
+                     initial_pitch_rad=float(kin0.pitch_inst_rad[0]))
+    rng = np.random.default_rng(5)
+    for t_ns, g in frames:
+        noisy = g.copy()
+        u = rng.random(g.shape)
+        noisy[u < IMPULSE_FRACTION_EACH] = 0
+        noisy[u > 1.0 - IMPULSE_FRACTION_EACH] = 255
+        m = tr.feed(t_ns, noisy)
+        assert m.ok, m.reason
+        roll_true = euler_from_R(_truth(traj, t_ns))[0]
+        assert math.degrees(m.roll_rad - roll_true) == pytest.approx(0.0, abs=ROLL_TOL_DEG)
 
 
 def test_sky_mask_of_a_distorted_image_matches_the_pinhole_mask() -> None:

@@ -111,7 +111,7 @@ class RegisterConfig:
 
 TRACKER_STRICT = frozenset({"register.threshold_px", "register.max_iterations", "register.refine_threshold_px",
                             "register.refine_max_points", "max_keyframe_age_s", "paper_t2_s", "predict_max_shift_px",
-                            "normal_check_rad"})
+                            "normal_check_rad", "max_tilt_change_rad"})
 """Tracker settings that must be > 0 (every other number must be finite and >= 0)."""
 MAX_PREDICT_LEVELS = 6
 """Pyramid levels above the full resolution: 6 reaches ~450 px with the 15 px window, beyond any frame-to-frame

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -59,7 +59,9 @@ class Registration:
     matches, inliers : ratio-test matches and robust-fit inliers among them.
     refined_points : points of the photometric refit (0 when not refined); then ``H_b_from_a`` and
         ``reprojection_rms_px`` are those of the refit.
-    reprojection_rms_px : RMS transfer error of the inliers, px.
+    reprojection_rms_px : RMS transfer error of the inliers, px of the images registered (the tracker's shrunk
+        frames with ``TrackerConfig.downsample``; after :func:`register_predicted`'s full-resolution pass, that
+        pass's RMS divided by the factor, while ``inliers`` stays the shrunk frames' count).
     overlap : how much of A's ground is still in view in B: the fraction of the bounding box of the points
         the model was fitted on (inliers; on the predicted path the keyframe's corners) whose image lies
         inside B (:func:`vision.geometry.visible_fraction`); the whole frame A when there is no box.
@@ -68,6 +70,7 @@ class Registration:
     features_a, features_b : keypoint counts.
     time_s : wall time of the call (detection included for :func:`register_pair`).
     inlier_xy_a_px, inlier_xy_b_px : the inlier correspondences (M, 2), for diagnostics.
+    full_resolution : :func:`register_predicted`'s last pass on the full-resolution images was taken.
     """
 
     ok: bool
@@ -92,6 +95,7 @@ class Registration:
     time_s: float = 0.0
     inlier_xy_a_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
     inlier_xy_b_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    full_resolution: bool = False
 
     @property
     def calibrated(self) -> bool:
@@ -326,18 +330,19 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
             if not ref2.ok:
                 break
             ref = ref2
-    H, rms_px = ref.H_b_from_a, ref.rms_px
+    H, rms_px, taken = ref.H_b_from_a, ref.rms_px, False
     if full is not None:
-        H, rms_px = _full_resolution_pass(full, H, rms_px, pts, ref.inliers, cfg)
+        H, rms_px, taken = _full_resolution_pass(full, H, rms_px, pts, ref.inliers, cfg)
     box_a = points_box_px(pts)  # the tracked points in view (ground the keyframe and B share)
     problem = homography_problem(H, size_a, corners_a_px=box_a)
     if problem:
         return Registration(False, f"prediction: {problem}", **base, matches=len(pts),  # type: ignore[arg-type]
                             inliers=ref.inliers, H_b_from_a=H, time_s=time.perf_counter() - t0)
-    return _finish(base, t0, H, size_a, size_b, matches=len(pts), inliers=ref.inliers, rms_px=rms_px,
-                   refined=ref.inliers, xa_inl=pts, xb_inl=np.zeros((0, 2), np.float32), box_a=box_a, K=K,
-                   model=cfg.model, R_body_from_cam=R_body_from_cam, attitude_a_rad=attitude_a_rad,
-                   max_normal_error_rad=max_normal_error_rad, max_tilt_change_rad=max_tilt_change_rad)
+    reg = _finish(base, t0, H, size_a, size_b, matches=len(pts), inliers=ref.inliers, rms_px=rms_px,
+                  refined=ref.inliers, xa_inl=pts, xb_inl=np.zeros((0, 2), np.float32), box_a=box_a, K=K,
+                  model=cfg.model, R_body_from_cam=R_body_from_cam, attitude_a_rad=attitude_a_rad,
+                  max_normal_error_rad=max_normal_error_rad, max_tilt_change_rad=max_tilt_change_rad)
+    return replace(reg, full_resolution=True) if taken and reg.ok else reg
 
 
 FULL_PASS_MIN_FRACTION = 0.7
@@ -346,9 +351,10 @@ its inliers."""
 
 
 def _full_resolution_pass(full: tuple[np.ndarray, np.ndarray, int], H_small: np.ndarray, rms_small_px: float,
-                          pts_small: np.ndarray, inliers: int, cfg: RegisterConfig) -> tuple[np.ndarray, float]:
-    """(H, reprojection RMS) in the shrunk frames' pixels after one Lucas-Kanade pass on the full-resolution images
-    (:func:`register_predicted`'s ``full``), or the shrunk fit's when that pass keeps too few points."""
+                          pts_small: np.ndarray, inliers: int, cfg: RegisterConfig) -> tuple[np.ndarray, float, bool]:
+    """(H, reprojection RMS, taken) in the shrunk frames' pixels after one Lucas-Kanade pass on the full-resolution
+    images (:func:`register_predicted`'s ``full``), or the shrunk fit's (and False) when that pass keeps too few
+    points."""
     from vision.images import downsample_transform
 
     full_a, full_b, f = full
@@ -359,8 +365,8 @@ def _full_resolution_pass(full: tuple[np.ndarray, np.ndarray, int], H_small: np.
                              threshold_px=cfg.refine_threshold_px * f, seed=cfg.seed, min_inliers=cfg.min_inliers,
                              model=cfg.model, max_level=0)
     if not r.ok or r.inliers < FULL_PASS_MIN_FRACTION * inliers:
-        return H_small, rms_small_px
-    return S @ r.H_b_from_a @ S_inv, r.rms_px / f
+        return H_small, rms_small_px, False
+    return S @ r.H_b_from_a @ S_inv, r.rms_px / f, True
 
 
 def usable_points(xy_a_px: np.ndarray, H_pred_b_from_a: np.ndarray, size_b: tuple[int, int], *, margin_px: float,

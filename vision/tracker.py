@@ -73,14 +73,15 @@ def registration_variance_rad2(model: VarianceModel, reprojection_rms_px: float,
 def register_pair_predicted(config: TrackerConfig, gray_a: np.ndarray, gray_b: np.ndarray,
                             H_pred_b_from_a: np.ndarray) -> tuple[Registration, np.ndarray]:
     """Frame B registered to frame A on the tracker's predicted path with ``config``'s settings, uncalibrated (no
-    intrinsics: the homography only), as :class:`RollTracker` does it against a keyframe: both frames shrunk by
-    ``config.downsample``, A's corners found (:func:`vision.register.track_points`, the tracker's grid), B not
-    detected. ``H_pred_b_from_a`` and the returned homography are in the frames' own (full-resolution) pixels; the
+    intrinsics: the homography only), as :class:`RollTracker` does it against a keyframe (without a sky mask):
+    both frames prepared (:func:`vision.register.prepare`) and shrunk by ``config.downsample``, A's corners found
+    (:func:`vision.register.track_points`, the tracker's grid), B not detected, the last full-resolution pass as
+    configured. ``H_pred_b_from_a`` and the returned homography are in the frames' own (full-resolution) pixels; the
     returned one is the prediction again when the registration failed. For benchmarks and tests on pairs of real
     frames without calibration."""
     f = config.downsample
     S = downsample_transform(f)
-    fa, fb = to_gray(gray_a), to_gray(gray_b)
+    fa, fb = prepare(to_gray(gray_a), config.register), prepare(to_gray(gray_b), config.register)
     a, b = downsample_gray(fa, f), downsample_gray(fb, f)
     pts = track_points(a, max_points=config.predict_max_points, cell_px=TRACK_CELL_PX // f)
     size = (a.shape[1], a.shape[0])
@@ -144,7 +145,8 @@ class RollTracker:
     initial_roll_rad, initial_pitch_rad : attitude of the first keyframe (yaw starts at 0).
 
     Measurement ``extra`` keys: ``time_s``, ``features`` (detected in this frame; 0 when the predicted
-    path needed no detection), ``path`` (1.0 predicted, 0.0 global descriptor matching), ``overlap``,
+    path needed no detection), ``path`` (1.0 predicted, 0.0 global descriptor matching), ``full_pass`` (1.0 when
+    the predicted path's last full-resolution pass was taken, ``TrackerConfig.full_resolution_pass``), ``overlap``,
     ``refined_points``, ``normal_error_rad``, ``rotation_rad``, ``new_keyframe`` (1.0 when the keyframe
     changed), ``reanchored`` (1.0 on the failure that re-anchored the keyframe after
     ``max_failures_before_reset`` failures and on the first good measurement against that keyframe: its
@@ -302,13 +304,6 @@ class RollTracker:
         if (g.shape[1], g.shape[0]) != self._size_in:
             raise ValueError(f"frame at t={t_ns} ns: size {g.shape[1]}x{g.shape[0]} != configured "
                              f"{self._size_in[0]}x{self._size_in[1]}")
-        full_pass = self.config.full_resolution_pass and self.config.downsample > 1
-        if full_pass:  # the full-resolution frame, undistorted and prepared, for the last pass; then shrunk
-            if self._D is not None:
-                g = undistort_image(g, self._K_full, self._D)
-            g = prepare(g, self.config.register)
-            self._g_full = g
-        g = downsample_gray(g, self.config.downsample)
         if attitude_hint is not None and all(math.isfinite(float(x)) for x in attitude_hint):
             rp = (float(attitude_hint[0]), float(attitude_hint[1]))
         else:
@@ -318,11 +313,15 @@ class RollTracker:
         if self._ground_fraction(*rp) < MIN_GROUND_FRACTION:
             return self._fail(t_ns, "no ground below the horizon in view (sky mask)")
         self._t_fed_ns = int(t_ns)  # from here on the frame is registered (changes the tracker's state)
-        if not full_pass:
-            if self._D is not None:
-                assert self._K is not None
-                g = undistort_image(g, self._K, self._D)
-            g = prepare(g, self.config.register)
+        # on the frame as fed: the median prefilter first (its impulse test needs the impulses, which undistortion
+        # and downsampling smear), then undistortion (the unscaled intrinsics), then downsample
+        g = prepare(g, self.config.register)
+        if self._D is not None:
+            assert self._K_full is not None  # D is only kept with intrinsics
+            g = undistort_image(g, self._K_full, self._D)
+        if self.config.mode == "keyframe" and self.config.full_resolution_pass and self.config.downsample > 1:
+            self._g_full = g  # for the predicted path's last pass
+        g = downsample_gray(g, self.config.downsample)
         if self.config.mode == "paper":
             feats = detect_features(g, self.config.register, mask=mask.get(), prepared=True)
             m = self._feed_paper(t_ns, feats, g)
@@ -433,7 +432,8 @@ class RollTracker:
         var = registration_variance_rad2(vm, r.reprojection_rms_px, r.refined_points or r.inliers, self._focal_px)
         extra = {"overlap": r.overlap, "refined_points": float(r.refined_points),
                  "normal_error_rad": r.normal_error_rad, "rotation_rad": r.rotation_rad,
-                 "path": 1.0 if predicted else 0.0, "features": float(len(feats)) if feats is not None else 0.0}
+                 "path": 1.0 if predicted else 0.0, "features": float(len(feats)) if feats is not None else 0.0,
+                 "full_pass": 1.0 if r.full_resolution else 0.0}
         if promoted:
             extra["new_keyframe"] = 1.0
         if self._reanchored:
