@@ -13,9 +13,11 @@ Sections (each re-runnable with one command; timing figures depend on the machin
 2. **Ratio sweep** of the default detector over the same conditions (``--ratios``): the basis of the
    default ``ratio``.
 3. **Oxford graf** 1->2 and 1->3 (real, ground-truth homographies): mean corner error in pixels.
-4. **Speed**: a new 640x480 frame against a keyframe whose features are cached, one OpenCV thread.
-5. **Simulator** (``tools.simulator``): the tracker in ``keyframe`` mode (calibrated, predicted tracking),
-   ``keyframe-global`` (the first tracker: every frame detected and ratio-test matched) and ``paper`` mode
+4. **Speed**: a new 640x480 frame against a keyframe whose features are cached, one OpenCV thread (the predicted
+   path as the tracker runs it by default: on half-resolution frames with the last full-resolution pass).
+5. **Simulator** (``tools.simulator``): the tracker in ``keyframe`` mode (calibrated, predicted tracking) and the
+   variants of :data:`SIM_MODES` (e.g. ``keyframe-fullres`` on the frames as rendered, ``keyframe-global`` the first
+   tracker: every frame detected and ratio-test matched) and ``paper`` mode
    on straight runs (seeds 0-3, 60 s) and on runs with the 180 deg headland turn: median error of the
    roll change between frame and keyframe, NIS of ``var_rad2``, accumulated false roll over 90 deg (and
    180 deg) of yaw, keyframe changes per minute, drift of the composed roll after each straight run and
@@ -23,7 +25,7 @@ Sections (each re-runnable with one command; timing figures depend on the machin
    ``--sim-canopy-height-m`` runs them under a crop canopy (``SimConfig.canopy_height_m``).
 6. **Real video** (``maize_croprow_video/1.mp4``: 4.6 s at 60 fps, forward-oblique over maize rows; crops stand out
    of the ground plane, motion blur; no truth): the robustness of the predicted path of every predicted tracker
-   configuration of section 5 (:func:`video_section`).
+   configuration of section 5 on frame pairs at 60, 20 and 5 fps and through the tracker (:func:`video_section`).
 
 Plots like the paper's Figures 6-8 (MAE and time against scale / noise / brightness) go to ``--out DIR``
 together with ``registration.json`` and ``registration.txt``.
