@@ -57,6 +57,7 @@ Rules for bad input (each counted in :class:`Counters` and flagged in the step's
 from __future__ import annotations
 
 import math
+import time
 from collections import deque
 from typing import NamedTuple
 
@@ -1857,3 +1858,30 @@ class Estimator:
                 "F": np.array(self._hist_F), "rates_rad_s": np.array(self._hist_rates),
                 "yaw_rad": np.array([y for y, _ in self._hist_yaw], dtype=float),
                 "var_yaw_rad2": np.array([v for _, v in self._hist_yaw], dtype=float)}
+
+
+def warm_up(config: EstimatorConfig | None = None) -> float:
+    """Load the compiled per-step kernels now rather than at the first filter step: numba's import and its machine
+    code cache cost a few tenths of a second once per process (:func:`fusion.ekf.compiled`), which the first filter
+    step after the levelling (``timing.init_s`` into the first log) would otherwise stall for. A controller calls it
+    at start-up. It runs a throwaway :class:`Estimator` (``config``, default :class:`EstimatorConfig`) over 3 s of
+    synthetic samples that take every kernel's path: levelling, prediction, the accelerometer update, odometry (the
+    lateral velocity and the non-holonomic constraint) and a vision measurement, fused late. No state is shared with
+    other estimators. Returns the CPU seconds it took."""
+    c0 = time.process_time()
+    cfg = config or EstimatorConfig()
+    est = Estimator(cfg, store_history=True)
+    t0, period_ns = 1_000_000_000, 5_000_000  # 200 Hz
+    g = (0.0, 0.0, 0.0)
+    f = (0.0, 0.0, GRAVITY_M_S2)
+    n = int(3.0 * NS_PER_S) // period_ns
+    for i in range(n):
+        t = t0 + i * period_ns
+        if i % 20 == 0:
+            est.feed_odom(t, 1.0)
+        if i == n - 40:  # a frame captured 0.1 s ago, fused at its capture time (re-propagation)
+            est.feed_roll(RollMeasurement(t_ns=t - 20 * period_ns, ok=True, roll_rad=0.0, pitch_rad=0.0, yaw_rad=0.0,
+                                          delta_roll_rad=0.0, delta_pitch_rad=0.0, delta_yaw_rad=0.0,
+                                          var_rad2=1e-6, keyframe_id=1, keyframe_t_ns=t0, inliers=100))
+        est.feed_imu(t, g, f)
+    return time.process_time() - c0

@@ -201,3 +201,30 @@ def test_vibration_off_band_state_stays_zero() -> None:
     assert len(states) >= 90
     assert all(s.roll_rad == s.roll_inst_rad and s.pitch_rad == s.pitch_inst_rad for s in states)
     assert all(s.sigma_roll_rad == s.sigma_roll_inst_rad for s in states)
+
+
+_WARM_UP_PROBE = """
+import json
+from fusion import ekf
+from fusion.estimator import Estimator, warm_up
+from tools.replay import ReplayConfig, compute_estimates
+
+loaded_before = ekf.JIT is not None
+warm_up()
+sigs = lambda: {name: len(ns[name].signatures) for ns, name, _ in ekf._KERNELS if hasattr(ns[name], "signatures")}
+after_warm_up = sigs()
+compute_estimates("tests/data/replay_short.mcap", ReplayConfig())  # vision, accelerometer, odometry, smoother
+print(json.dumps({"loaded_before": loaded_before, "after_warm_up": after_warm_up, "after_replay": sigs()}))
+"""
+
+
+@needs_jit
+def test_warm_up_loads_every_kernel_a_replay_uses() -> None:
+    """``fusion.estimator.warm_up()`` in a fresh process loads the compiled kernels, so that a controller's first
+    filter step does not stall for them (``fieldroll bench fusion`` measures the stall): a whole replay afterwards
+    (vision, accelerometer, odometry) needs no kernel that it did not load."""
+    r = subprocess.run([sys.executable, "-c", _WARM_UP_PROBE], cwd=ROOT, capture_output=True, text=True, check=True)
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got["loaded_before"] is False  # importing fusion loads nothing
+    assert got["after_warm_up"] and any(got["after_warm_up"].values())
+    assert got["after_replay"] == got["after_warm_up"]

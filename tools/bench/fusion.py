@@ -427,6 +427,37 @@ def delay_gain(workdir: str, duration_s: float, latency_s: float = 0.15) -> dict
             "inst_roll_mean_abs_deg_ignoring_delay": err(ignored)}
 
 
+_STALL_SCRIPT = """
+import json, sys, time
+from fusion.estimator import Estimator, warm_up
+w = warm_up() if sys.argv[1] == "1" else 0.0
+est, worst = Estimator(), 0.0
+for i in range(600):
+    c = time.perf_counter()
+    est.feed_imu(1_000_000_000 + i * 5_000_000, (0.0, 0.0, 0.0), (0.0, 0.0, 9.80665))
+    worst = max(worst, time.perf_counter() - c)
+print(json.dumps({"warm_up_cpu_s": w, "slowest_feed_imu_s": worst}))
+"""
+
+
+def first_step_stall() -> dict[str, Any]:
+    """The slowest ``feed_imu`` call (wall s) of a fresh process over 3 s of stationary 200 Hz samples, without and
+    with :func:`fusion.estimator.warm_up` first: the one-time kernel load that a controller's first filter step
+    (after the levelling) would otherwise stall for. Two child processes (a fresh process each; the kernels'
+    machine code cached)."""
+    import json
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    out: dict[str, Any] = {}
+    for flag, key in (("0", "without_warm_up"), ("1", "with_warm_up")):
+        r = subprocess.run([sys.executable, "-c", _STALL_SCRIPT, flag], cwd=root, capture_output=True, text=True,
+                           check=True)
+        out[key] = json.loads(r.stdout.strip().splitlines()[-1])
+    return out
+
+
 def throughput(n_samples: int = 60_000, imu_hz: float = 200.0) -> dict[str, Any]:
     import numpy as np
 
@@ -593,6 +624,7 @@ def run(args: argparse.Namespace) -> int:
     res: dict[str, Any] = {"note": "timings are CPU time of this process; the machine may be shared",
                            "canopy_height_m": args.canopy_height_m, "config": args.config}
     res["throughput"] = [throughput(imu_hz=200.0), throughput(imu_hz=400.0)]
+    res["first_step_stall"] = first_step_stall()
     if not args.skip_accuracy:
         res["accuracy"] = accuracy(args.workdir, args.duration_s, cases, levelled=True, base=base)
         res["accuracy_two_position_calibration"] = accuracy(args.workdir, args.duration_s, cases,
@@ -615,6 +647,10 @@ def run(args: argparse.Namespace) -> int:
               f"imufusion {tp['imufusion_cpu_samples_s'] or 0:,.0f}, "
               f"ahrs EKF {tp['ahrs_ekf_cpu_samples_s'] or 0:,.0f}, filterpy 2-state "
               f"{tp['filterpy_2state_cpu_samples_s']:,.0f}")
+    st = res["first_step_stall"]
+    print(f"slowest feed_imu call of a fresh process (wall): {1e3 * st['without_warm_up']['slowest_feed_imu_s']:.0f} ms"
+          f", after fusion.estimator.warm_up() {1e3 * st['with_warm_up']['slowest_feed_imu_s']:.1f} ms (warm_up "
+          f"{st['with_warm_up']['warm_up_cpu_s']:.2f} s CPU)")
     rows = (res.get("accuracy", []) + res.get("accuracy_two_position_calibration", [])
             + res.get("accuracy_accel_calibrated", []) + res.get("heldout_accuracy", [])
             + res.get("heldout_accuracy_two_position_calibration", []))
