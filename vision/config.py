@@ -259,7 +259,7 @@ class TrackerConfig:
 
         * simulator (sharp frames, truth): frame-vs-keyframe roll error median / p95 / max 0.0030 / 0.0104 / 0.0224
           -> 0.0060 / 0.0206 / 0.0532 -> 0.0041 / 0.0132 / 0.0345 deg; NIS mean 0.74 -> 1.56 -> 1.03; mean |drift|
-          over 60 s 0.049 -> 0.060 -> 0.029 deg; false roll accumulated over a 180 deg headland turn, mean / max over
+          over 60 s 0.049 -> 0.059 -> 0.029 deg; false roll accumulated over a 180 deg headland turn, mean / max over
           the 8 seeds, 0.041 / 0.128 -> 0.136 / 0.370 -> 0.053 / 0.152 deg; tracker CPU per frame 3.36 -> 2.47 ->
           3.60 ms. The last pass is taken on every frame there (798 of 798 on four logs);
         * real maize video (blurred, no truth), through the tracker at 60 fps: frames registered 238 -> 273 -> 273
