@@ -299,6 +299,12 @@ class TrackerConfig:
     downsample: int = 2
     full_resolution_pass: bool = True
 
+    @property
+    def full_pass_active(self) -> bool:
+        """Whether the predicted path ends with the pass on the full-resolution frames (``full_resolution_pass`` on
+        frames that ``downsample`` shrinks)."""
+        return self.full_resolution_pass and self.downsample > 1
+
     def predict_options(self) -> dict[str, Any]:
         """The predicted path's settings as keyword arguments of :func:`vision.register.register_predicted` (the
         tracker adds the keyframe's geometry and caches; benchmarks and tests call it with the same settings)."""
@@ -314,19 +320,15 @@ class TrackerConfig:
                            inf_ok=frozenset({"max_keyframe_age_s"}))
         if p is not None:
             raise ValueError(p)
-        if not 0 <= self.predict_levels <= MAX_PREDICT_LEVELS or int(self.predict_levels) != self.predict_levels:
-            raise ValueError(f"predict_levels: {self.predict_levels} is not an integer in 0..{MAX_PREDICT_LEVELS}")
-        if not 1 <= self.predict_coarse_iterations <= 100 or int(self.predict_coarse_iterations) != \
-                self.predict_coarse_iterations:
-            raise ValueError(f"predict_coarse_iterations: {self.predict_coarse_iterations} is not an integer in 1..100")
-        if not 0 <= self.predict_refine_passes <= MAX_REFINE_PASSES or \
-                int(self.predict_refine_passes) != self.predict_refine_passes:
-            raise ValueError(f"predict_refine_passes: {self.predict_refine_passes} is not an integer in "
-                             f"0..{MAX_REFINE_PASSES}")
+        for name, lo, hi in (("predict_levels", 0, MAX_PREDICT_LEVELS), ("predict_coarse_iterations", 1, 100),
+                             ("predict_refine_passes", 0, MAX_REFINE_PASSES)):
+            v = getattr(self, name)
+            if not lo <= v <= hi or int(v) != v:
+                raise ValueError(f"{name}: {v} is not an integer in {lo}..{hi}")
         if self.predict_coarse_half and self.predict_refine_passes < 1:
             raise ValueError("predict_coarse_half: the half-resolution first pass only seeds a full-resolution pass; "
                              "set predict_refine_passes >= 1")
-        if self.downsample not in DOWNSAMPLE_FACTORS or int(self.downsample) != self.downsample:
+        if self.downsample not in DOWNSAMPLE_FACTORS:
             raise ValueError(f"downsample: {self.downsample} is not one of {', '.join(map(str, DOWNSAMPLE_FACTORS))}")
         if self.predict_max_points < 4:
             raise ValueError(f"predict_max_points: {self.predict_max_points} must be >= 4")

@@ -272,9 +272,9 @@ def register_predicted(xy_a_px: np.ndarray, gray_a: np.ndarray, gray_b: np.ndarr
     ``full`` = ``(full_a, full_b, f)``: the images are ``full_a`` and ``full_b`` shrunk by ``f``
     (:func:`vision.images.downsample_gray`); after the passes above, one more pass warps and tracks on them, the
     full resolution (the same points, ``refine_threshold_px`` times ``f`` in full-resolution pixels, i.e. the same
-    tolerance), and its fit replaces the
-    shrunk one (in the shrunk pixels: the result keeps the shrunk frames' geometry and inlier count) when it keeps at
-    least :data:`FULL_PASS_MIN_FRACTION` of the inliers; otherwise (blurred frames) the shrunk fit stays.
+    tolerance), and its fit replaces the shrunk one (in the shrunk pixels: the result keeps the shrunk frames'
+    geometry and inlier count) when it keeps at least :data:`FULL_PASS_MIN_FRACTION` of the inliers; otherwise
+    (blurred frames) the shrunk fit stays.
 
     This is the tracker's fast path (a frame against its keyframe, predicted from the previous frame):
     the search is local, so the keyframe's points keep being found long after a global ratio test on

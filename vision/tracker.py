@@ -85,7 +85,7 @@ def register_pair_predicted(config: TrackerConfig, gray_a: np.ndarray, gray_b: n
     a, b = downsample_gray(fa, f), downsample_gray(fb, f)
     pts = track_points(a, max_points=config.predict_max_points, cell_px=TRACK_CELL_PX // f)
     size = (a.shape[1], a.shape[0])
-    full = (fa, fb, f) if config.full_resolution_pass and f > 1 else None
+    full = (fa, fb, f) if config.full_pass_active else None
     r = register_predicted(pts, a, b, S @ np.asarray(H_pred_b_from_a, float) @ np.linalg.inv(S), size, size,
                            full=full, **config.predict_options())
     return r, (np.linalg.inv(S) @ r.H_b_from_a @ S if r.ok else np.asarray(H_pred_b_from_a, float))
@@ -319,7 +319,7 @@ class RollTracker:
         if self._D is not None:
             assert self._K_full is not None  # D is only kept with intrinsics
             g = undistort_image(g, self._K_full, self._D)
-        if self.config.mode == "keyframe" and self.config.full_resolution_pass and self.config.downsample > 1:
+        if self.config.mode == "keyframe" and self.config.full_pass_active:
             self._g_full = g  # for the predicted path's last pass
         g = downsample_gray(g, self.config.downsample)
         if self.config.mode == "paper":

@@ -295,7 +295,6 @@ def speed(detector: str, runs: int, seed: int) -> dict[str, Any]:
     f = tcfg.downsample
     S = downsample_transform(f)
     size = (640 // f, 480 // f)
-    full_pass = tcfg.full_resolution_pass and f > 1
     imgs = [cv2.resize(g, (640, 480), interpolation=cv2.INTER_AREA)
             for _, g in load_images(default_images(), 640)]
     rng = np.random.default_rng(seed)
@@ -328,8 +327,8 @@ def speed(detector: str, runs: int, seed: int) -> dict[str, Any]:
         t3, c3 = time.perf_counter(), time.thread_time()
         gb = prepare(b, cfg)
         gb_s = downsample_gray(gb, f)
-        rp = register_predicted(pts, ga_s, gb_s, H_pred, size, size, full=(ga, gb, f) if full_pass else None,
-                                **tcfg.predict_options())
+        full = (ga, gb, f) if tcfg.full_pass_active else None
+        rp = register_predicted(pts, ga_s, gb_s, H_pred, size, size, full=full, **tcfg.predict_options())
         t4, c4 = time.perf_counter(), time.thread_time()
         pwall.append(1e3 * (t4 - t3))
         pcpu.append(1e3 * (c4 - c3))
