@@ -100,6 +100,7 @@ def compile_kernels() -> bool:
     global JIT, _numba
     if JIT is not None:
         return JIT
+    numba: Any  # the module, or None without it (numba ships no type information)
     try:
         import numba
     except ImportError:
@@ -637,8 +638,8 @@ def band_off_mask(model: BandModel, cfg: Vibration, rates_rad_s: np.ndarray, s_p
     if lookahead and out.any():
         n = max(int(math.ceil(cfg.validity_tau_s / model.dt_s)), 1)
         starts = np.flatnonzero(out & ~np.concatenate(([False], out[:-1])))
-        for i in starts:
-            out[max(i - n, 0):i] = True
+        for start in starts:
+            out[max(start - n, 0):start] = True
     return out
 
 

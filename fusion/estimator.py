@@ -59,6 +59,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -423,6 +424,12 @@ class _Step:
     __slots__ = ("idx", "t_ns", "dt_s", "gyro", "extra_var", "accel", "zupt", "visions", "x", "P",
                  "x_pred", "P_pred", "F", "flags", "rate_roll", "rate_pitch", "accel_gated_innov2", "psi_raw", "vel",
                  "nhc", "pitch_only", "nhc_gated_innov2")
+    # set by run_step (the prior and posterior state and covariance, the transition Jacobian)
+    x: np.ndarray
+    P: np.ndarray
+    x_pred: np.ndarray
+    P_pred: np.ndarray
+    F: np.ndarray
 
     def __init__(self, idx: int, t_ns: int, dt_s: float, gyro: tuple[float, float, float]) -> None:
         self.idx, self.t_ns, self.dt_s, self.gyro = idx, t_ns, dt_s, gyro
@@ -575,8 +582,8 @@ def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
             H_acc = None
         else:
             y, H_acc = accel_tilt_lowpassed(xs, f, J_bias)
-            S = ekf.innovation_cov(Ps, H_acc, np.eye(2) * (sigma * sigma))
-            s00, s01, s11 = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
+            S_acc = ekf.innovation_cov(Ps, H_acc, np.eye(2) * (sigma * sigma))
+            s00, s01, s11 = float(S_acc[0, 0]), float(S_acc[0, 1]), float(S_acc[1, 1])
         det = s00 * s11 - s01 * s01
         y0, y1 = float(y[0]), float(y[1])
         nis = (s11 * y0 * y0 - 2.0 * s01 * y0 * y1 + s00 * y1 * y1) / det if det > 0.0 else math.nan
@@ -821,10 +828,11 @@ class Estimator:
         self._band_chk = np.zeros(3)  # validity test: running means (roll, pitch), off (see _output_kernel)
 
     # -- inputs ----------------------------------------------------------------------------------------------
-    def feed_imu(self, t_ns: int, gyro_rad_s: object, accel_m_s2: object) -> EstimatorState | None:
+    def feed_imu(self, t_ns: int, gyro_rad_s: Sequence[float] | np.ndarray, accel_m_s2: Sequence[float] | np.ndarray,
+                 ) -> EstimatorState | None:
         """One IMU sample in the IMU frame; returns the step output when a filter step completed."""
-        gx, gy, gz = gyro_rad_s  # type: ignore[misc]
-        ax, ay, az = accel_m_s2  # type: ignore[misc]
+        gx, gy, gz = gyro_rad_s
+        ax, ay, az = accel_m_s2
         g2 = gx * gx + gy * gy + gz * gz
         a2 = ax * ax + ay * ay + az * az
         if not (g2 <= self._g2max and a2 <= self._a2max):
@@ -901,7 +909,8 @@ class Estimator:
             return self._complete_step()
         return None
 
-    def _bridge(self, t_ns: int, gyro_rad_s: object, accel_m_s2: object) -> EstimatorState | None:
+    def _bridge(self, t_ns: int, gyro_rad_s: Sequence[float] | np.ndarray, accel_m_s2: Sequence[float] | np.ndarray,
+                ) -> EstimatorState | None:
         """Stand-ins for the samples rejected since the last accepted one: on the line between the two accepted
         samples (as given, IMU frame) at equally spaced stamps, fed as samples. A rejected sample then neither
         moves a step's end nor hands its interval to the next sample (a zero-order hold weighs that sample twice:
@@ -913,8 +922,8 @@ class Estimator:
         if last is None or raw is None or not 0 < t_ns - last <= self._gap_ns:
             return None
         g0x, g0y, g0z, a0x, a0y, a0z = raw
-        g1x, g1y, g1z = gyro_rad_s  # type: ignore[misc]
-        a1x, a1y, a1z = accel_m_s2  # type: ignore[misc]
+        g1x, g1y, g1z = gyro_rad_s
+        a1x, a1y, a1z = accel_m_s2
         out = None
         for j in range(1, n):
             k = j / n

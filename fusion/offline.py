@@ -589,7 +589,9 @@ def imu_rate_attitude(states: Sequence[EstimatorState], imu: ImuArrays, *, R_bod
     dead &= ~at_state
     if dead.any():
         out = [np.where(dead, nan, a) for a in out]
-    return Series(name, t.copy(), *out, flags.astype(np.int64))
+    roll, pitch, yaw, sigma_roll, sigma_pitch, sigma_yaw, roll_i, pitch_i = out
+    return Series(name, t.copy(), roll, pitch, yaw, sigma_roll, sigma_pitch, sigma_yaw, roll_i, pitch_i,
+                  flags.astype(np.int64))
 
 
 @dataclass(frozen=True, slots=True)
