@@ -22,7 +22,7 @@ import warnings
 import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol, cast
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
@@ -395,7 +395,9 @@ def _fast_imu(data: bytes) -> tuple[int, ImuSample] | None:
     if f is None:
         return None
     t_ns, v = f
-    return t_ns, ImuSample(t_ns, v[13:16], v[25:28])
+    # ImuSample.__post_init__ makes read-only float arrays of any 3-sequences (the dataclass's generated __init__
+    # is typed by the fields, the arrays)
+    return t_ns, ImuSample(t_ns, cast(np.ndarray, v[13:16]), cast(np.ndarray, v[25:28]))
 
 
 class ImuTuple(NamedTuple):
@@ -414,7 +416,7 @@ def _fast_imu_tuple(data: bytes) -> tuple[int, ImuTuple] | None:
     if f is None:
         return None
     t_ns, v = f
-    return t_ns, ImuTuple(t_ns, v[13:16], v[25:28])
+    return t_ns, ImuTuple(t_ns, (v[13], v[14], v[15]), (v[25], v[26], v[27]))
 
 
 def _fast_odometry(data: bytes) -> tuple[int, OdometrySample] | None:
@@ -543,8 +545,8 @@ class LogReader:
                 channels.update(summary.channels)
                 chunk_offsets = summary.chunk_offsets
                 st.summary_messages = summary.message_count
-                for ch in channels.values():
-                    self._note_channel(ch, schemas)
+                for chan in channels.values():
+                    self._note_channel(chan, schemas)
             pos = len(MCAP_MAGIC)
             data_end_seen = False
             orphan_warned = False
@@ -646,10 +648,10 @@ class LogReader:
                                    f"{size}): cut or appended to after it was written; every record was read")
                     break
         if st.truncated:
-            last = f"{st.last_log_time_ns / 1e9:.3f} s" if st.last_log_time_ns is not None else "start"
+            last_s = f"{st.last_log_time_ns / 1e9:.3f} s" if st.last_log_time_ns is not None else "start"
             self._warn(
                 f"truncated or corrupt after {st.bytes_read} of {st.file_bytes} bytes "
-                f"({st.truncation_reason}); recovered {st.chunks_ok} complete chunks up to log time {last}"
+                f"({st.truncation_reason}); recovered {st.chunks_ok} complete chunks up to log time {last_s}"
             )
 
     def _note_channel(self, ch: Channel, schemas: dict[int, Schema]) -> None:

@@ -386,7 +386,8 @@ class LogWriter:
                     return False
         if not per_channel:
             return False
-        mw = self._w._writer
+        # mcap's Writer, by its private (name-mangled) state: not in its type hints (checked by _adopt)
+        mw: Any = self._w._writer
         stats = mw._Writer__statistics
         mw._Writer__finalize_chunk()  # the open chunk (if it has messages) goes first
         rb = mw._Writer__record_builder
@@ -431,7 +432,7 @@ class LogWriter:
         """Register the input's schemas and channels here with the same ids (see :meth:`copy_chunk`); {} when
         that is not possible."""
         assert self._w is not None
-        mw = self._w._writer
+        mw: Any = self._w._writer  # its private (name-mangled) state below is not in mcap's type hints
         needed = ("_Writer__statistics", "_Writer__record_builder", "_Writer__stream", "_Writer__chunk_indices",
                   "_Writer__flush", "_Writer__finalize_chunk", "_Writer__channels", "_Writer__schemas")
         if self._fast is None or not all(hasattr(mw, a) for a in needed):
