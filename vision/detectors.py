@@ -102,8 +102,9 @@ class _AdaptiveOrb:
     def __init__(self, max_features: int, scale_factor: float, levels: int, thresholds: tuple[int, ...]) -> None:
         self.name, self.norm = "orb", "hamming"
         self._n = int(max_features)
-        self._impl = [cv2.ORB_create(nfeatures=max_features, scaleFactor=scale_factor, nlevels=levels,
-                                     fastThreshold=int(t)) for t in thresholds]
+        self._impl = [cv2.ORB_create(  # type: ignore[attr-defined]  # not in cv2's stubs
+            nfeatures=max_features, scaleFactor=scale_factor, nlevels=levels, fastThreshold=int(t))
+            for t in thresholds]
 
     def detect_and_compute(self, gray: np.ndarray, mask: np.ndarray | None = None) -> Features:
         kps: Any = ()
@@ -122,15 +123,16 @@ def _orb(max_features: int = 1000, scale_factor: float = 1.3, levels: int = 5,
     # on the benchmark both register every run of scale 0.6 and 1.4 with the same error.
     # fast_threshold None: the adaptive thresholds ORB_FAST_THRESHOLDS; a number: that threshold only.
     if fast_threshold is not None:
-        orb = cv2.ORB_create(nfeatures=max_features, scaleFactor=scale_factor, nlevels=levels,
-                             fastThreshold=fast_threshold)
+        orb = cv2.ORB_create(  # type: ignore[attr-defined]  # not in cv2's stubs
+            nfeatures=max_features, scaleFactor=scale_factor, nlevels=levels, fastThreshold=fast_threshold)
         return _CvDetector("orb", orb, "hamming", 32, np.uint8)
     return _AdaptiveOrb(max_features, scale_factor, levels, ORB_FAST_THRESHOLDS)
 
 
 @register("sift")
 def _sift(max_features: int = 1000) -> Detector:
-    return _CvDetector("sift", cv2.SIFT_create(nfeatures=max_features), "l2", 128, np.float32)
+    sift = cv2.SIFT_create(nfeatures=max_features)  # type: ignore[attr-defined]  # not in cv2's stubs
+    return _CvDetector("sift", sift, "l2", 128, np.float32)
 
 
 def _strongest(kps: list[cv2.KeyPoint], n: int) -> list[cv2.KeyPoint]:
@@ -182,7 +184,8 @@ class _CornersWithBrief:
     def __init__(self, name: str, detect: Callable[[np.ndarray, np.ndarray | None], list[cv2.KeyPoint]],
                  max_features: int) -> None:
         self.name, self._detect, self._n = name, detect, max_features
-        self._orb = cv2.ORB_create(nfeatures=max_features, nlevels=1, edgeThreshold=16, patchSize=31)
+        self._orb = cv2.ORB_create(  # type: ignore[attr-defined]  # not in cv2's stubs
+            nfeatures=max_features, nlevels=1, edgeThreshold=16, patchSize=31)
 
     def detect_and_compute(self, gray: np.ndarray, mask: np.ndarray | None = None) -> Features:
         kps = _strongest(list(self._detect(gray, mask)), self._n)
@@ -195,7 +198,8 @@ class _CornersWithBrief:
 
 @register("fast")
 def _fast(max_features: int = 1000, threshold: int = 20) -> Detector:
-    fast = cv2.FastFeatureDetector_create(threshold=threshold, nonmaxSuppression=True)
+    fast = cv2.FastFeatureDetector_create(  # type: ignore[attr-defined]  # not in cv2's stubs
+        threshold=threshold, nonmaxSuppression=True)
     return _CornersWithBrief("fast", lambda g, m: list(fast.detect(g, m)), max_features)
 
 
@@ -231,8 +235,8 @@ class _MserSift:
 
     def __init__(self, max_features: int) -> None:
         self._n = max_features
-        self._mser = cv2.MSER_create()
-        self._sift = cv2.SIFT_create()
+        self._mser = cv2.MSER_create()  # type: ignore[attr-defined]  # not in cv2's stubs
+        self._sift = cv2.SIFT_create()  # type: ignore[attr-defined]  # not in cv2's stubs
 
     def detect_and_compute(self, gray: np.ndarray, mask: np.ndarray | None = None) -> Features:
         kps = sorted(self._mser.detect(gray, mask), key=lambda k: k.size)

@@ -127,7 +127,8 @@ def train_mlp(config: MlpTrainConfig = MlpTrainConfig()) -> MlpWeights:
         for i, g in enumerate(grads):
             velocity[i] = config.momentum * velocity[i] - config.learning_rate * (1.0 - config.momentum) * g
             params[i] = params[i] + velocity[i]
-    return MlpWeights(*params, epochs=epoch, final_mse=mse, final_grad=grad_norm)
+    W1, b1, W2, b2 = params
+    return MlpWeights(W1, b1, W2, b2, epochs=epoch, final_mse=mse, final_grad=grad_norm)
 
 
 def save_mlp(weights: MlpWeights, path: Path, config: MlpTrainConfig) -> None:

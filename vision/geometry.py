@@ -241,11 +241,11 @@ def decompose_ground_homography(H_b_from_a: np.ndarray, K: np.ndarray, n_expecte
     if best is None:
         return PlaneRotation(False, "homography decomposition: no solution with the ground in front",
                              np.full((3, 3), np.nan), nan3, nan3, math.nan, 0)
-    err, R, t, n = best
+    err, R_best, t_best, n_best = best
     if err > max_normal_error_rad:
         return PlaneRotation(False, f"ground normal off by {math.degrees(err):.1f} deg (degenerate homography)",
-                             R, t, n, err, valid)
-    return PlaneRotation(True, "", R, t, n, err, valid)
+                             R_best, t_best, n_best, err, valid)
+    return PlaneRotation(True, "", R_best, t_best, n_best, err, valid)
 
 
 def body_rotation_from_camera(R_camB_from_camA: np.ndarray, R_base_from_optical: np.ndarray) -> np.ndarray:

@@ -53,10 +53,10 @@ def decode_image(data: bytes, fmt: str, *, encoding: str = "", width: int = 0, h
         raise ImageDecodeError(f"compressed image format {fmt!r} not supported (jpeg, png)")
     if len(data) == 0:
         raise ImageDecodeError(f"compressed image ({fmt}): empty data")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
-    if img is None:
+    decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if decoded is None:
         raise ImageDecodeError(f"compressed image ({fmt}): {len(data)} bytes could not be decoded")
-    return img
+    return decoded
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:
@@ -155,7 +155,8 @@ def preprocess(gray: np.ndarray, *, median_prefilter: str | bool = "auto") -> np
     """The registration input: uint8 gray, 3x3 median filtered per ``median_prefilter``
     (``"auto"``: only when :func:`impulse_fraction` exceeds ``IMPULSE_FRACTION``; ``"on"``/True; ``"off"``/False)."""
     g = to_gray(gray)
-    mode = {True: "on", False: "off"}.get(median_prefilter, median_prefilter)  # type: ignore[call-overload]
+    modes: dict[str | bool, str | bool] = {True: "on", False: "off"}
+    mode = modes.get(median_prefilter, median_prefilter)
     if mode == "off":
         return g
     if mode == "auto":

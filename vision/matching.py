@@ -331,7 +331,7 @@ def refine_homography_lk(gray_a: np.ndarray, gray_b: np.ndarray, H_b_from_a: np.
         return _fail(len(pts), "refinement: flat image")
     gain = sa / sb
     comp = cv2.addWeighted(warped, gain, warped, 0.0, ma - gain * mb)  # saturating gain/offset match
-    p0 = np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2)
+    p0: np.ndarray = np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2)  # (N, 1, 2), then (N, 2)
     origin = np.array([rx0, ry0], np.float32)
     q0 = p0 - origin  # exact: integer shifts of float32 pixel coordinates
     q1, st, _ = cv2.calcOpticalFlowPyrLK(

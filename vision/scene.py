@@ -49,7 +49,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -98,8 +98,8 @@ def read_world_file(path: str | Path, crs: str | None = None) -> GeoTransform:
     p = Path(path)
     try:
         lines = [ln.strip() for ln in p.read_text().splitlines() if ln.strip()]
-    except OSError as e:
-        raise ValueError(f"{p}: cannot read world file ({e.strerror})") from e
+    except OSError as err:
+        raise ValueError(f"{p}: cannot read world file ({err.strerror})") from err
     if len(lines) != 6:
         raise ValueError(f"{p}: a world file has 6 non-empty lines (A, D, B, E, C, F), found {len(lines)}")
     try:
@@ -125,7 +125,8 @@ def read_geotiff_georeference(path: str | Path) -> GeoTransform | None:
     p = Path(path)
     try:
         with tifffile.TiffFile(p) as tif:
-            tags = tif.pages[0].tags
+            # tifffile types pages[i] as TiffPage | TiffFrame; the first page is always a TiffPage
+            tags = cast(tifffile.TiffPage, tif.pages[0]).tags
             meta = tif.geotiff_metadata or {}
             scale = tags.get(33550)
             tie = tags.get(33922)
@@ -133,8 +134,8 @@ def read_geotiff_georeference(path: str | Path) -> GeoTransform | None:
             scale_v = tuple(scale.value) if scale is not None else None
             tie_v = tuple(tie.value) if tie is not None else None
             mtx_v = tuple(mtx.value) if mtx is not None else None
-    except (OSError, tifffile.TiffFileError) as e:
-        raise ValueError(f"{p}: cannot read TIFF tags ({e})") from e
+    except (OSError, tifffile.TiffFileError) as err:
+        raise ValueError(f"{p}: cannot read TIFF tags ({err})") from err
     crs = None
     for key in ("ProjectedCSTypeGeoKey", "GeographicTypeGeoKey"):
         code = meta.get(key)
@@ -176,12 +177,12 @@ def _read_pixels(path: Path) -> np.ndarray:
     level = log.getLogLevel()
     log.setLogLevel(log.LOG_LEVEL_ERROR)  # libtiff warns about every GeoTIFF tag it does not know
     try:
-        arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     finally:
         log.setLogLevel(level)
-    if arr is None:
+    if img is None:
         raise ValueError(f"{path}: cannot read image (missing or not an image)")
-    return arr
+    return img
 
 
 def to_gray(image: np.ndarray, name: str = "image") -> np.ndarray:
@@ -278,7 +279,7 @@ def _gdal_nodata(path: Path) -> float | None:
     import tifffile
 
     with tifffile.TiffFile(path) as tif:
-        tag = tif.pages[0].tags.get(42113)
+        tag = cast(tifffile.TiffPage, tif.pages[0]).tags.get(42113)  # the first page: a TiffPage (see above)
         if tag is None:
             return None
         try:
@@ -457,7 +458,8 @@ class _LowContrastSift:
     norm = "l2"
 
     def __init__(self, max_features: int) -> None:
-        self._impl = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=HYBRID_SIFT_CONTRAST)
+        self._impl = cv2.SIFT_create(  # type: ignore[attr-defined]  # not in cv2's stubs
+            nfeatures=max_features, contrastThreshold=HYBRID_SIFT_CONTRAST)
 
     def detect_and_compute(self, gray: np.ndarray, mask: np.ndarray | None = None) -> Features:
         from vision.detectors import features_from_cv
@@ -483,7 +485,7 @@ def _keypoint_reference(ref: Reference, method: str, cfg: SceneMatchConfig) -> _
     def build() -> _KeypointRef:
         det = _detector(method, cfg.ref_features)
         feats = det.detect_and_compute(ref.gray, _eroded_mask(ref))
-        matcher = None
+        matcher: cv2.DescriptorMatcher | None = None
         if len(feats) >= 2:
             if feats.norm == "hamming":
                 matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
