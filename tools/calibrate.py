@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -122,6 +123,12 @@ def find_stands(t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray
     return runs
 
 
+def _float3(v: Iterable[float]) -> tuple[float, float, float]:
+    """The three components of a 3-vector, as floats."""
+    x, y, z = (float(c) for c in v)
+    return x, y, z
+
+
 def two_position_calibration(t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray,
                              cfg: CalibrationConfig | None = None, *,
                              axis_imu: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 1.0)) -> AccelCalibration:
@@ -195,10 +202,9 @@ def two_position_calibration(t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s
     pitch1 = math.atan2(-float(g1[0]), math.hypot(float(g1[1]), float(g1[2])))
     t0 = t[0]
     return AccelCalibration(
-        accel_bias_m_s2=tuple(float(v) for v in bias), sigma_m_s2=tuple(float(math.sqrt(max(v, 0.0)))
-                                                                       for v in np.diag(C)),
-        turn_rad=rv_angle, turn_axis=tuple(float(v) for v in axis),
-        axis_mismatch_rad=mismatch, gyro_bias_rad_s=tuple(float(v) for v in b_g),
+        accel_bias_m_s2=_float3(bias), sigma_m_s2=_float3(math.sqrt(max(v, 0.0)) for v in np.diag(C)),
+        turn_rad=rv_angle, turn_axis=_float3(axis),
+        axis_mismatch_rad=mismatch, gyro_bias_rad_s=_float3(b_g),
         stand1_s=(float((t[s0] - t0) * 1e-9), float((t[s1 - 1] - t0) * 1e-9)),
         stand2_s=(float((t[e0] - t0) * 1e-9), float((t[e1 - 1] - t0) * 1e-9)),
         roll1_rad=roll1, pitch1_rad=pitch1)  # type: ignore[arg-type]

@@ -115,7 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
         mod = _load(module)
         if mod is not None:
             _add(bench_sub, name, mod)
-    bench.set_defaults(_run=lambda a: (bench.print_help(), 2)[1])
+    def bench_help(a: argparse.Namespace) -> int:
+        bench.print_help()
+        return 2
+
+    bench.set_defaults(_run=bench_help)
     return parser
 
 

@@ -165,6 +165,7 @@ def _frame_problem(frame: Any, cfg: DoctorConfig) -> str:
     """Empty string when the frame decodes to a usable image, else why not."""
     import cv2
 
+    img: np.ndarray | None
     if frame.format == "raw":
         channels = {"mono8": 1, "bgr8": 3, "rgb8": 3}.get(frame.encoding)
         if channels is None:

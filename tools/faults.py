@@ -126,6 +126,8 @@ def rewrite(src: str | os.PathLike[str], dst: str | os.PathLike[str], faults: Se
             if dec is None:
                 dec = decoders[sid] = factory.decoder_for("cdr", schema)
                 w.register_msgdef(type_name, schema.data.decode())
+            if dec is None:  # not a ROS 2 message definition (every schema of a fieldroll log is one)
+                raise TypeError(f"{topic}: schema {schema.name!r} ({schema.encoding}) cannot be decoded as ROS 2 CDR")
             value = dec(msg.data)
             if first_ns is None:
                 first_ns = msg.log_time

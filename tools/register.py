@@ -70,6 +70,7 @@ def load_camera(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
                     transforms[tr.child] = tr
         if K is None:
             raise CliError(f"{path}: no CameraInfo on {c.TOPIC_CAMERA_INFO}")
+        assert D is not None  # set with K
         R_bo = _chain(transforms, c.FRAME_BASE, c.FRAME_CAMERA_OPTICAL)
         return K, D, R_bo
     text = p.read_text()

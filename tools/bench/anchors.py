@@ -569,7 +569,7 @@ def nan_behaviour(run: Callable[[np.ndarray, np.ndarray, np.ndarray], Estimate])
     r, p = math.radians(NAN_ROLL_DEG), math.radians(NAN_PITCH_DEG)
     tq = np.array([t[k] + 1_000_000_000, t[k] + 9_000_000_000], dtype=np.int64)
     up = sample_at(est, tq)
-    errs = []
+    errs: list[float | None] = []
     for u in up:
         if np.all(np.isfinite(u)):
             re, pe = roll_pitch_from_accel(u)
@@ -596,12 +596,18 @@ def _ours_on_arrays(which: str) -> Callable[[np.ndarray, np.ndarray, np.ndarray]
     return run
 
 
+def _anchor_on_arrays(fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+                      ) -> Callable[[np.ndarray, np.ndarray, np.ndarray], Estimate]:
+    def run(t: np.ndarray, g: np.ndarray, a: np.ndarray) -> Estimate:
+        return Estimate(t, fn(t, g, a))
+    return run
+
+
 def nan_table(names: tuple[str, ...] = ANCHOR_NAMES) -> dict[str, dict[str, Any]]:
     """The poisoning table for every anchor and our ``imu`` estimator."""
     out: dict[str, dict[str, Any]] = {}
     for name in names:
-        fn = ANCHORS[name]
-        out[name] = nan_behaviour(lambda t, g, a, fn=fn: Estimate(t, fn(t, g, a)))
+        out[name] = nan_behaviour(_anchor_on_arrays(ANCHORS[name]))
     out["ours imu"] = nan_behaviour(_ours_on_arrays("imu"))
     return out
 
@@ -700,9 +706,9 @@ def bench(data: Path, work: Path, *, sim_seeds: tuple[int, ...] = DEFAULT_SIM_SE
         stats = evaluate(rec, est, warmup_s)
         if kind == "sim":
             m = rec.eval_mask(warmup_s)
-            for en, e in est.items():
-                pooled.setdefault(en, []).append(
-                    np.column_stack([sample_at(e, rec.truth_t_ns[m]), rec.truth_roll_rad[m], rec.truth_pitch_rad[m]]))
+            for en, estimate in est.items():
+                pooled.setdefault(en, []).append(np.column_stack(
+                    [sample_at(estimate, rec.truth_t_ns[m]), rec.truth_roll_rad[m], rec.truth_pitch_rad[m]]))
         results.append({
             "name": name, "kind": kind, "path": os.fspath(path), "truth": truth_kind,
             "n_eval": int(rec.eval_mask(warmup_s).sum()), "imu_samples": int(len(rec.t_ns)),
@@ -713,13 +719,13 @@ def bench(data: Path, work: Path, *, sim_seeds: tuple[int, ...] = DEFAULT_SIM_SE
         if error_bin_s > 0.0 and kind in ("broad", "euroc"):
             results[-1]["error_bins"] = error_bins(rec, est, error_bin_s, warmup_s=warmup_s)
     if pooled:
-        stats = {}
+        pooled_stats = {}
         for en, parts in pooled.items():
             arr = np.vstack(parts)
-            stats[en] = error_stats(arr[:, :3], arr[:, 3], arr[:, 4]).to_dict()
+            pooled_stats[en] = error_stats(arr[:, :3], arr[:, 3], arr[:, 4]).to_dict()
         n = int(sum(len(p) for p in next(iter(pooled.values()))))
         results.append({"name": "sim (all seeds)", "kind": "sim", "path": "", "truth": "vehicle", "n_eval": n,
-                        "estimators": stats, "wall_s": {}, "errors": {}, "notes": []})
+                        "estimators": pooled_stats, "wall_s": {}, "errors": {}, "notes": []})
     out: dict[str, Any] = {
         "command": "fieldroll bench anchors", "versions": anchor_versions(), "warmup_s": warmup_s,
         "sim": {"seeds": list(sim_seeds), "duration_s": sim_duration_s}, "broad_gyro_lag_samples": lag,

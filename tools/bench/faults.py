@@ -70,10 +70,10 @@ def _run_imufusion(gyro: np.ndarray, acc: np.ndarray) -> np.ndarray:
         for i in range(len(gyro)):
             a.update_no_magnetometer(np.degrees(gyro[i]), acc[i] / G)
             out[i] = imufusion.quaternion_to_euler(a.get_quaternion())[0]
-    else:  # pragma: no cover - imufusion 1.2
+    else:  # pragma: no cover - imufusion 1.2 (its API: not in the stubs of imufusion >= 1.3)
         for i in range(len(gyro)):
-            a.update_no_magnetometer(np.degrees(gyro[i]), acc[i] / G, 1 / IMU_HZ)
-            out[i] = a.quaternion.to_euler()[0]
+            a.update_no_magnetometer(np.degrees(gyro[i]), acc[i] / G, 1 / IMU_HZ)  # type: ignore[call-arg]
+            out[i] = a.quaternion.to_euler()[0]  # type: ignore[attr-defined]
     return out
 
 
@@ -281,14 +281,14 @@ def fault_table(work: Path, duration_s: float = 13.0, seed: int = 3) -> list[dic
         err = _point_errors(out, t_first)
         if name == "clean":
             ref = err
-        for e in ("fused", "smoothed", "vision"):
-            if e not in err:
+        for est in ("fused", "smoothed", "vision"):
+            if est not in err:
                 continue
-            row[f"{e}_mean_deg"] = _mean(err[e], lambda t: True)
-            row[f"clean_{e}_mean_deg"] = _mean(ref[e], lambda t, pts=err[e]: t in pts)  # same points
+            row[f"{est}_mean_deg"] = _mean(err[est], lambda t: True)
+            row[f"clean_{est}_mean_deg"] = _mean(ref[est], lambda t, pts=err[est]: t in pts)  # same points
             if math.isfinite(b) and b + RECOVERY_S < duration_s - 1:
-                row[f"{e}_after_recovery_deg"] = _mean(err[e], lambda t, b=b: t > b + RECOVERY_S)
-                row[f"clean_{e}_after_recovery_deg"] = _mean(ref[e], lambda t, b=b: t > b + RECOVERY_S)
+                row[f"{est}_after_recovery_deg"] = _mean(err[est], lambda t, b=b: t > b + RECOVERY_S)
+                row[f"clean_{est}_after_recovery_deg"] = _mean(ref[est], lambda t, b=b: t > b + RECOVERY_S)
         rows.append(row)
     return rows
 

@@ -172,6 +172,7 @@ def accuracy(workdir: str, duration_s: float, cases: list[dict[str, Any]], *, ca
         f_mean, f_max = row.get("floor_mean_deg"), row.get("floor_max_deg")
         if f_mean is not None and "fused_mean_deg" in row:
             row["goal_fused_mean"] = row["fused_mean_deg"] <= 1.3 * f_mean + 0.03
+            assert f_max is not None  # error_stats gives the floor both or neither
             row["goal_fused_max"] = row["fused_max_deg"] <= 1.3 * f_max + 0.1
         row["goal_smoothed_mean"] = row.get("smoothed_mean_deg", math.inf) <= 0.10
         row["goal_vision_mean"] = row.get("vision_mean_deg", math.inf) <= 0.30
@@ -471,7 +472,7 @@ def throughput(n_samples: int = 60_000, imu_hz: float = 200.0) -> dict[str, Any]
     n = len(t)
     out: dict[str, Any] = {"imu_hz": imu_hz, "samples": n}
 
-    def timed(fn: Any) -> float:
+    def timed(fn: Any) -> tuple[float, float]:
         c0, w0 = time.process_time(), time.perf_counter()
         fn()
         return n / max(time.process_time() - c0, 1e-9), n / max(time.perf_counter() - w0, 1e-9)
@@ -507,9 +508,10 @@ def throughput(n_samples: int = 60_000, imu_hz: float = 200.0) -> dict[str, Any]
         def imuf() -> None:
             ahrs = imufusion.Ahrs()
             try:
-                ahrs.update_no_magnetometer(gd[0], ag[0], dt)  # imufusion < 1.3: explicit dt
+                # imufusion < 1.3: explicit dt (its stubs know the 1.3 signature only)
+                ahrs.update_no_magnetometer(gd[0], ag[0], dt)  # type: ignore[call-arg]
                 for i in range(1, n):
-                    ahrs.update_no_magnetometer(gd[i], ag[i], dt)
+                    ahrs.update_no_magnetometer(gd[i], ag[i], dt)  # type: ignore[call-arg]
             except TypeError:  # imufusion 1.3: sample rate in the settings (default 100 Hz; speed is the same)
                 for i in range(n):
                     ahrs.update_no_magnetometer(gd[i], ag[i])

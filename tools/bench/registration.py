@@ -54,7 +54,7 @@ BRIGHTNESS = (-50, -30, 30, 50)
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 
 
-SIM_MODES = {
+SIM_MODES: dict[str, dict[str, Any]] = {
     "keyframe": {},  # default: predicted (local) tracking against the keyframe, global matching as fallback
     "keyframe-global": {"predict": False, "min_inliers_keep": 60, "downsample": 1},  # the first tracker: every
     # frame detected and ratio-test matched, its keyframe threshold, the frames as rendered
@@ -198,7 +198,8 @@ def run_conditions(images: list[tuple[str, np.ndarray]], detector: str, runs: in
     conds = conditions()
     for ci, (experiment, value) in enumerate(progress(conds, desc=progress_desc or detector, unit="cond")):
         rng = np.random.default_rng([seed, ci])  # stable per condition (str hashes vary between processes)
-        errs, frame_ms, cpu_ms, fails, reasons, inl, mat = [], [], [], 0, {}, [], []
+        errs, frame_ms, cpu_ms, fails, inl, mat = [], [], [], 0, [], []
+        reasons: dict[str, int] = {}
         for k in range(runs):
             name, img = images[k % len(images)]
             angle = ANGLE_DEG if k % 2 == 0 else -ANGLE_DEG
@@ -302,7 +303,7 @@ def speed(detector: str, runs: int, seed: int) -> dict[str, Any]:
     for k in range(runs):
         a = imgs[k % len(imgs)]
         ang = float(rng.uniform(-3, 3))
-        M = cv2.getRotationMatrix2D((319.5, 239.5), ang, 1.0)
+        M: np.ndarray = cv2.getRotationMatrix2D((319.5, 239.5), ang, 1.0)
         M[:, 2] += rng.uniform(-10, 10, 2)
         b = cv2.warpAffine(a, M, (640, 480))
         t0 = time.perf_counter()
@@ -601,8 +602,8 @@ def _table(results: dict[str, Any]) -> str:
             if "skipped" in res:
                 lines.append(f"  {det:<10} skipped: {res['skipped']}")
                 continue
-            cells = "  ".join(f"{k}: {v['mean_corner_error_px']:8.2f} [{v['inliers']:4d}]" for k, v in res.items())
-            lines.append(f"  {det:<10} {cells}")
+            text = "  ".join(f"{k}: {v['mean_corner_error_px']:8.2f} [{v['inliers']:4d}]" for k, v in res.items())
+            lines.append(f"  {det:<10} {text}")
     sim = results.get("sim", {})
     if sim:
         lines.append("")
@@ -630,9 +631,9 @@ def _table(results: dict[str, Any]) -> str:
                      f"{vid['size_px'][1]}; no truth): predicted path on consecutive pairs from one prediction, "
                      "registered pairs / median inliers / CPU ms per pair")
         for pr in vid["pairs"].values():
-            cells = "   ".join(f"{m} {r['registered']}/{pr['pairs']} {r['inliers_median']:.0f} {r['cpu_ms_median']:.2f}"
+            text = "   ".join(f"{m} {r['registered']}/{pr['pairs']} {r['inliers_median']:.0f} {r['cpu_ms_median']:.2f}"
                                for m, r in pr["modes"].items())
-            lines.append(f"  {pr['fps']:4.0f} fps: {cells}")
+            lines.append(f"  {pr['fps']:4.0f} fps: {text}")
         for m, r in vid["tracker"].items():
             lines.append(f"  tracker {m}: {r['registered']}/{r['frames']} frames registered against a keyframe, "
                          f"{r['predicted']} on the predicted path, median inliers {r['inliers_median']:.0f}, "

@@ -31,7 +31,7 @@ def bare_opencv_loop(path: str) -> dict[str, Any]:
     from logs.reader import LogReader
 
     frames = [r.value for r in LogReader(path).records(["/camera/image_raw/compressed"])]
-    orb = cv2.ORB_create(500)
+    orb = cv2.ORB_create(500)  # type: ignore[attr-defined]  # not in cv2's stubs
     bf = cv2.BFMatcher(cv2.NORM_HAMMING)
     c0, w0 = time.process_time(), time.perf_counter()
     prev = None
@@ -43,8 +43,8 @@ def bare_opencv_loop(path: str) -> dict[str, Any]:
             pairs = bf.knnMatch(des, prev[1], k=2)
             good = [m for m, n in (p for p in pairs if len(p) == 2) if m.distance < 0.8 * n.distance]
             if len(good) >= 8:
-                a = np.float32([kp[m.queryIdx].pt for m in good])
-                b = np.float32([prev[0][m.trainIdx].pt for m in good])
+                a = np.array([kp[m.queryIdx].pt for m in good], np.float32)
+                b = np.array([prev[0][m.trainIdx].pt for m in good], np.float32)
                 H, _ = cv2.findHomography(a, b, cv2.USAC_MAGSAC, 2.0)
                 ok += H is not None
         prev = (kp, des)

@@ -135,7 +135,7 @@ def make_trials(source: str, resolution: str, mode: str, n: int, rng: np.random.
         frac = float(tex.mean())
         if want_textured and frac < TEXTURED_FRACTION or (not want_textured and frac > 0.1):
             continue
-        mov = cv2.warpAffine(src, M_mov_from_src[:2], (W, H), flags=cv2.INTER_LINEAR)
+        mov: np.ndarray = cv2.warpAffine(src, M_mov_from_src[:2], (W, H), flags=cv2.INTER_LINEAR)
         if mode == "bright_noise":
             gain, off = rng.uniform(0.7, 1.3), rng.uniform(-30, 30)
             noisy = mov.astype(np.float32) * gain + off + rng.normal(0.0, 8.0, mov.shape).astype(np.float32)
@@ -218,7 +218,7 @@ def _timing(methods: list[str], n: int, rng: np.random.Generator, cfg: Any) -> d
         f = rng.uniform(2, 3)
         a = rng.uniform(-10, 10)
         cx, cy = rng.uniform(200, 800), rng.uniform(200, 800)
-        M = cv2.getRotationMatrix2D((cx, cy), a, f)
+        M: np.ndarray = cv2.getRotationMatrix2D((cx, cy), a, f)
         M[:, 2] += [319.5 - cx, 239.5 - cy]
         m = cv2.warpAffine(big, M, (640, 480), borderMode=cv2.BORDER_REFLECT).astype(np.float32)
         m = np.clip(m * rng.uniform(0.7, 1.3) + rng.uniform(-30, 30) + rng.normal(0, 8, m.shape), 0, 255)

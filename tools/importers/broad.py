@@ -44,6 +44,7 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -68,7 +69,17 @@ BROAD_GYRO_LAG_SAMPLES = 1
 see the module docstring)."""
 
 
-def load_trial(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+class BroadTrial(TypedDict):
+    """What :func:`load_trial` returns."""
+
+    gyr: np.ndarray
+    acc: np.ndarray
+    quat_wxyz: np.ndarray
+    movement: np.ndarray
+    rate_hz: np.float64
+
+
+def load_trial(path: str | os.PathLike[str]) -> BroadTrial:
     """The arrays of a BROAD ``.mat`` trial, checked for shape; raises ``ValueError`` naming the field."""
     import scipy.io
 
@@ -172,8 +183,8 @@ def import_broad(src: str | os.PathLike[str], out: str | os.PathLike[str], *, fo
         raise ValueError(f"{os.fspath(src)}: field imu_gyr has {n_all} samples, not more than gyro_lag_samples "
                          f"= {lag} (nothing left to write)")
     if lag:
-        d = dict(d, gyr=d["gyr"][lag:], acc=d["acc"][:n_all - lag], quat_wxyz=d["quat_wxyz"][:n_all - lag],
-                 movement=d["movement"][:n_all - lag])
+        d = {**d, "gyr": d["gyr"][lag:], "acc": d["acc"][:n_all - lag], "quat_wxyz": d["quat_wxyz"][:n_all - lag],
+             "movement": d["movement"][:n_all - lag]}
     n = len(d["gyr"])
     t_ns = np.rint(np.arange(n) * (1e9 / rate_hz)).astype(np.int64)
     step = decimation_step(rate_hz, truth_max_hz)

@@ -43,6 +43,7 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -187,7 +188,17 @@ def check_accel_units(accel_m_s2: np.ndarray, column: str, path: str) -> None:
                          f"conversion is not about 1 g; is the unit suffix right (try {hint})?")
 
 
-def read_csv(path: str | os.PathLike[str]) -> dict[str, object]:
+class CsvData(TypedDict):
+    """What :func:`read_csv` returns."""
+
+    t_ns: np.ndarray
+    gyro_rad_s: np.ndarray
+    accel_m_s2: np.ndarray
+    truth: tuple[np.ndarray, np.ndarray, np.ndarray]
+    columns: CsvColumns
+
+
+def read_csv(path: str | os.PathLike[str]) -> CsvData:
     """Parse the CSV: ``t_ns`` (N,), ``gyro_rad_s`` and ``accel_m_s2`` (N, 3), truth ``(t_ns, roll, pitch)``."""
     p = os.fspath(path)
     if not os.path.isfile(p):
@@ -248,11 +259,11 @@ def import_csv(src: str | os.PathLike[str], out: str | os.PathLike[str], *, forc
     """Convert the CSV ``src`` (format in the module docstring) into the field log ``out`` (``.mcap``)."""
     out_p = check_output(out)
     d = read_csv(src)
-    t_ns: np.ndarray = d["t_ns"]  # type: ignore[assignment]
-    gyro: np.ndarray = d["gyro_rad_s"]  # type: ignore[assignment]
-    accel: np.ndarray = d["accel_m_s2"]  # type: ignore[assignment]
-    tr_t, tr_r, tr_p = d["truth"]  # type: ignore[misc]
-    cols: CsvColumns = d["columns"]  # type: ignore[assignment]
+    t_ns = d["t_ns"]
+    gyro = d["gyro_rad_s"]
+    accel = d["accel_m_s2"]
+    tr_t, tr_r, tr_p = d["truth"]
+    cols = d["columns"]
     r_deg, p_deg, y_deg = (float(v) for v in mount_rpy_deg)
     if not all(math.isfinite(v) for v in (r_deg, p_deg, y_deg)):
         raise ValueError(f"mount_rpy_deg {r_deg:g} {p_deg:g} {y_deg:g}: must be finite angles")
