@@ -22,6 +22,7 @@ demo: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check fusion vision logs tools tests
+	$(BIN)/mypy fusion vision logs tools
 
 test: $(STAMP) lint
 	$(BIN)/python -m pytest
