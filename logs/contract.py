@@ -33,6 +33,9 @@ TOPIC_ODOM = "/odom"
 # exact truth written by the simulator (Vector3Stamped x roll, y pitch, z yaw, rad): vibration-free and with vibration
 TOPIC_TRUTH_ATTITUDE = "/truth/attitude"
 TOPIC_TRUTH_ATTITUDE_INST = "/truth/attitude_instantaneous"
+OUTPUT_PREFIX = "/fieldroll/"
+"""Every topic ``fieldroll replay`` writes starts with this (its estimates); a replay does not copy an input's topics
+under it."""
 
 FRAME_BASE = "base_link"
 FRAME_IMU = "imu_link"

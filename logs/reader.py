@@ -784,16 +784,22 @@ def topic_summary(path: str | os.PathLike[str], remap: dict[str, str] | None = N
     return {t: (rd.stats.topic_types.get(t, ""), counts.get(t, 0)) for t in rd.stats.topic_types}
 
 
-def remap_hint(topic: str, topic_types: dict[str, str], type_name: str) -> str:
+def remap_hint(topic: str, topic_types: dict[str, str], type_name: str, remap: dict[str, str] | None = None) -> str:
     """The end of a "topic has no samples" error: the log's other topics of ``type_name`` (``topic_types`` as in
     :attr:`ReadStats.topic_types`) as the ``--remap`` that would use them, e.g. ``"; the log's
-    sensor_msgs/msg/Imu topic is /imu0: use --remap /imu0:=/imu/data_raw"``, else the generic advice."""
+    sensor_msgs/msg/Imu topic is /imu0: use --remap /imu0:=/imu/data_raw"``, else the generic advice.
+    ``remap``: the ``--remap`` already given (``topic_types`` then has the renamed topics); a remap applies to the
+    log's own names, so the hint names the log's topic and the remap it replaces."""
     others = sorted(t for t, ty in topic_types.items() if ty == type_name and t != topic)
     if not others:
         seen = ", ".join(sorted(topic_types)) or "none"
         return f" (topics in the log: {seen}; none is a {type_name}); use --remap OLD:=NEW"
-    which = f"topic is {others[0]}" if len(others) == 1 else f"topics are {', '.join(others)}"
-    return f"; the log's {type_name} {which}: use --remap {others[0]}:={topic}"
+    source = {new: old for old, new in (remap or {}).items()}
+    shown = [f"{source[t]} (renamed {t})" if t in source else t for t in others]
+    which = f"topic is {shown[0]}" if len(shown) == 1 else f"topics are {', '.join(shown)}"
+    first = source.get(others[0], others[0])
+    instead = f" instead of --remap {first}:={others[0]}" if others[0] in source else ""
+    return f"; the log's {type_name} {which}: use --remap {first}:={topic}{instead}"
 
 
 def require_topic(path: str, topic: str, present: dict[str, Any]) -> None:

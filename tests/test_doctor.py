@@ -72,6 +72,18 @@ def test_euroc_bag_remapped_is_replayable_with_camera(data_dir):
     assert {"no_camera_info", "no_tf_static"} <= _codes(rep, "warning")
 
 
+def test_euroc_bag_as_recorded_gets_the_remaps_that_replay_it(data_dir):
+    """The EuRoC bag keeps its own topic names (/imu0, /cam0/image_raw/compressed): doctor names the exact
+    --remap for the IMU (as replay does) and for the camera, and after a wrong IMU remap names the log's topic."""
+    bag = next((data_dir / "mcap_samples").rglob("bag.mcap"))
+    rep = diagnose(str(bag))
+    assert not rep.replayable and rep.reason.endswith("use --remap /imu0:=/imu/data_raw"), rep.reason
+    cam = [p.message for p in rep.problems if p.code == "no_camera"]
+    assert cam and cam[0].endswith("use --remap /cam0/image_raw/compressed:=/camera/image_raw/compressed"), cam
+    wrong = diagnose(str(bag), remap={"/imu0": "/imu/data"})
+    assert wrong.reason.endswith("use --remap /imu0:=/imu/data_raw instead of --remap /imu0:=/imu/data"), wrong.reason
+
+
 @pytest.fixture(scope="module")
 def clean(tmp_path_factory):
     p = tmp_path_factory.mktemp("doc") / "clean.mcap"
@@ -177,6 +189,8 @@ def test_our_output_with_nan_estimates_is_an_error(tmp_path):
     rep = diagnose(str(p))
     assert rep.is_output and not rep.replayable
     assert "/fieldroll/fused/rpy" in rep.reason and "NaN" in rep.reason
+    said = [p.message for p in rep.problems if p.code == "replay_output"]
+    assert said and said[0].startswith("a fieldroll replay output (100 messages on /fieldroll/* topics)"), said
 
 
 def test_saturation_threshold_from_config(clean):

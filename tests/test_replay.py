@@ -465,6 +465,31 @@ def test_output_holds_every_input_message_for_mcaps_indexed_reader(tmp_path: Pat
     _check_message_indexes(out)
 
 
+def test_replaying_a_replay_output_replaces_its_estimates(tmp_path: Path, replayed) -> None:  # type: ignore[no-untyped-def]
+    """An earlier replay's output as the input ("replay again with another config"): its /fieldroll/* messages
+    are not copied, so the output holds one set of estimates, message for message the same as a replay of the
+    original log, and the summary says what was dropped."""
+    first, first_summary = replayed
+    again = tmp_path / "again.mcap"
+    summary = replay(str(first), str(again))
+    dropped = sum(v for k, v in first_summary["messages_written"].items() if k.startswith("/fieldroll/"))
+    assert summary["messages_written"]["input_estimates_dropped"] == dropped > 0
+    assert any("already carries" in w and str(dropped) in w for w in summary["warnings"])
+    assert summary["messages_written"]["input_messages"] == first_summary["messages_written"]["input_messages"]
+    assert _messages_by_mcap(again) == _messages_by_mcap(first)
+
+
+def test_a_wrong_remap_gets_a_hint_naming_the_logs_own_topic(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """A remap applies to the log's own names: after a wrong --remap /imu0:=/imu/data the hint names /imu0, not
+    the renamed /imu/data (following that hint failed again)."""
+    euroc = SAMPLES / "euroc_v1_01_easy_first5s" / "bag" / "bag.mcap"
+    assert main(["replay", str(euroc), "-o", str(tmp_path / "o.mcap"), "--remap", "/imu0:=/imu/data"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].endswith(
+        "the log's sensor_msgs/msg/Imu topic is /imu0 (renamed /imu/data): use --remap /imu0:=/imu/data_raw instead of "
+        "--remap /imu0:=/imu/data"), err
+
+
 def _check_message_indexes(path: Path) -> None:
     """Every chunk's message index entries point at a Message record of that channel and log time."""
     import io as _io

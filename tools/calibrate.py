@@ -234,8 +234,8 @@ def calibrate_log(path: str, *, remap: dict[str, str] | None = None, cfg: Calibr
                 axis = R_from_quat_xyzw(np.asarray(tr.quat_xyzw, dtype=float)).T @ np.array([0.0, 0.0, 1.0])
                 from_tf = True
     if not rows:
-        raise LogFormatError("no IMU samples" + remap_hint(topic, reader.stats.topic_types, c.TYPE_IMU), path=path,
-                             topic=topic)
+        raise LogFormatError("no IMU samples" + remap_hint(topic, reader.stats.topic_types, c.TYPE_IMU, remap),
+                             path=path, topic=topic)
     if axis_imu is not None and from_tf:
         raise ValueError(f"{path}: --up-axis given, but {tp.tf_static} has the IMU mount (the up axis comes from it); "
                          "drop --up-axis")

@@ -36,7 +36,6 @@ CLIP_MIN_ACCEL_M_S2 = 1.5 * 9.80665
 HELP = "check a log against the input contract: counts, rates, gaps, bad stamps/samples/frames, truncation"
 EXAMPLE = "fieldroll doctor field.mcap --json"
 
-OUTPUT_PREFIX = "/fieldroll/"
 G_M_S2 = 9.80665
 
 
@@ -332,7 +331,7 @@ def diagnose(path: str, *, remap: dict[str, str] | None = None, config: DoctorCo
         acc = accs.get(topic) or _TopicAcc(st.topic_types.get(topic, ""))
         _saturation(acc, cfg)
         stamp_stats, probs = _stamp_stats(topic, acc, cfg)
-        is_out = topic.startswith(OUTPUT_PREFIX)
+        is_out = topic.startswith(c.OUTPUT_PREFIX)
         derr = st.decode_errors.get(topic, 0)
         if topic in st.undecodable:
             problems.append(Problem("warning", "undecodable_channel",
@@ -378,14 +377,15 @@ def diagnose(path: str, *, remap: dict[str, str] | None = None, config: DoctorCo
     if not all_topics and not st.truncated:
         problems.append(Problem("warning", "empty", "no messages"))
     # contract level
-    is_output = any(t.startswith(OUTPUT_PREFIX) for t in all_topics)
+    is_output = any(t.startswith(c.OUTPUT_PREFIX) for t in all_topics)
     by_topic = {r.topic: r for r in reports}
     imu = by_topic.get(topics_in.imu)
     reason = ""
     if imu is None or imu.count == 0:
-        present = ", ".join(sorted(all_topics)) or "none"
+        from logs.reader import remap_hint
+
         why = "undecodable" if topics_in.imu in st.undecodable else "missing"
-        reason = f"{topics_in.imu}: IMU topic {why} (present: {present}); use --remap OLD:=NEW"
+        reason = f"{topics_in.imu}: IMU topic {why}" + remap_hint(topics_in.imu, st.topic_types, c.TYPE_IMU, remap)
     elif imu.count < cfg.min_imu_samples:
         reason = f"{topics_in.imu}: only {imu.count} decodable IMU samples"
     elif imu.nonfinite > cfg.max_nonfinite_fraction * imu.count:
@@ -396,12 +396,24 @@ def diagnose(path: str, *, remap: dict[str, str] | None = None, config: DoctorCo
         got = st.topic_types.get(topic)
         if got and got not in accepted:
             problems.insert(0, Problem("error", "type", f"carries {got}, the contract's type is {accepted[0]}", topic))
+    if is_output:
+        n_out = sum(r.count for r in reports if r.topic.startswith(c.OUTPUT_PREFIX))
+        problems.append(Problem("warning", "replay_output", f"a fieldroll replay output ({n_out} messages on "
+                                f"{c.OUTPUT_PREFIX}* topics): a replay of it drops them and writes its own estimates"))
     cams = [t for t in (topics_in.image_compressed, topics_in.image_raw) if by_topic.get(t) and by_topic[t].count]
     if not cams:
-        problems.append(Problem("warning", "no_camera", "no camera frames: replay runs IMU-only (no vision)"))
+        hint = ""
+        for cam_topic, cam_type in ((topics_in.image_compressed, c.TYPE_COMPRESSED_IMAGE),
+                                    (topics_in.image_raw, c.TYPE_IMAGE)):
+            if any(ty == cam_type and t != cam_topic for t, ty in st.topic_types.items()):
+                from logs.reader import remap_hint
+
+                hint = remap_hint(cam_topic, st.topic_types, cam_type, remap)
+                break
+        problems.append(Problem("warning", "no_camera", "no camera frames: replay runs IMU-only (no vision)" + hint))
     elif topics_in.camera_info not in by_topic or by_topic[topics_in.camera_info].count == 0:
-        problems.append(Problem("warning", "no_camera_info", "missing: vision needs intrinsics, replay runs "
-                                "IMU-only unless the configuration gives them", topics_in.camera_info))
+        problems.append(Problem("warning", "no_camera_info", "missing: vision needs the camera intrinsics on this "
+                                "topic, replay runs IMU-only (no vision)", topics_in.camera_info))
     tf = by_topic.get(topics_in.tf_static)
     if tf is None or tf.count == 0:
         problems.append(Problem("warning", "no_tf_static", "missing: sensor frames are taken as aligned with "

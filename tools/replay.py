@@ -69,6 +69,7 @@ HELP = "run vision and the four estimators (vision, imu, fused, smoothed) over a
 EXAMPLE = "fieldroll replay field.mcap -o field.replay.mcap --config replay.toml --remap /imu0:=/imu/data_raw"
 
 ESTIMATOR_NAMES = ("vision", "imu", "fused", "smoothed")
+OUTPUT_PREFIX = c.OUTPUT_PREFIX
 TOPIC_DIAG = "/fieldroll/diagnostics"
 TOPIC_VISION_QUALITY = "/fieldroll/vision/quality"
 TOPIC_FUSED_IMU = "/fieldroll/fused/imu"
@@ -178,7 +179,7 @@ class ReplayResult:
     chain_level: Any = None
     """fusion.offline.ChainLevel of the re-levelled chain, or None."""
     nonfinite_replaced: dict[str, int] = field(default_factory=dict)
-    """Output messages per topic in which a non-finite value was replaced (filled by :func:`write_output`)."""
+    """Output messages per topic in which a non-finite value was replaced (filled by :func:`_write_estimates`)."""
 
 
 def _mounts(transforms: list[Any]) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
@@ -234,12 +235,14 @@ class _PerMessage:
 class _InputCopy:
     """Copies the input into writer ``w`` while it is read (a :class:`logs.reader.RawCopier`): whole chunks as
     they are when :meth:`logs.writer.LogWriter.copy_chunk` can (same channel ids, no topic renamed), the others
-    message by message (no re-encoding either way). ``n`` counts the messages copied, ``chunks_verbatim`` the
-    chunks copied whole."""
+    message by message (no re-encoding either way). Messages on :data:`OUTPUT_PREFIX` topics (the estimates of an
+    earlier replay, when the input is a replay's output) are not copied: the output's are this replay's alone;
+    ``dropped`` counts them. ``n`` counts the messages copied, ``chunks_verbatim`` the chunks copied whole."""
 
     def __init__(self, w: Any) -> None:
         self.w = w
         self.n = 0
+        self.dropped = 0
         self.chunks_verbatim = 0
         self._channels: dict[tuple[str, int], int] = {}  # (topic, input channel id) -> output channel id
 
@@ -247,6 +250,11 @@ class _InputCopy:
               schemas: dict[int, Any], remap: dict[str, str]) -> bool:
         from mcap.records import Message
 
+        for r in records:  # a chunk holding earlier estimates goes message by message (they are dropped there)
+            if isinstance(r, Message) and r.channel_id in channels:
+                topic = channels[r.channel_id].topic
+                if remap.get(topic, topic).startswith(OUTPUT_PREFIX):
+                    return False
         if not self.w.copy_chunk(chunk, records, offsets, channels, schemas, remap):
             return False
         self.n += sum(1 for r in records if isinstance(r, Message))
@@ -255,6 +263,9 @@ class _InputCopy:
 
     def message(self, item: tuple[str, str, Any, Any]) -> None:
         topic, _type_name, msg, schema = item
+        if topic.startswith(OUTPUT_PREFIX):
+            self.dropped += 1
+            return
         key = (topic, msg.channel_id)
         ch = self._channels.get(key)
         if ch is None:
@@ -482,7 +493,7 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     if imu_est is None or fused_est is None:
         from logs.reader import remap_hint
 
-        raise LogFormatError("no IMU samples" + remap_hint(tp.imu, reader.stats.topic_types, c.TYPE_IMU),
+        raise LogFormatError("no IMU samples" + remap_hint(tp.imu, reader.stats.topic_types, c.TYPE_IMU, remap),
                              path=in_path, topic=tp.imu)
     for t_step, step in clock.steps:
         warnings_.append(f"{tp.imu}: clock stepped {step / NS_PER_S:+.3f} s at stamp {t_step} ns (against the log "
@@ -538,14 +549,9 @@ def _decimate(states: list[EstimatorState], hz: float) -> list[EstimatorState]:
     return out
 
 
-def _copy_input(w: Any, in_path: str, remap: dict[str, str] | None) -> int:
-    """Raw copy of every input message into the output (a separate read of the input)."""
-    from logs.reader import LogReader
-
-    copier = _InputCopy(w)
-    for _ in LogReader(in_path, remap=remap).iter_raw(set(), copy_to=copier):
-        pass
-    return copier.n
+def _dropped_warning(n: int) -> str:
+    return (f"the input already carries {n} estimate messages on {OUTPUT_PREFIX}* topics (an earlier replay's output?): "
+            "not copied; the output's estimates are this replay's alone")
 
 
 def _diag_values(st: EstimatorState) -> dict[str, Any]:
@@ -555,18 +561,6 @@ def _diag_values(st: EstimatorState) -> dict[str, Any]:
                          "gyro_bias_deg_s": ",".join(f"{math.degrees(b):.4f}" for b in st.gyro_bias_rad_s)}
     d.update(st.counters._asdict())
     return d
-
-
-def write_output(out_path: str, in_path: str, res: ReplayResult, cfg: ReplayConfig, *, remap: dict[str, str] | None,
-                 force: bool) -> dict[str, int]:
-    """Write the output log (input copy + estimates + metadata); returns messages per topic written."""
-    from logs.writer import LogWriter
-
-    with LogWriter(out_path, force=force) as w:
-        n_in = _copy_input(w, in_path, remap)
-        counts = _write_estimates(w, res, cfg)
-    counts["input_messages"] = n_in
-    return counts
 
 
 def _write_estimates(w: Any, res: ReplayResult, cfg: ReplayConfig) -> dict[str, int]:
@@ -725,7 +719,11 @@ def replay(in_path: str, out_path: str, cfg: ReplayConfig | None = None, *, rema
         counts = _write_estimates(w, res, cfg)
         counts["input_messages"] = copier.n
         counts["input_chunks_copied_whole"] = copier.chunks_verbatim
+        counts["input_estimates_dropped"] = copier.dropped
     t2, c2 = time.perf_counter(), time.thread_time()
+    warnings_ = list(res.warnings)
+    if copier.dropped:
+        warnings_.append(_dropped_warning(copier.dropped))
     n_ok = sum(1 for m in res.vision if m.ok)
     return {"input": in_path, "output": out_path, "duration_s": res.duration_s, "imu_samples": res.n_imu,
             "images": res.n_images, "vision_ok": n_ok, "vision_failed": len(res.vision) - n_ok,
@@ -735,7 +733,7 @@ def replay(in_path: str, out_path: str, cfg: ReplayConfig | None = None, *, rema
                       "write_estimates": c2 - c1, "total": c2 - c0},
             "realtime_factor": res.duration_s / (t2 - t0) if t2 > t0 else math.nan,
             "vision_wall_s_mean": float(np.mean(res.vision_wall_s)) if res.vision_wall_s else math.nan,
-            "counters": res.counters, "messages_written": counts, "warnings": res.warnings,
+            "counters": res.counters, "messages_written": counts, "warnings": warnings_,
             "nonfinite_replaced": res.nonfinite_replaced}
 
 
