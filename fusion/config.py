@@ -260,6 +260,14 @@ class ZeroRateUpdate:
     """Standstill needs |gyro| below this over the accel window, rad/s (includes bias)."""
     accel_dev_max_m_s2: float = 0.3
     """... and | |f| - g | below this, m/s^2 ..."""
+    hold_s: float = 1.5
+    """... and the direction of the specific force (the window means) held for ``hold_s`` before the window and
+    ``hold_s`` after it, s (so the window's rate is fused ``hold_s`` late, as a bias measurement): a slow roll onto
+    a slope passes the two tests above (1 deg/s is below the gyro limit, which must admit the gyro bias) but turns
+    the gravity direction; without this test such a roll was taken as standstill and learnt as gyro bias ..."""
+    hold_tilt_max_rad: float = math.radians(0.3)
+    """... within this angle of the window's own, rad: no window of a roll faster than hold_tilt_max_rad / hold_s
+    (0.2 deg/s) is standstill; a slower one is, to this test (odometry's speed tells them apart) ..."""
     speed_max_m_s: float = 0.05
     """... and, when odometry is known, |speed| below this, m/s."""
     sigma_rad_s: float = math.radians(0.3)

@@ -800,6 +800,9 @@ class Estimator:
         self._g_step_end = (0.0, 0.0, 0.0)  # mean gyro rate of the last step (the lateral velocity's lever arm)
         self._init_theta = [0.0] * 6  # integral of p, q; weighted sums of those integrals; their plain sums
         self._acc_t_ns = 0
+        # standstill test (_standstill_rate): windows (t_ns, unit mean force, mean rate or None), the last one tested
+        self._hold: deque[tuple[int, float, float, float, tuple[float, float, float] | None]] = deque()
+        self._zupt_last_ns = -1
         self._lp_reset()
         # automatic low-pass mode (kept across IMU gaps, which only restart the low-pass itself)
         self._lp_rej_frac = 0.0  # low-passed fraction of windows the window path rejects
@@ -1208,6 +1211,7 @@ class Estimator:
         self._acc_window = [0.0] * 25
         self._acc_Q = None
         self._acc_t_ns = t_ns
+        self._hold.clear()  # the attitude across the gap is unknown: the standstill test starts again
         self._lp_reset()  # the rotation across the gap is unknown: the low-passed gravity is lost
         self._lp_seed_ok = False
         self._g_last = (gx, gy, gz)
@@ -1379,6 +1383,42 @@ class Estimator:
         (end frame), its rotation's parts (``w[9:12]``, ``Q``: :func:`_window_rotation`), the state's roll and
         pitch one step before its end and that step's rotation (:func:`_gravity_rotated`)."""
 
+    def _standstill_rate(self, t_ns: int, f: tuple[float, float, float],
+                         rate: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
+        """The standstill test over time: this window (ending at ``t_ns``, mean specific force ``f``, mean rate
+        ``rate`` when it passed the instantaneous tests, else None) joins the history, and the window of
+        ``zero_rate.hold_s`` ago is standstill when it passed those tests and the direction of the specific force
+        stayed within ``zero_rate.hold_tilt_max_rad`` of its own from ``hold_s`` before it to now. Returns that
+        window's mean rate (a bias measurement, fused ``hold_s`` late: the bias does not change meanwhile), or None.
+        A window where a roll starts, or within a roll faster than ``hold_tilt_max_rad / hold_s``, is never
+        standstill: the direction has turned before or after it. After a gap the history starts again."""
+        zr = self.cfg.zero_rate
+        hold = self._hold
+        n = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+        if not n > 0.0:
+            hold.clear()
+            return None
+        hold.append((t_ns, f[0] / n, f[1] / n, f[2] / n, rate))
+        half_ns = int(0.5 * self._acc_period_s * 1e9)
+        span_ns = int(zr.hold_s * 1e9)
+        while hold[0][0] < t_ns - 2 * span_ns - half_ns:
+            hold.popleft()
+        if hold[0][0] > t_ns - 2 * span_ns + half_ns:  # not yet hold_s of history before the candidate
+            return None
+        cand = None
+        for e in hold:  # the window of hold_s ago (the one in that period-wide slot)
+            if t_ns - span_ns - half_ns <= e[0] < t_ns - span_ns + half_ns:
+                cand = e
+                break
+        if cand is None or cand[4] is None or cand[0] <= self._zupt_last_ns:
+            return None
+        self._zupt_last_ns = cand[0]
+        c_min = math.cos(zr.hold_tilt_max_rad)
+        _, cx, cy, cz, r = cand
+        if all(cx * e[1] + cy * e[2] + cz * e[3] >= c_min for e in hold):
+            return r
+        return None
+
     def _make_accel_payload(self, step: _Step, t_ns: int) -> None:
         w = self._acc_window
         cfg = self.cfg.accel
@@ -1429,9 +1469,10 @@ class Estimator:
         self._acc_t_ns = t_ns
         self._acc_g_start = self._g_last
         zr = self.cfg.zero_rate
-        if (zr.enabled and w[7] <= zr.gyro_max_rad_s and win_norm_dev <= zr.accel_dev_max_m_s2
-                and (not speed_known or abs(od[1]) <= zr.speed_max_m_s)):  # type: ignore[index]
-            step.zupt = (w[3] / T, w[4] / T, w[5] / T)
+        if zr.enabled:  # every window: the test needs the history
+            still = (w[7] <= zr.gyro_max_rad_s and win_norm_dev <= zr.accel_dev_max_m_s2
+                     and (not speed_known or abs(od[1]) <= zr.speed_max_m_s))  # type: ignore[index]
+            step.zupt = self._standstill_rate(t_ns, f0, (w[3] / T, w[4] / T, w[5] / T) if still else None)
         if step.vel is not None:  # the constraint is active: v_y = 0 at the window's end, the window's pitch only
             step.nhc = True
             step.pitch_only = True

@@ -550,8 +550,8 @@ def _decimate(states: list[EstimatorState], hz: float) -> list[EstimatorState]:
 
 
 def _dropped_warning(n: int) -> str:
-    return (f"the input already carries {n} estimate messages on {OUTPUT_PREFIX}* topics (an earlier replay's output?): "
-            "not copied; the output's estimates are this replay's alone")
+    return (f"the input already carries {n} estimate messages on {OUTPUT_PREFIX}* topics (an earlier replay's "
+            "output?): not copied; the output's estimates are this replay's alone")
 
 
 def _diag_values(st: EstimatorState) -> dict[str, Any]:
