@@ -407,6 +407,40 @@ def test_evaluate_ignores_components_with_unknown_sigma(tmp_path: Path) -> None:
     assert "imu" not in res["estimators"]
 
 
+def test_evaluate_makes_up_no_value_in_an_output_gap_and_wraps_roll(tmp_path: Path) -> None:
+    """Truth points inside a 5 s gap of the vision output (frames that failed) are left out for vision, not
+    interpolated across it (a reviewer's 1 Hz log read 0.44 ... 2.35 deg there where vision gave nothing); roll
+    near +-180 deg is compared on the circle (179.9 deg against -179.9 deg is 0.2 deg off, not 359.8)."""
+    from logs import contract as c
+    from logs.writer import LogWriter
+    from tools.evaluate import evaluate_log
+
+    log = tmp_path / "g.mcap"
+    t0, roll = 10**18, 0.02
+    with LogWriter(log) as w:
+        for k in range(21):  # truth every 0.5 s over 10 s
+            w.write_vector3(c.TOPIC_TRUTH, t0 + k * 500_000_000, (roll, 0.0, 0.0))
+        for k in range(51):  # vision at 5 Hz, nothing from 2 s to 7 s, and a wrong roll at the gap's ends
+            t = t0 + k * 200_000_000
+            if 2_000_000_000 < t - t0 < 7_000_000_000:
+                continue
+            wrong = t - t0 in (2_000_000_000, 7_000_000_000)
+            w.write_vector3(topic_rpy("vision"), t, (roll + (0.1 if wrong else 0.0), 0.0, 0.0))
+            w.write_vector3(topic_sigma("vision"), t, (0.01, 0.01, 1e3))
+    res = evaluate_log(str(log))["estimators"]["vision"]
+    assert res["n"] == 21 - 9  # 2.5 ... 6.5 s left out; 2.0 and 7.0 s are outputs themselves
+    assert res["max_abs_deg"] == pytest.approx(math.degrees(0.1), rel=1e-9)
+    wrap = tmp_path / "w.mcap"
+    with LogWriter(wrap) as w:
+        for k in range(11):
+            t = t0 + k * 100_000_000
+            w.write_vector3(c.TOPIC_TRUTH, t, (math.radians(179.9), 0.0, 0.0))
+            w.write_vector3(topic_rpy("fused"), t, (math.radians(-179.9 if k % 2 else 179.95), 0.0, 0.0))
+            w.write_vector3(topic_sigma("fused"), t, (0.01, 0.01, 1e3))
+    res = evaluate_log(str(wrap))["estimators"]["fused"]
+    assert res["n"] == 11 and res["max_abs_deg"] == pytest.approx(0.2, abs=1e-9)
+
+
 CLOCK_SEED = 5
 CLOCK_JITTER_NS = 3_000_000  # receive-time jitter of the simulated transport
 CLOCK_DRIFT = 100e-6  # 100 ppm sensor clock drift: never a step

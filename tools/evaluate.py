@@ -1,9 +1,11 @@
 """``fieldroll evaluate``: each estimator of a replayed log against the level-ruler truth.
 
 Every estimator's ``/fieldroll/E/rpy`` is linearly interpolated to each truth stamp of
-``/truth/inclinometer`` (x = roll, y = pitch, NaN when not measured); points outside an estimator's time span
-are left out. Per estimator: n, mean/max/min/RMS/95th-percentile absolute roll error (deg) and, when the
-truth has pitch, the tilt error (angle between true and estimated gravity directions). When the log has
+``/truth/inclinometer`` (x = roll, y = pitch, NaN when not measured), roll on the circle (across +-180 deg); points
+outside an estimator's time span, or inside a gap of its output (longer than :data:`MAX_GAP_PERIODS` of its median
+interval and than :data:`MAX_GAP_MIN_S`: e.g. frames that failed to register), are left out for it: no value is
+made up where the estimator gave none. Per estimator: n, mean/max/min/RMS/95th-percentile absolute roll error (deg)
+and, when the truth has pitch, the tilt error (angle between true and estimated gravity directions). When the log has
 ``/truth/attitude_instantaneous`` (simulated logs), ``floor`` gives the same statistics for the exact
 instantaneous attitude (with vibration) against the ruler: the error a perfect vibration-following
 estimate would have.
@@ -30,16 +32,41 @@ UNKNOWN_SIGMA_MIN_RAD = math.pi
 """A sigma above this marks the component 'unknown' (replay writes tools.replay.UNKNOWN_SIGMA_RAD): ignored."""
 
 
-def _interp(t_src: np.ndarray, v_src: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
+MAX_GAP_PERIODS = 2.5
+"""A truth point between two outputs of an estimator further apart than this many of its median output intervals
+(and than :data:`MAX_GAP_MIN_S`) is left out for that estimator."""
+MAX_GAP_MIN_S = 0.5
+
+
+def _interp(t_src: np.ndarray, v_src: np.ndarray, t_dst: np.ndarray, *, angle: bool = False) -> np.ndarray:
+    """``v_src`` (at ``t_src``, ns) linearly interpolated to ``t_dst``; NaN outside the span of its finite values
+    and inside its gaps (see :data:`MAX_GAP_PERIODS`). ``angle``: on the circle (unwrapped, then wrapped back to
+    [-pi, pi))."""
     if len(t_src) == 0:
         return np.full(len(t_dst), np.nan)
     ok = np.isfinite(v_src)
     if not np.any(ok):
         return np.full(len(t_dst), np.nan)
-    ts, vs = t_src[ok].astype(float), v_src[ok]
+    t_ok = t_src[ok]
+    ts, vs = t_ok.astype(float), v_src[ok]
+    if angle:
+        vs = np.unwrap(vs)
     out = np.interp(t_dst.astype(float), ts, vs)
-    out[(t_dst < t_src[ok][0]) | (t_dst > t_src[ok][-1])] = np.nan
+    if angle:
+        out = (out + math.pi) % (2.0 * math.pi) - math.pi
+    out[(t_dst < t_ok[0]) | (t_dst > t_ok[-1])] = np.nan
+    if len(t_ok) >= 2:
+        dt = np.diff(ts)
+        max_gap = max(MAX_GAP_PERIODS * float(np.median(dt)), MAX_GAP_MIN_S * 1e9)
+        j = np.clip(np.searchsorted(ts, t_dst.astype(float), side="left"), 1, len(ts) - 1)  # ts[j-1] < t <= ts[j]
+        exact = ts[j] == t_dst
+        out[(dt[j - 1] > max_gap) & ~exact] = np.nan
     return out
+
+
+def _wrapped(a_rad: np.ndarray) -> np.ndarray:
+    """Angle differences wrapped to [-pi, pi)."""
+    return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def error_stats(err_rad: np.ndarray) -> dict[str, Any]:
@@ -140,9 +167,9 @@ def evaluate_log(path: str, *, truth_topic: str = c.TOPIC_TRUTH, remap: dict[str
         te, re, pe = data[f"/fieldroll/{e}/rpy"]
         if len(te) == 0:
             continue
-        r_i = _interp(te, re, tt)
+        r_i = _interp(te, re, tt, angle=True)
         p_i = _interp(te, pe, tt)
-        st = error_stats(r_i - roll_t)
+        st = error_stats(_wrapped(r_i - roll_t))
         if st["n"] == 0:
             continue
         tilt = tilt_stats(roll_t, pitch_t, r_i, p_i) if has_pitch else None
@@ -154,8 +181,8 @@ def evaluate_log(path: str, *, truth_topic: str = c.TOPIC_TRUTH, remap: dict[str
         rows[f"{e}_sigma_roll_rad"] = _interp(ts, sr, tt).tolist()
     ti, ri, pi = data[TOPIC_TRUTH_INSTANTANEOUS]
     if len(ti):
-        r_i = _interp(ti, ri, tt)
-        fl = error_stats(r_i - roll_t)
+        r_i = _interp(ti, ri, tt, angle=True)
+        fl = error_stats(_wrapped(r_i - roll_t))
         tilt = tilt_stats(roll_t, pitch_t, r_i, _interp(ti, pi, tt)) if has_pitch else None
         if tilt is not None:
             fl["tilt"] = tilt
@@ -181,7 +208,8 @@ def format_table(res: dict[str, Any]) -> str:
             for n in names:
                 v = pts[f"{n}_roll_rad"][i]
                 if math.isfinite(v):
-                    cells.append(f"{math.degrees(v):>12.2f} {abs(math.degrees(v - tr)):>6.2f}")
+                    err_deg = abs(math.degrees(math.remainder(v - tr, 2 * math.pi)))
+                    cells.append(f"{math.degrees(v):>12.2f} {err_deg:>6.2f}")
                 else:
                     cells.append(f"{'-':>12} {'-':>6}")
             lines.append(f"{i + 1:>3} {(t - t0) / 1e9:>8.2f} {math.degrees(tr):>9.2f} " + " ".join(cells))
