@@ -20,7 +20,8 @@ import pytest
 
 from tools.cli import main
 from tools.config_io import from_dict, loads_config, to_toml
-from tools.replay import ESTIMATOR_NAMES, ReplayConfig, compute_estimates, replay, topic_rpy, topic_sigma
+from tools.replay import (ESTIMATOR_NAMES, UNKNOWN_SIGMA_RAD, ReplayConfig, compute_estimates, replay, topic_rpy,
+                          topic_sigma)
 
 HERE = Path(__file__).resolve().parent
 SHORT_LOG = HERE / "data" / "replay_short.mcap"
@@ -104,6 +105,10 @@ def test_output_contract(replayed) -> None:  # type: ignore[no-untyped-def]
         q = msg.orientation
         assert abs(math.sqrt(q.x**2 + q.y**2 + q.z**2 + q.w**2) - 1.0) < 1e-9
         assert msg.orientation_covariance[0] > 0 and msg.orientation_covariance[4] > 0
+        # yaw relative to the start: 'not estimated' for robot_localization; the rate's variance from the gyro noise
+        assert msg.orientation_covariance[8] == UNKNOWN_SIGMA_RAD**2
+        rate_var = ReplayConfig().estimator.imu.gyro_noise_rad_s_rthz ** 2 / ReplayConfig().estimator.timing.filter_period_s
+        assert list(msg.angular_velocity_covariance) == pytest.approx([rate_var, 0, 0, 0, rate_var, 0, 0, 0, rate_var])
         assert msg.header.frame_id == "base_link" and msg.linear_acceleration_covariance[0] == -1
         n += 1
     assert n == topics["/fieldroll/fused/imu"][1]
@@ -511,6 +516,37 @@ def test_replaying_a_replay_output_replaces_its_estimates(tmp_path: Path, replay
     assert any("already carries" in w and str(dropped) in w for w in summary["warnings"])
     assert summary["messages_written"]["input_messages"] == first_summary["messages_written"]["input_messages"]
     assert _messages_by_mcap(again) == _messages_by_mcap(first)
+
+
+def test_the_inputs_metadata_is_kept(tmp_path: Path, replayed) -> None:  # type: ignore[no-untyped-def]
+    """The input's provenance (here the simulation's parameters) is in the output as it was; a replay of a replay
+    keeps the earlier replay's configuration as input.fieldroll.config next to its own."""
+    from logs.reader import read_metadata
+
+    first, _ = replayed
+    src, out = read_metadata(str(SHORT_LOG)), read_metadata(str(first))
+    assert src and all(out[name] == data for name, data in src.items())
+    assert {"fieldroll.config", "fieldroll.version"} <= set(out)
+    again = tmp_path / "again.mcap"
+    replay(str(first), str(again))
+    meta = read_metadata(str(again))
+    assert meta["input.fieldroll.config"] == out["fieldroll.config"]
+    assert all(meta[name] == data for name, data in src.items())
+
+
+def test_output_angles_stay_within_plus_minus_180_deg_on_a_real_recording(tmp_path: Path) -> None:
+    """The AR.Drone recording (real, 92 s, rolls past +-180 deg): roll and yaw of every estimate topic are wrapped
+    to [-180, 180] deg (the fused and smoothed roll read -182.8 and -187.1 deg before)."""
+    from logs.reader import LogReader
+
+    drone = SAMPLES / "converted_real_imu" / "ardrone_imu" / "ardrone_imu.mcap"
+    out = tmp_path / "d.mcap"
+    replay(str(drone), str(out), remap={"/ardrone/imu": "/imu/data_raw"})
+    topics = [topic_rpy(e) for e in ("imu", "fused", "smoothed")] + ["/fieldroll/fused/rpy_instantaneous"]
+    vals = [(r.value.x, r.value.z) for r in LogReader(str(out)).records(topics)]
+    assert len(vals) > 4 * 50 * 50  # 50 Hz outputs on four topics over most of the 92 s (it has drop-outs)
+    assert max(max(abs(x), abs(z)) for x, z in vals) <= math.pi
+    assert max(abs(x) for x, _ in vals) > math.radians(170)  # the recording does roll that far
 
 
 def test_a_wrong_remap_gets_a_hint_naming_the_logs_own_topic(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]

@@ -70,12 +70,16 @@ EXAMPLE = "fieldroll replay field.mcap -o field.replay.mcap --config replay.toml
 
 ESTIMATOR_NAMES = ("vision", "imu", "fused", "smoothed")
 OUTPUT_PREFIX = c.OUTPUT_PREFIX
+OWN_METADATA = frozenset({"fieldroll.config", "fieldroll.version", "fieldroll.chain_level"})
+"""The metadata a replay writes; an input's records of these names (an earlier replay's) are kept as ``input.NAME``,
+every other input record under its own name."""
 TOPIC_DIAG = "/fieldroll/diagnostics"
 TOPIC_VISION_QUALITY = "/fieldroll/vision/quality"
 TOPIC_FUSED_IMU = "/fieldroll/fused/imu"
 TOPIC_FUSED_INST = "/fieldroll/fused/rpy_instantaneous"
 
 
+TAU = 2.0 * math.pi
 UNKNOWN_SIGMA_RAD = 1.0e3
 """Sigma written for a component that is not estimated or not known (any sigma > pi means 'unknown'), rad."""
 CLOCK_BASELINE_GAIN = 0.01
@@ -180,6 +184,8 @@ class ReplayResult:
     """fusion.offline.ChainLevel of the re-levelled chain, or None."""
     nonfinite_replaced: dict[str, int] = field(default_factory=dict)
     """Output messages per topic in which a non-finite value was replaced (filled by :func:`_write_estimates`)."""
+    input_metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    """The input's MCAP metadata records (name -> key/value), copied into the output (see :data:`OWN_METADATA`)."""
 
 
 def _mounts(transforms: list[Any]) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
@@ -533,7 +539,8 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     counters["imu_clock_steps"] = len(clock.steps)
     timing = {"vision_cpu_s": vision_cpu[0], "decode_cpu_s": vision_cpu[1], "smoother_cpu_s": cs}
     return ReplayResult(imu_states, fused_states, smoothed, vision, vision_wall, n_imu, n_img, dur, counters,
-                        warnings_, timing_s=timing, vision_series=vis_series, chain_level=level)
+                        warnings_, timing_s=timing, vision_series=vis_series, chain_level=level,
+                        input_metadata=dict(reader.stats.metadata))
 
 
 def _decimate(states: list[EstimatorState], hz: float) -> list[EstimatorState]:
@@ -580,20 +587,22 @@ def _write_estimates(w: Any, res: ReplayResult, cfg: ReplayConfig) -> dict[str, 
         (message not written) for a non-finite roll. Both counted in ``replaced``."""
         fin = math.isfinite
         if (fin(angles[0]) and fin(angles[1]) and fin(angles[2]) and fin(sigmas[0]) and fin(sigmas[1])
-                and fin(sigmas[2])):
-            return angles, sigmas  # the common case, as given (the writer converts to float)
+                and fin(sigmas[2])):  # the common case: roll and yaw in [-pi, pi] (unchanged there: remainder's n = 0)
+            return (math.remainder(angles[0], TAU), angles[1], math.remainder(angles[2], TAU)), sigmas
         a = tuple(float(v) for v in angles)
         sg = tuple(float(v) for v in sigmas)
         if all(map(math.isfinite, a)) and all(map(math.isfinite, sg)):
-            return a, sg
+            return (math.remainder(a[0], TAU), a[1], math.remainder(a[2], TAU)), sg
         replaced[topic] = replaced.get(topic, 0) + 1
         if not math.isfinite(a[0]):
             return None
         bad = [k for k in range(3) if not (math.isfinite(a[k]) and math.isfinite(sg[k]))]
         a = tuple(0.0 if k in bad else a[k] for k in range(3))
         sg = tuple(UNKNOWN_SIGMA_RAD if k in bad else sg[k] for k in range(3))
-        return a, sg
+        return (math.remainder(a[0], TAU), a[1], math.remainder(a[2], TAU)), sg
 
+    for name, data in res.input_metadata.items():  # provenance (simulation, import); an earlier replay's as input.*
+        w.add_metadata(f"input.{name}" if name in OWN_METADATA else name, data)
     w.add_metadata("fieldroll.config", {"toml": to_toml(cfg)})
     w.add_metadata("fieldroll.version", {"version": __version__})
     for name, states in (("imu", imu), ("fused", fused)):
@@ -605,6 +614,10 @@ def _write_estimates(w: Any, res: ReplayResult, cfg: ReplayConfig) -> dict[str, 
             a, sg = f
             w.write_vector3(topic_rpy(name), s.t_ns, a)
             w.write_vector3(topic_sigma(name), s.t_ns, sg)
+    # the step's mean rate: the gyro's white noise over one filter step (its bias uncertainty, small once the filter
+    # has converged, is not in it); all zeros would read as 'unknown' in sensor_msgs/Imu
+    rate_var = cfg.estimator.imu.gyro_noise_rad_s_rthz**2 / cfg.estimator.timing.filter_period_s
+    rate_cov = [rate_var, 0.0, 0.0, 0.0, rate_var, 0.0, 0.0, 0.0, rate_var]
     for s in fused:
         f = finite(TOPIC_FUSED_INST, (s.roll_inst_rad, s.pitch_inst_rad, s.yaw_rad),
                    (s.sigma_roll_rad, s.sigma_pitch_rad, s.sigma_yaw_rad))
@@ -616,10 +629,12 @@ def _write_estimates(w: Any, res: ReplayResult, cfg: ReplayConfig) -> dict[str, 
             continue
         a, sg = f
         q = quat_xyzw_from_R(R_world_from_body(*a))
-        cov = [sg[0]**2, 0, 0, 0, sg[1]**2, 0, 0, 0, sg[2]**2]
+        # the yaw is relative to the start (gyro-integrated, no absolute heading): 'not estimated' for a consumer of
+        # the orientation (robot_localization would take a small variance as a world-frame heading)
+        cov = [sg[0]**2, 0, 0, 0, sg[1]**2, 0, 0, 0, UNKNOWN_SIGMA_RAD**2]
         rate = [float(v) if math.isfinite(v) else 0.0 for v in s.rate_rad_s]
         w.write_imu(TOPIC_FUSED_IMU, s.t_ns, rate, (0.0, 0.0, 0.0), frame_id=c.FRAME_BASE,
-                    orientation_xyzw=q, orientation_cov=cov, accel_cov=[-1.0] + [0.0] * 8)
+                    orientation_xyzw=q, orientation_cov=cov, gyro_cov=rate_cov, accel_cov=[-1.0] + [0.0] * 8)
     # the smoother does not estimate yaw: the smoothed yaw is the fused filter's (gyro-integrated) yaw
     if fused and len(keep):
         ft = np.array([s.t_ns for s in res.fused_states], dtype=np.int64)
