@@ -20,8 +20,15 @@ import pytest
 
 from tools.cli import main
 from tools.config_io import from_dict, loads_config, to_toml
-from tools.replay import (ESTIMATOR_NAMES, UNKNOWN_SIGMA_RAD, ReplayConfig, compute_estimates, replay, topic_rpy,
-                          topic_sigma)
+from tools.replay import (
+    ESTIMATOR_NAMES,
+    UNKNOWN_SIGMA_RAD,
+    ReplayConfig,
+    compute_estimates,
+    replay,
+    topic_rpy,
+    topic_sigma,
+)
 
 HERE = Path(__file__).resolve().parent
 SHORT_LOG = HERE / "data" / "replay_short.mcap"
@@ -107,7 +114,8 @@ def test_output_contract(replayed) -> None:  # type: ignore[no-untyped-def]
         assert msg.orientation_covariance[0] > 0 and msg.orientation_covariance[4] > 0
         # yaw relative to the start: 'not estimated' for robot_localization; the rate's variance from the gyro noise
         assert msg.orientation_covariance[8] == UNKNOWN_SIGMA_RAD**2
-        rate_var = ReplayConfig().estimator.imu.gyro_noise_rad_s_rthz ** 2 / ReplayConfig().estimator.timing.filter_period_s
+        est_cfg = ReplayConfig().estimator
+        rate_var = est_cfg.imu.gyro_noise_rad_s_rthz**2 / est_cfg.timing.filter_period_s
         assert list(msg.angular_velocity_covariance) == pytest.approx([rate_var, 0, 0, 0, rate_var, 0, 0, 0, rate_var])
         assert msg.header.frame_id == "base_link" and msg.linear_acceleration_covariance[0] == -1
         n += 1
@@ -444,6 +452,39 @@ def test_evaluate_makes_up_no_value_in_an_output_gap_and_wraps_roll(tmp_path: Pa
             w.write_vector3(topic_sigma("fused"), t, (0.01, 0.01, 1e3))
     res = evaluate_log(str(wrap))["estimators"]["fused"]
     assert res["n"] == 11 and res["max_abs_deg"] == pytest.approx(0.2, abs=1e-9)
+
+
+def test_evaluate_text_lists_the_points_of_a_short_log_and_summarises_a_long_one(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """Up to 100 truth points (a field test like the paper's: 59) the text lists each; a motion-capture log's
+    thousands are summarised unless --points; a log never replayed gets only the one-line error."""
+    from logs import contract as c
+    from logs.writer import LogWriter
+
+    def log(n: int, estimates: bool = True) -> Path:
+        p = tmp_path / f"n{n}{estimates}.mcap"
+        with LogWriter(p) as w:
+            for k in range(n):
+                t = 10**18 + k * 100_000_000
+                w.write_vector3(c.TOPIC_TRUTH, t, (0.02, 0.0, 0.0))
+                if estimates:
+                    w.write_vector3(topic_rpy("fused"), t, (0.021, 0.0, 0.0))
+                    w.write_vector3(topic_sigma("fused"), t, (0.01, 0.01, 1e3))
+        return p
+
+    def rows(out: str) -> int:
+        return sum(1 for ln in out.splitlines() if re.match(r"^\s*\d+\s+\d+\.\d\d\s", ln))
+
+    assert main(["evaluate", str(log(100))]) == 0
+    assert rows(capsys.readouterr().out) == 100
+    long_log = log(101)
+    assert main(["evaluate", str(long_log)]) == 0
+    out = capsys.readouterr().out
+    assert rows(out) == 0 and "(the 101 points: --points lists them)" in out and "fused" in out
+    assert main(["evaluate", str(long_log), "--points"]) == 0
+    assert rows(capsys.readouterr().out) == 101
+    assert main(["evaluate", str(log(10, estimates=False))]) == 1
+    got = capsys.readouterr()
+    assert got.out == "" and "run `fieldroll replay` first" in got.err
 
 
 CLOCK_SEED = 5

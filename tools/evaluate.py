@@ -193,11 +193,19 @@ def evaluate_log(path: str, *, truth_topic: str = c.TOPIC_TRUTH, remap: dict[str
     return result
 
 
-def format_table(res: dict[str, Any]) -> str:
-    """Text report: per-point table (truth and each estimator's error, deg) and a summary table."""
+MAX_POINT_ROWS = 100
+"""The text report lists every truth point (the paper's Table 1) up to this many; beyond, ``--points`` lists them."""
+
+
+def format_table(res: dict[str, Any], *, all_points: bool = False) -> str:
+    """Text report: per-point table (truth and each estimator's error, deg; when there are at most
+    :data:`MAX_POINT_ROWS` points, or ``all_points``) and a summary table."""
     pts = res.get("points", {})
     names = [e for e in ESTIMATORS if e in res["estimators"]]
     lines = [f"{res['log']}: {res['n_truth']} truth points on {res['truth_topic']}", ""]
+    if pts and not all_points and len(pts["t_ns"]) > MAX_POINT_ROWS:
+        lines[-1:] = [f"(the {len(pts['t_ns'])} points: --points lists them)", ""]
+        pts = {}
     if pts:
         hdr = f"{'#':>3} {'t_s':>8} {'ruler_deg':>9} " + " ".join(f"{n + '_deg':>12} {'err':>6}" for n in names)
         lines.append(hdr)
@@ -228,10 +236,13 @@ def format_table(res: dict[str, Any]) -> str:
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", metavar="LOG.mcap", help="a log written by `fieldroll replay`")
-    p.add_argument("--truth-topic", default=c.TOPIC_TRUTH, help="level-ruler topic (Vector3Stamped, x = roll rad)")
+    p.add_argument("--truth-topic", default=c.TOPIC_TRUTH,
+                   help="level-ruler topic (Vector3Stamped, x = roll rad; default %(default)s)")
     from tools.common import add_remap_option
 
     add_remap_option(p)
+    p.add_argument("--points", action="store_true",
+                   help=f"list every truth point in the text report (the default up to {MAX_POINT_ROWS} points)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -242,8 +253,8 @@ def run(args: argparse.Namespace) -> int:
     res = evaluate_log(args.log, truth_topic=args.truth_topic, remap=parse_remap(args.remap), points=not args.json)
     if args.json:
         print_json(res)  # stdout holds exactly this one object, also when no estimator is in the log
-    else:
-        print(format_table(res))
+    elif res["estimators"]:
+        print(format_table(res, all_points=args.points))
     if not res["estimators"]:
         print(f"fieldroll: error: {args.log}: no estimator output in this log: run `fieldroll replay` first",
               file=sys.stderr)
