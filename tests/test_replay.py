@@ -259,7 +259,7 @@ def _numeric_leaves(d: object, path: tuple = ()) -> list[tuple]:
 INF_OK = {"estimator." + k for k in ("accel.lowpass_switch_m_s2", "accel.gate_chi2", "nhc.gate_chi2",
                                      "vision.gate_chi2", "accel.norm_gate_m_s2", "accel.turn_gate_rad_s",
                                      "accel.lowpass_norm_gate_m_s2", "accel.lowpass_max_sigma_rad")}
-INF_OK |= {"tracker.max_keyframe_age_s"}
+INF_OK |= {"tracker.max_keyframe_age_s", "tracker.max_hint_disagreement_rad"}
 """Settings where inf means "never gate" / "no cap" / "first order only": they must load."""
 SIGNED = {"estimator.imu.accel_bias_m_s2", "tracker.register.seed"}
 ZERO_OK = ("output_hz", "diagnostics_hz", "clock_step_min_s", "estimator.accel.lowpass_tau_s",
@@ -588,6 +588,22 @@ def test_output_angles_stay_within_plus_minus_180_deg_on_a_real_recording(tmp_pa
     assert len(vals) > 4 * 50 * 50  # 50 Hz outputs on four topics over most of the 92 s (it has drop-outs)
     assert max(max(abs(x), abs(z)) for x, z in vals) <= math.pi
     assert max(abs(x) for x, _ in vals) > math.radians(170)  # the recording does roll that far
+
+
+def test_a_1_hz_camera_that_loses_frames_does_not_carry_a_false_registration(tmp_path: Path) -> None:
+    """A reviewer's log: a 1 Hz camera loses the frames at 1-4 s; the frame at 5 s, 5 m from its keyframe, matched
+    crop rows as a +2.4 deg roll change and the whole vision output stayed 2.6 deg off (mean 2.56 deg). The attitude
+    hints refuse it (``TrackerConfig.max_hint_disagreement_rad``): the chain re-anchors and the vision output meets
+    the issue's vision-only goal (mean <= 0.30 deg)."""
+    from tools.evaluate import evaluate_log
+    from tools.simulator import SimConfig, simulate
+
+    log, out = tmp_path / "c1.mcap", tmp_path / "c1.replay.mcap"
+    simulate(SimConfig(duration_s=40.0, seed=3, camera_hz=1.0), log)
+    summary = replay(str(log), str(out))
+    assert summary["vision_failed"] >= 1
+    vision = evaluate_log(str(out))["estimators"]["vision"]
+    assert vision["mean_abs_deg"] <= 0.30, vision
 
 
 def test_a_wrong_remap_gets_a_hint_naming_the_logs_own_topic(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]

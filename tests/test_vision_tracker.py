@@ -418,3 +418,31 @@ def test_a_ground_matched_upside_down_is_refused_by_the_tilt_check(sim: tuple, d
     assert not refused.ok and kf_id == 0
     unchecked, _ = got[math.pi]
     assert unchecked.ok and abs(math.degrees(unchecked.delta_roll_rad)) > 90.0
+
+
+def test_a_registration_the_imu_contradicts_by_a_degree_is_refused(sim: tuple) -> None:
+    """``max_hint_disagreement_rad``: a roll change since the keyframe that the levelled attitude hints contradict
+    by more than 1 deg is a false registration (a 1 Hz log lost four frames, then registered a frame 5 m on as a
+    +2.4 deg roll change). Hints that agree, hints from the estimator's levelling (``hint_levelled=False``) and the
+    check switched off (inf) leave the same frames registered."""
+    traj, R_bo, frames = sim
+
+    def true_roll(t_ns: int) -> float:
+        return float(traj.sample([(t_ns - CFG.start_ns) / NS_PER_S]).roll_inst_rad[0])
+
+    def tracker(**kw: float) -> RollTracker:
+        return RollTracker(TrackerConfig(**kw), K=CFG.K(), D=None, image_size=(640, 480), R_base_from_optical=R_bo,
+                           initial_roll_rad=true_roll(frames[0][0]))
+
+    off = math.radians(1.5)
+    tr = tracker()
+    for k, (t, g) in enumerate(frames[:5]):
+        m = tr.feed(t, g, attitude_hint=(true_roll(t) + (off if k == 3 else 0.0), 0.0))
+        if k == 3:
+            assert not m.ok and "false registration" in (m.reason or ""), m.reason
+        else:
+            assert m.ok, m.reason
+    for kw, levelled in (({}, False), ({"max_hint_disagreement_rad": math.inf}, True)):
+        tr = tracker(**kw)
+        for t, g in frames[:5]:
+            assert tr.feed(t, g, attitude_hint=(true_roll(t) + off, 0.0), hint_levelled=levelled).ok

@@ -367,7 +367,7 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
                                     f"not camera_info's {cam_info.width}x{cam_info.height}")
                 n_bad_size[0] += 1
             else:
-                m = tracker.feed(fr.t_ns, gray, attitude_hint=hint_at(fr.t_ns))
+                m = tracker.feed(fr.t_ns, gray, attitude_hint=hint_at(fr.t_ns), hint_levelled=bool(fused_states))
             if not m.ok and (m.extra.get("reanchored") or "re-anchored" in (m.reason or "")
                              or (last_kf[0] is not None and m.keyframe_id != last_kf[0])):
                 m.extra["reanchored"] = 1.0

@@ -111,7 +111,7 @@ class RegisterConfig:
 
 TRACKER_STRICT = frozenset({"register.threshold_px", "register.max_iterations", "register.refine_threshold_px",
                             "register.refine_max_points", "max_keyframe_age_s", "paper_t2_s", "predict_max_shift_px",
-                            "normal_check_rad", "max_tilt_change_rad"})
+                            "normal_check_rad", "max_tilt_change_rad", "max_hint_disagreement_rad"})
 """Tracker settings that must be > 0 (every other number must be finite and >= 0)."""
 MAX_PREDICT_LEVELS = 6
 """Pyramid levels above the full resolution: 6 reaches ~450 px with the 15 px window, beyond any frame-to-frame
@@ -177,6 +177,16 @@ class TrackerConfig:
         (rotation-invariant descriptors), and such a registration, taken as a new keyframe, would carry the chain
         off with it until a re-anchor. The normal check cannot see it: the ground normal in the keyframe's camera
         does not depend on the frame's rotation.
+    max_hint_disagreement_rad : with ``attitude_hint`` given at the keyframe and at the frame (the fused IMU
+        attitude, as ``fieldroll replay`` gives it), a registration whose roll change since the keyframe differs
+        from the hints' by more than this is rejected (default 1 deg; inf: no check; roll only, see
+        :meth:`vision.tracker.RollTracker._hint_disagreement`). The IMU's change over a
+        keyframe's few seconds is good to a few hundredths of a degree, a registration's error a hundredth; a
+        disagreement of a degree is a false registration. Found at a 1 Hz camera: after four failed frames a frame 5 m
+        from its keyframe registered with 33 of 264 points on crop rows as a +2.4 deg roll change, and the chain kept
+        that offset. Hints from the estimator's start-up levelling are rough and not compared
+        (``RollTracker.feed(..., hint_levelled=False)``); when the chain is re-levelled
+        (:meth:`vision.tracker.RollTracker.relevel`) its keyframe's re-levelled attitude becomes its hint.
     paper_t1_s : frame interval of the paper mode (T1, default 0: every frame fed).
     paper_t2_s : new original image interval of the paper mode (T2, default 10 s).
     variance : model of ``var_rad2``.
@@ -286,6 +296,7 @@ class TrackerConfig:
     sky_margin_rad: float = math.radians(3.0)
     normal_check_rad: float = math.radians(20.0)
     max_tilt_change_rad: float = math.radians(30.0)
+    max_hint_disagreement_rad: float = math.radians(1.0)
     paper_t1_s: float = 0.0
     paper_t2_s: float = 10.0
     variance: VarianceModel = field(default_factory=VarianceModel)
@@ -317,7 +328,7 @@ class TrackerConfig:
 
         # every number finite and >= 0 (a NaN or inf here reached OpenCV or an int conversion as a traceback)
         p = number_problem(self, strict=TRACKER_STRICT, signed=frozenset({"register.seed"}),
-                           inf_ok=frozenset({"max_keyframe_age_s"}))
+                           inf_ok=frozenset({"max_keyframe_age_s", "max_hint_disagreement_rad"}))
         if p is not None:
             raise ValueError(p)
         for name, lo, hi in (("predict_levels", 0, MAX_PREDICT_LEVELS), ("predict_coarse_iterations", 1, 100),

@@ -128,6 +128,7 @@ class _Keyframe:
     track_xy_px: np.ndarray | None = None  # corners tracked on the predicted path (track_points)
     half: np.ndarray | None = None  # cv2.pyrDown(gray), made on first use by the predicted path's coarse pass
     full: np.ndarray | None = None  # the frame before downsample (TrackerConfig.full_resolution_pass)
+    hint_rad: tuple[float, float] | None = None  # the attitude hint at this frame (max_hint_disagreement_rad)
 
 
 class RollTracker:
@@ -247,15 +248,16 @@ class RollTracker:
                             cell_px=TRACK_CELL_PX // self.config.downsample)
 
     def _new_keyframe(self, t_ns: int, feats: Features, gray: np.ndarray, R_wb: np.ndarray,
-                      rp: tuple[float, float], mask: _LazyMask | None = None) -> None:
+                      rp: tuple[float, float], mask: _LazyMask | None = None, levelled: bool = False) -> None:
         self._kf = _Keyframe(self._next_id, int(t_ns), feats, gray, orthonormalize(R_wb), rp, mask,
-                             self._track_points(gray, mask), full=self._g_full)
+                             self._track_points(gray, mask), full=self._g_full, hint_rad=rp if levelled else None)
         self._next_id += 1
 
     def _promote(self, cand: _Keyframe) -> _Keyframe:
         """``cand`` as a keyframe with the next id (taken when adopted); its features stay lazy (:meth:`_features`)."""
         return _Keyframe(self._next_id, cand.t_ns, cand.features, cand.gray, cand.R_world_from_body,
-                         cand.roll_pitch_rad, cand.mask, self._track_points(cand.gray, cand.mask), full=cand.full)
+                         cand.roll_pitch_rad, cand.mask, self._track_points(cand.gray, cand.mask), full=cand.full,
+                         hint_rad=cand.hint_rad)
 
     @property
     def chain_t_ns(self) -> int | None:
@@ -282,15 +284,19 @@ class RollTracker:
             k.R_world_from_body = orthonormalize(Rc @ k.R_world_from_body)
             r, p, _ = euler_from_R(k.R_world_from_body)
             k.roll_pitch_rad = (r, p)
+            k.hint_rad = (r, p)  # the re-levelled chain's attitude: levelled (a hint from the levelling was rough)
         self._R_wb_last = orthonormalize(Rc @ self._R_wb_last)
         return Rc
 
     # ------------------------------------------------------------------ main entry
-    def feed(self, t_ns: int, gray: np.ndarray, attitude_hint: tuple[float, float] | None = None) -> RollMeasurement:
+    def feed(self, t_ns: int, gray: np.ndarray, attitude_hint: tuple[float, float] | None = None, *,
+             hint_levelled: bool = True) -> RollMeasurement:
         """Register one frame (uint8 gray or BGR, ``image_size``) captured at ``t_ns``.
 
         ``attitude_hint`` = (roll, pitch) rad of the body from the fused estimator, when available: it
         positions the sky mask and the expected ground normal, and re-anchors a lost keyframe.
+        ``hint_levelled``: the hint comes from a levelled estimator (False while it still levels: its start-up
+        attitude is rough); only then is it compared with the registrations (``max_hint_disagreement_rad``).
         A frame whose stamp is not after the last registered frame's (a duplicated or reordered message) is not
         registered: a failed measurement, the tracker's state unchanged (as for a frame without ground in view). A
         stamp more than ``CLOCK_RESET_NS`` before it is a camera clock reset, and is registered.
@@ -327,12 +333,13 @@ class RollTracker:
             m = self._feed_paper(t_ns, feats, g)
             m.extra["features"] = float(len(feats))
         else:
-            m = self._feed_keyframe(t_ns, g, mask, rp, attitude_hint is not None)
+            m = self._feed_keyframe(t_ns, g, mask, rp, attitude_hint is not None,
+                                    attitude_hint is not None and hint_levelled)
         m.extra["time_s"] = time.perf_counter() - t_start
         return m
 
     def _feed_keyframe(self, t_ns: int, g: np.ndarray, mask: _LazyMask, rp: tuple[float, float],
-                       hinted: bool) -> RollMeasurement:
+                       hinted: bool, levelled: bool) -> RollMeasurement:
         cfg = self.config
         need = cfg.register.min_inliers
         feats: Features | None = None
@@ -351,7 +358,7 @@ class RollTracker:
                 return m0
             # the first keyframe at the frame's hint (the constructor's attitude may be older: a failed first frame)
             R0 = R_world_from_body(rp[0], rp[1], 0.0) if hinted else self._R_wb_last
-            self._new_keyframe(t_ns, f0, g, R0, rp, mask)
+            self._new_keyframe(t_ns, f0, g, R0, rp, mask, levelled)
             self._R_wb_last, self._t_wb_last_ns = R0, int(t_ns)
             self._H_last, self._H_step = np.eye(3), np.eye(3)
             kf = self._kf
@@ -396,6 +403,10 @@ class RollTracker:
             r, predicted = self._register(self._kf, g, H_pred, detected, accept_weak=True, usable=usable)
         kf = self._kf
         age_s = (t_ns - kf.t_ns) / NS_PER_S
+        if r.ok and levelled and kf.hint_rad is not None:
+            bad = self._hint_disagreement(kf, r.R_bodyA_from_bodyB, rp)
+            if bad:
+                r = replace(r, ok=False, reason=bad)
         if not r.ok:
             self._failures += 1
             reason = r.reason
@@ -404,7 +415,7 @@ class RollTracker:
                 # lost: re-anchor at the hint (or the last attitude); the estimator sees a new keyframe id
                 _, _, yaw_last = euler_from_R(self._R_wb_last)
                 R_wb = R_world_from_body(rp[0], rp[1], yaw_last) if hinted else self._R_wb_last
-                self._new_keyframe(t_ns, detected(), g, R_wb, rp, mask)
+                self._new_keyframe(t_ns, detected(), g, R_wb, rp, mask, levelled)
                 self._R_wb_last, self._t_wb_last_ns = R_wb, int(t_ns)  # the new chain's attitude (relevel, hint)
                 self._candidate = None
                 self._failures = 0
@@ -446,7 +457,7 @@ class RollTracker:
             keyframe_age_s=age_s, method=self._method(), extra=extra,
         )
         this = _Keyframe(-1, int(t_ns), feats, g, orthonormalize(R_wb), (roll, pitch) if not hinted else rp, mask,
-                         full=self._g_full)
+                         full=self._g_full, hint_rad=rp if levelled else None)
         if self._weak(r, t_ns, kf):
             # even against the freshest keyframe the link is weak: this frame becomes the keyframe
             self._kf = self._promote(this)
@@ -456,6 +467,22 @@ class RollTracker:
         else:
             self._candidate = this
         return m
+
+    def _hint_disagreement(self, kf: _Keyframe, R_ab: np.ndarray, rp: tuple[float, float]) -> str:
+        """Why a registration (body rotation ``R_ab`` against ``kf``) is refused by the attitude hints
+        (``max_hint_disagreement_rad``), or "" when its roll change agrees with the hints'. Roll only: the fused
+        pitch is the weaker hint (right after the levelling it still moves by a degree or more as the accelerometer
+        and odometry updates come in: seen on the committed short log)."""
+        limit = self.config.max_hint_disagreement_rad
+        assert kf.hint_rad is not None
+        r_k, _, _ = euler_from_R(kf.R_world_from_body)
+        r_b, _, _ = euler_from_R(kf.R_world_from_body @ R_ab)
+        d_roll = math.remainder(r_b - r_k, 2 * math.pi)
+        h_roll = math.remainder(rp[0] - kf.hint_rad[0], 2 * math.pi)
+        if abs(d_roll - h_roll) <= limit:
+            return ""
+        return (f"roll change {math.degrees(d_roll):+.2f} deg since the keyframe against the attitude hint's "
+                f"{math.degrees(h_roll):+.2f} deg (more than {math.degrees(limit):g} deg apart): a false registration")
 
     def _register(self, kf: _Keyframe, g: np.ndarray, H_pred: np.ndarray | None,
                   detected: Callable[[], Features], accept_weak: bool = False,
