@@ -22,7 +22,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 
 from logs import contract as c
 from logs.abort import abort_requested
-from logs.errors import LogWriteError
+from logs.errors import LogOpenError, LogWriteError
 
 DEFAULT_CHUNK_BYTES = 512 * 1024
 DEFAULT_FLUSH_INTERVAL_NS = 1_000_000_000
@@ -180,8 +180,12 @@ def _quat(q_xyzw: Sequence[float] | np.ndarray) -> dict[str, float]:
 def check_output_path(out_path: str | os.PathLike[str], *, force: bool,
                       inputs: tuple[str | os.PathLike[str], ...] = ()) -> None:
     """Refuse an output path before any work (``LogWriteError``, one line): it is one of ``inputs`` (also through a
-    link), it is a folder, or it exists and ``force`` is not given. Every command that writes a file uses it."""
+    link), it is a folder, or it exists and ``force`` is not given. Every command that writes a file uses it. A
+    missing input is said first (``LogOpenError``): an error about the output would hide it."""
     p = os.fspath(out_path)
+    for i in inputs:
+        if not os.path.exists(os.fspath(i)):
+            raise LogOpenError("no such file", path=os.fspath(i))
     for i in inputs:
         ip = os.fspath(i)
         if os.path.abspath(ip) == os.path.abspath(p) or (os.path.exists(ip) and os.path.exists(p)

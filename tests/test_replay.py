@@ -204,6 +204,8 @@ def test_replay_cli_errors(tmp_path: Path, capsys) -> None:  # type: ignore[no-u
     out.write_bytes(b"x")
     assert main(["replay", str(SHORT_LOG), "-o", str(out)]) == 1  # exists without --force
     assert "--force" in capsys.readouterr().err
+    assert main(["replay", str(tmp_path / "missing.mcap"), "-o", str(out)]) == 1  # the missing input is said first
+    assert capsys.readouterr().err.strip().endswith("missing.mcap: no such file")
     bad = tmp_path / "bad.toml"
     bad.write_text("output_hz = 50.0\n[estimator.accel]\nsigma_degrees = 1.0\n")
     assert main(["replay", str(SHORT_LOG), "-o", str(tmp_path / "p.mcap"), "--config", str(bad)]) == 1
