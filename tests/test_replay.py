@@ -608,6 +608,14 @@ def test_a_1_hz_camera_that_loses_frames_does_not_carry_a_false_registration(tmp
     assert vision["mean_abs_deg"] <= 0.30, vision
 
 
+def test_frames_without_camera_info_say_so(tmp_path: Path) -> None:
+    """The EuRoC bag has camera frames but no CameraInfo: the replay runs IMU-only and says which is missing."""
+    euroc = SAMPLES / "euroc_v1_01_easy_first5s" / "bag" / "bag.mcap"
+    summary = replay(str(euroc), str(tmp_path / "e.mcap"),
+                     remap={"/imu0": "/imu/data_raw", "/cam0/image_raw/compressed": "/camera/image_raw/compressed"})
+    assert "48 camera frames but no usable /camera/camera_info (the intrinsics): vision not run" in summary["warnings"]
+
+
 def test_a_wrong_remap_gets_a_hint_naming_the_logs_own_topic(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     """A remap applies to the log's own names: after a wrong --remap /imu0:=/imu/data the hint names /imu0, not
     the renamed /imu/data (following that hint failed again)."""

@@ -513,7 +513,9 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
         warnings_.append(f"{tp.odom}: {n_odom_bad} message(s) with a NaN/Inf speed or one above {MAX_SPEED_M_S:g} m/s "
                          "ignored")
     if run_vision and n_img and tracker is None and not no_mount_warned:
-        warnings_.append("images but no camera_info or too short to level: vision not run")
+        why = (f"no usable {tp.camera_info} (the intrinsics)" if cam_info is None else
+               "no frame after the IMU levelling (the log's first second)")
+        warnings_.append(f"{n_img} camera frames but {why}: vision not run")
     while queue:
         fused_est.feed_roll(queue.popleft()[1])
     cs = time.thread_time()
