@@ -177,6 +177,26 @@ def test_cli_writes_a_replay_config(cal_logs: dict, tmp_path: Path, capsys: pyte
     assert load_config(base, ReplayConfig) == rc2
 
 
+def test_cli_refuses_an_output_in_a_missing_folder_before_any_work(cal_logs: dict, tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture[str],
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """As replay, simulate and import: one line naming the output and its missing folder, exit 1, no work done
+    (the calibration is never computed), no temporary file anywhere."""
+    from tools.cli import main
+
+    _, p = cal_logs["level"]
+
+    def no_work(*a: object, **k: object) -> None:
+        raise AssertionError("calibrated a log whose output cannot be written")
+
+    monkeypatch.setattr(calibrate, "calibrate_log", no_work)
+    out = tmp_path / "nodir" / "imu3.toml"
+    assert main(["calibrate", str(p), "-o", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert err == f"fieldroll: error: {out}: output folder {tmp_path / 'nodir'} does not exist\n"
+    assert sorted(tmp_path.iterdir()) == []
+
+
 def test_cli_one_line_error_for_a_field_log_without_stands(tmp_path: Path) -> None:
     cfg = sim.SimConfig(duration_s=6.0, seed=0, camera_hz=1.0, width_px=64, height_px=48)
     p = tmp_path / "field.mcap"
