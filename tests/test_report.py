@@ -122,3 +122,17 @@ def test_two_logs_of_one_name_keep_both_figure_sets_and_a_raw_log_is_refused(rep
     with pytest.raises(LogError, match="raw.mcap: no estimator output in this log"):
         write_report([str(raw)], str(tmp_path / "r3"))
     assert not (tmp_path / "r3").exists()
+
+
+def test_a_missing_parent_folder_is_refused_and_not_created(replayed, tmp_path, monkeypatch, capsys):
+    """As replay, simulate and import refuse an output in a missing folder: a typo in the parent creates no new
+    tree (the report folder itself is created, as always). One line naming the output and the missing folder."""
+    from tools.cli import main
+
+    out = tmp_path / "nodir" / "sub"
+    assert main(["report", str(replayed), "-o", str(out)]) == 1
+    assert capsys.readouterr().err == f"fieldroll: error: {out}: output folder {tmp_path / 'nodir'} does not exist\n"
+    assert sorted(tmp_path.iterdir()) == []
+    monkeypatch.chdir(tmp_path)
+    assert main(["report", str(replayed), "-o", "here"]) == 0  # a relative name in the current folder
+    assert (tmp_path / "here" / "index.html").is_file()

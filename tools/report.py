@@ -329,12 +329,15 @@ def write_report(log_paths: list[str], out_dir: str, truth_topic: str = "/truth/
                  force: bool = False) -> dict[str, Any]:
     """Write the report for ``log_paths`` into the folder ``out_dir``; return what was written and the numbers.
 
-    The folder appears only when complete: the report is written into ``OUT.tmp-<pid>`` beside it and renamed
-    (a failure on any log leaves nothing, and removes the temporary folder). An existing ``out_dir`` is an error
-    unless ``force``; then it is replaced as a whole (no stale figures of other logs stay), provided it holds
-    only a report's files (``index.html``, ``report.json``, ``*.png``)."""
+    The folder's parent must exist. The folder appears only when complete: the report is written into
+    ``OUT.tmp-<pid>`` beside it and renamed (a failure on any log leaves nothing, and removes the temporary folder).
+    An existing ``out_dir`` is an error unless ``force``; then it is replaced as a whole (no stale figures of other
+    logs stay), provided it holds only a report's files (``index.html``, ``report.json``, ``*.png``)."""
     import shutil
 
+    from tools.common import check_output_folder
+
+    check_output_folder(out_dir)  # the report folder is created, its parent never (a typo would make a new tree)
     replace = _check_out_dir(out_dir, force)
     tmp = f"{os.path.normpath(out_dir)}.tmp-{os.getpid()}"
     if os.path.lexists(tmp):  # left by a killed run of a process with this pid
