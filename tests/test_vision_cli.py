@@ -98,6 +98,48 @@ def test_register_bad_inputs(pair: tuple[Path, Path, Path], capsys: pytest.Captu
     assert "9" in capsys.readouterr().err
 
 
+def _camera_info_files(folder: Path, width: int, height: int) -> list[Path]:
+    """The same intrinsics at ``width`` x ``height`` in each format ``--camera-info`` reads: a log, a ROS
+    calibration YAML (image_width/image_height) and JSON (width/height, as in a CameraInfo message)."""
+    from logs import contract as c
+    from logs.writer import LogWriter
+
+    K = [[500.0, 0.0, (width - 1) / 2], [0.0, 500.0, (height - 1) / 2], [0.0, 0.0, 1.0]]
+    log, ros, js = folder / f"cam{width}.mcap", folder / f"cam{width}.yaml", folder / f"cam{width}.json"
+    with LogWriter(log) as w:
+        w.write_camera_info(c.TOPIC_CAMERA_INFO, 0, width, height, np.array(K))
+    ros.write_text(f"image_width: {width}\nimage_height: {height}\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
+                   f"  data: {sum(K, [])}\ndistortion_coefficients:\n  data: [0, 0, 0, 0, 0]\n")
+    js.write_text(json.dumps({"width": width, "height": height, "K": K, "D": [0, 0, 0, 0, 0]}))
+    return [log, ros, js]
+
+
+def test_register_refuses_camera_info_of_another_image_size(pair: tuple[Path, Path, Path], tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """Intrinsics calibrated at 752x480 do not describe 640x477 images: one line naming the camera-info file and
+    both sizes, exit 1, no angles (the reviewer got roll/pitch/yaw from the wrong model without a word)."""
+    pa, pb, _ = pair
+    for cam in _camera_info_files(tmp_path, 752, 480):
+        assert main(["register", str(pa), str(pb), "--camera-info", str(cam)]) == 1, cam.suffix
+        out, err = capsys.readouterr()
+        assert out == ""
+        assert err == (f"fieldroll: error: {cam}: camera info is for 752x480 images, {pa} is 640x477: use the "
+                       "camera info of this camera at this resolution\n"), cam.suffix
+    bad = tmp_path / "bad_size.json"
+    bad.write_text(json.dumps({"width": "752", "height": 480, "K": [500, 0, 320, 0, 500, 240, 0, 0, 1]}))
+    assert main(["register", str(pa), str(pb), "--camera-info", str(bad)]) == 1
+    assert capsys.readouterr().err == (f"fieldroll: error: {bad}: image width and height must be integers >= 0, "
+                                       "got '752' and 480\n")
+
+
+def test_register_uses_camera_info_of_the_image_size(pair: tuple[Path, Path, Path], tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    pa, pb, _ = pair
+    for cam in _camera_info_files(tmp_path, 640, 477):
+        rc, out = _run(capsys, ["register", str(pa), str(pb), "--camera-info", str(cam), "--json"])
+        assert rc == 0 and out["roll_deg"] == pytest.approx(out["rotation_deg"], abs=ROT_TOL_DEG), cam.suffix
+
+
 def test_bench_registration_smoke(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     imgs = [str(DATA / "maize_croprow_video" / "images" / "test_1289.jpg"),
             str(DATA / "cwfid_carrot_field" / "images" / "003_image.png")]

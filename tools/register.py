@@ -35,7 +35,8 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help=f"3x3 median prefilter (default {d.median_prefilter}: only on frames with impulse noise)")
     p.add_argument("--camera-info", metavar="FILE",
                    help="intrinsics: a log (.mcap: first CameraInfo, mount from /tf_static), a ROS calibration "
-                        "YAML (camera_matrix, distortion_coefficients) or JSON {\"K\": [9], \"D\": [...]}")
+                        "YAML (camera_matrix, distortion_coefficients) or JSON {\"K\": [9], \"D\": [...]}; "
+                        "an image size in it (width/height, image_width/image_height) must be the images'")
     p.add_argument("--camera-pitch-deg", type=float, default=None,
                    help="mount when the file has none: camera looking forward, pitched down by this (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -47,8 +48,22 @@ def _flat(node: Any) -> list[float]:
     return [float(v) for v in np.asarray(node, dtype=float).ravel()]
 
 
-def load_camera(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """(K 3x3, D, R_base_from_optical or None) from a log, a ROS calibration YAML or a JSON file."""
+def _size(path: str, width: Any, height: Any) -> tuple[int, int] | None:
+    """``(width, height)`` of the images the camera info is for; ``None`` when it does not say (absent, or 0 as in
+    a CameraInfo message that leaves it unset)."""
+    from tools.cli import CliError
+
+    if width is None or height is None:
+        return None
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (width, height)):
+        raise CliError(f"{path}: image width and height must be integers >= 0, got {width!r} and {height!r}")
+    return (width, height) if width and height else None
+
+
+def load_camera(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, tuple[int, int] | None]:
+    """(K 3x3, D, R_base_from_optical or None, (width, height) of the calibrated images or None) from a log, a ROS
+    calibration YAML (``image_width``/``image_height``) or a JSON file (``width``/``height`` as in a CameraInfo
+    message, or the YAML's names)."""
     from tools.cli import CliError
 
     p = Path(path)
@@ -61,10 +76,12 @@ def load_camera(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
 
         K = D = None
         R_bo = None
+        size = None
         transforms: dict[str, Any] = {}
         for rec in LogReader(p).records({c.TOPIC_CAMERA_INFO, c.TOPIC_TF_STATIC}):
             if isinstance(rec.value, CameraInfo) and K is None:
                 K, D = np.asarray(rec.value.K, float).reshape(3, 3), np.asarray(rec.value.D, float).ravel()
+                size = _size(path, int(rec.value.width), int(rec.value.height))
             elif isinstance(rec.value, list):
                 for tr in rec.value:
                     transforms[tr.child] = tr
@@ -72,7 +89,7 @@ def load_camera(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
             raise CliError(f"{path}: no CameraInfo on {c.TOPIC_CAMERA_INFO}")
         assert D is not None  # set with K
         R_bo = _chain(transforms, c.FRAME_BASE, c.FRAME_CAMERA_OPTICAL)
-        return K, D, R_bo
+        return K, D, R_bo, size
     text = p.read_text()
     try:
         if p.suffix.lower() in (".yaml", ".yml"):
@@ -94,7 +111,8 @@ def load_camera(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     D = np.asarray(_flat(data.get("D", data.get("d", data.get("distortion_coefficients", [])))), float)
     R = data.get("R_base_from_optical")
     R_bo = None if R is None else np.asarray(_flat(R), float).reshape(3, 3)
-    return K.reshape(3, 3), D, R_bo
+    size = _size(path, data.get("width", data.get("image_width")), data.get("height", data.get("image_height")))
+    return K.reshape(3, 3), D, R_bo, size
 
 
 def _chain(transforms: dict[str, Any], parent: str, child: str) -> np.ndarray | None:
@@ -167,7 +185,11 @@ def run(args: argparse.Namespace) -> int:
         raise
     K = D = R_bo = None
     if args.camera_info:
-        K, D, R_bo = load_camera(args.camera_info)
+        K, D, R_bo, size = load_camera(args.camera_info)
+        for path, img in ((args.image_a, a), (args.image_b, b)):
+            if size is not None and (img.shape[1], img.shape[0]) != size:  # undistorting with another model
+                raise CliError(f"{args.camera_info}: camera info is for {size[0]}x{size[1]} images, {path} is "
+                               f"{img.shape[1]}x{img.shape[0]}: use the camera info of this camera at this resolution")
     if args.camera_pitch_deg is not None and not (math.isfinite(args.camera_pitch_deg)
                                                   and -90.0 < args.camera_pitch_deg < 90.0):
         raise UsageError(f"--camera-pitch-deg {args.camera_pitch_deg}: must be a finite angle within (-90, 90)")
