@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -138,6 +139,31 @@ def test_register_uses_camera_info_of_the_image_size(pair: tuple[Path, Path, Pat
     for cam in _camera_info_files(tmp_path, 640, 477):
         rc, out = _run(capsys, ["register", str(pa), str(pb), "--camera-info", str(cam), "--json"])
         assert rc == 0 and out["roll_deg"] == pytest.approx(out["rotation_deg"], abs=ROT_TOL_DEG), cam.suffix
+
+
+GEOTIFF = DATA / "scene_matching" / "georef_rasters_geoapi" / "UTM2GTIF.tiff"  # 4 GeoTIFF tags libtiff warns about
+
+
+@pytest.fixture
+def opencv_warns() -> object:
+    """OpenCV at its default log level, as when it was imported before the command ran (the CLI's environment
+    setting only acts on a later import); the level is put back afterwards."""
+    log = cv2.utils.logging
+    before = log.getLogLevel()
+    log.setLogLevel(log.LOG_LEVEL_WARNING)
+    yield log
+    log.setLogLevel(before)
+
+
+def test_opencv_warnings_stay_off_stderr_unless_verbose(opencv_warns: Any, capfd: pytest.CaptureFixture[str]) -> None:
+    """OpenCV's "[ WARN:0@...] ... TIFF_Warning" lines (libtiff on every GeoTIFF tag) are not fieldroll's output:
+    stderr stays empty, and OpenCV's level is as it was after the command; -v shows them."""
+    assert main(["register", str(GEOTIFF), str(GEOTIFF)]) == 0
+    out, err = capfd.readouterr()
+    assert out.startswith("rotation +0.000 deg") and err == ""
+    assert opencv_warns.getLogLevel() == opencv_warns.LOG_LEVEL_WARNING
+    assert main(["register", str(GEOTIFF), str(GEOTIFF), "-v"]) == 0
+    assert "TIFF_Warning" in capfd.readouterr().err
 
 
 def test_bench_registration_smoke(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:

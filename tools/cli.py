@@ -139,6 +139,29 @@ def _format_warning(message: Warning | str, category: type[Warning], filename: s
     return f"fieldroll: warning: {message}\n"
 
 
+OPENCV_QUIET = "FATAL"
+"""OpenCV's log level without ``-v``: its "[ WARN:...]" lines (libtiff on every GeoTIFF tag) and "[ERROR:...]" lines
+(which would make our one-line errors three) are not fieldroll's output."""
+
+
+@contextlib.contextmanager
+def _quiet_opencv() -> Iterator[None]:
+    """OpenCV at :data:`OPENCV_QUIET` for the command, unless the user has set ``OPENCV_LOG_LEVEL`` otherwise:
+    through the environment (read when the subcommand first imports cv2), and, when cv2 is already imported (an
+    in-process caller), through its logging API, put back afterwards."""
+    os.environ.setdefault("OPENCV_LOG_LEVEL", OPENCV_QUIET)
+    log = getattr(getattr(sys.modules.get("cv2"), "utils", None), "logging", None)
+    if os.environ["OPENCV_LOG_LEVEL"] != OPENCV_QUIET or log is None:
+        yield
+        return
+    before = log.getLogLevel()
+    log.setLogLevel(log.LOG_LEVEL_FATAL)
+    try:
+        yield
+    finally:
+        log.setLogLevel(before)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -148,9 +171,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     verbose = bool(getattr(args, "verbose", False))
     if not verbose:
         warnings.formatwarning = _format_warning  # type: ignore[assignment]
-        # OpenCV's own "[ERROR:...] imread_(...)" lines on stderr would make our one-line errors three; read when
-        # cv2 is first imported (the subcommands import it lazily), and only if the user has not set it
-        os.environ.setdefault("OPENCV_LOG_LEVEL", "FATAL")
     from logs.abort import abort_requested, clear_abort, request_abort
     from logs.errors import LogError
 
@@ -168,7 +188,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)} if in_main else {}
     interrupted = False
     try:
-        rc = int(args._run(args))
+        with contextlib.nullcontext() if verbose else _quiet_opencv():
+            rc = int(args._run(args))
     except KeyboardInterrupt:
         rc, interrupted = 130, True
     except BrokenPipeError:  # `fieldroll evaluate LOG | head`: the reader left; nothing to say to it
