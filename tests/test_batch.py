@@ -184,6 +184,45 @@ def test_log_names_and_keys() -> None:
                 b.content_key("f" * 64, "c" * 64, "0.1.1")}) == 4
 
 
+def test_remap_is_part_of_the_content_key() -> None:
+    k = b.content_key("f" * 64, "c" * 64, "0.1.0")
+    assert b.content_key("f" * 64, "c" * 64, "0.1.0", ()) == k  # no remap: the key of a batch without --remap
+    one = b.content_key("f" * 64, "c" * 64, "0.1.0", ["/imu0:=/imu/data_raw"])
+    two = b.content_key("f" * 64, "c" * 64, "0.1.0", ["/imu0:=/imu/data_raw", "/cam:=/camera/image_raw"])
+    assert len({k, one, two, b.content_key("f" * 64, "c" * 64, "0.1.0", ["/imu1:=/imu/data_raw"])}) == 4
+    assert b.content_key("f" * 64, "c" * 64, "0.1.0", ["/cam:=/camera/image_raw", "/imu0:=/imu/data_raw"]) == two
+
+
+def test_remap_reaches_every_replay_and_a_changed_remap_redoes_the_log(season: dict, tmp_path: Path) -> None:
+    """``--remap`` as ``fieldroll replay --remap``: the replayed log holds the input under the new name (here the
+    odometry, so the replay runs without it); a rerun with another remap, or none, replays again."""
+    from logs.reader import topic_summary
+
+    src = str(season["logs"][0])
+    out = tmp_path / "out"
+    first = b.run_batch([src], str(out), remap=["/odom:=/wheel/odom"], show_progress=False)
+    assert first["run"]["n_done"] == 1 and first["remap"] == ["/odom:=/wheel/odom"]
+    topics = topic_summary(out / "logs" / b.log_name(src) / b.REPLAYED)
+    assert "/wheel/odom" in topics and "/odom" not in topics
+    assert b.run_batch([src], str(out), remap=["/odom:=/wheel/odom"], show_progress=False)["run"]["n_skipped"] == 1
+    assert b.run_batch([src], str(out), show_progress=False)["run"]["n_done"] == 1  # remap dropped: redone
+    assert "/odom" in topic_summary(out / "logs" / b.log_name(src) / b.REPLAYED)
+    assert b.run_batch([src], str(out), show_progress=False)["run"]["n_skipped"] == 1
+
+
+def test_cli_remap_is_checked_as_replay_checks_it(season: dict, tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    from tools.cli import main
+
+    for bad, words in ((["/imu0"], "OLD:=NEW"), (["/a:=/imu/data_raw", "/b:=/imu/data_raw"], "two remaps onto")):
+        argv = ["batch", str(season["logs"][0]), "-o", str(tmp_path / "o")]
+        with pytest.raises(SystemExit) as stop:  # argparse's usage error, as replay's
+            main(argv + [a for item in bad for a in ("--remap", item)])
+        assert stop.value.code == 2
+        assert words in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
 def test_config_digest_is_of_the_resolved_configuration(tmp_path: Path) -> None:
     a, c = tmp_path / "a.toml", tmp_path / "c.toml"
     a.write_text("output_hz = 50.0\n")  # the default, written out

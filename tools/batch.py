@@ -19,9 +19,10 @@ Output folder::
     DIR/batch.html, DIR/batch_errors.png    the aggregated report and the pooled error histograms
 
 Every file is written to a temporary name and renamed. A log is "complete and up to date" when its manifest
-exists, its content key equals sha256(input bytes, resolved configuration, fieldroll version) and the files it
-lists are present with the recorded sizes; such logs are skipped on a rerun (``--force`` redoes them). A log
-that fails is reported with a one-line reason and is retried on the next run; the batch always completes.
+exists, its content key equals sha256(input bytes, resolved configuration, ``--remap`` items, fieldroll version)
+and the files it lists are present with the recorded sizes; such logs are skipped on a rerun (``--force`` redoes
+them). A log that fails is reported with a one-line reason and is retried on the next run; the batch always
+completes.
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ class LogJob:
     config_toml : text of the ``--config`` file ('' = the defaults); shipped to the worker (no shared file needed).
     config_path : where that text came from (for error messages only).
     config_digest : sha256 of the resolved configuration (part of the content key).
+    remap : the ``--remap OLD:=NEW`` items passed to the replay (part of the content key).
     version : fieldroll version (part of the content key).
     force : redo the log even when its outputs are complete and up to date.
     pages : also write the per-log HTML page (``tools.report.write_report``).
@@ -84,6 +86,7 @@ class LogJob:
     config_toml: str = ""
     config_path: str = ""
     config_digest: str = ""
+    remap: tuple[str, ...] = ()
     version: str = ""
     force: bool = False
     pages: bool = False
@@ -136,9 +139,11 @@ def _sha256_file(path: str) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
-def content_key(file_sha256: str, config_digest: str, version: str) -> str:
-    """The key that decides "up to date": sha256 over the input's sha256, the resolved configuration, the version."""
-    return hashlib.sha256(f"fieldroll-batch\n{file_sha256}\n{config_digest}\n{version}\n".encode()).hexdigest()
+def content_key(file_sha256: str, config_digest: str, version: str, remap: Iterable[str] = ()) -> str:
+    """The key that decides "up to date": sha256 over the input's sha256, the resolved configuration, the version
+    and the ``--remap`` items (in any order: remaps do not chain; none gives the key of a batch without them)."""
+    remaps = "".join(f"remap {item}\n" for item in sorted(remap))
+    return hashlib.sha256(f"fieldroll-batch\n{file_sha256}\n{config_digest}\n{version}\n{remaps}".encode()).hexdigest()
 
 
 def log_name(input_path: str) -> str:
@@ -228,13 +233,14 @@ def _load_complete(job: LogJob, key: str) -> LogResult | None:
 
 def _replay(job: LogJob, out_path: str) -> list[str]:
     """``tools.replay.replay`` of the job's input with its configuration; returns replay's warnings."""
+    from logs.reader import parse_remap
     from tools.config_io import loads_config
     from tools.replay import ReplayConfig, replay
 
     cfg = ReplayConfig()
     if job.config_toml:
         cfg = loads_config(job.config_toml, ReplayConfig, src=job.config_path or "<config>")
-    summary = replay(job.input_path, out_path, cfg, force=True, show_progress=False)
+    summary = replay(job.input_path, out_path, cfg, remap=parse_remap(job.remap), force=True, show_progress=False)
     return [str(w) for w in summary.get("warnings", [])]
 
 
@@ -279,7 +285,7 @@ def process_log(job: LogJob) -> LogResult:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             size = os.path.getsize(job.input_path)
-            key = content_key(_sha256_file(job.input_path), job.config_digest, job.version)
+            key = content_key(_sha256_file(job.input_path), job.config_digest, job.version, job.remap)
             timing["hash"] = time.perf_counter() - t0
             if not job.force:
                 stored = _load_complete(job, key)
@@ -480,25 +486,27 @@ def dask_client(scheduler: str, workers: int | None) -> Any:
 
 
 def make_jobs(paths: Sequence[str], out_dir: str, *, config_path: str | None = None, force: bool = False,
-              pages: bool = False, cv_threads: int = 0) -> list[LogJob]:
+              pages: bool = False, cv_threads: int = 0, remap: Sequence[str] = ()) -> list[LogJob]:
     from tools import build_id
 
     text, digest = resolve_config(config_path)
     logs_dir = os.path.join(os.path.abspath(out_dir), "logs")
     return [LogJob(p, log_name(p), os.path.join(logs_dir, log_name(p)), config_toml=text,
-                   config_path=config_path or "", config_digest=digest, version=build_id(), force=force, pages=pages,
-                   cv_threads=cv_threads)
+                   config_path=config_path or "", config_digest=digest, remap=tuple(remap), version=build_id(),
+                   force=force, pages=pages, cv_threads=cv_threads)
             for p in paths]
 
 
 def run_batch(inputs: Sequence[str], out_dir: str, *, scheduler: str | None = None, workers: int | None = None,
               config_path: str | None = None, force: bool = False, pages: bool = False,
-              show_progress: bool = True, write_outputs: bool = True) -> dict[str, Any]:
+              show_progress: bool = True, write_outputs: bool = True, remap: Sequence[str] = ()) -> dict[str, Any]:
     """Run the whole batch and write ``batch.json``/``batch.html``; return the ``batch.json`` content.
 
     ``scheduler``: ``None`` in-process (Dask not imported), ``"local"`` a LocalCluster of ``workers`` processes,
-    otherwise the address of a running Dask scheduler (``workers``: wait for that many).
+    otherwise the address of a running Dask scheduler (``workers``: wait for that many). ``remap``: ``--remap
+    OLD:=NEW`` items, passed to every replay (validated as ``fieldroll replay`` does).
     """
+    from logs.reader import parse_remap
     from tools import build_id
 
     t_start = time.perf_counter()
@@ -506,12 +514,13 @@ def run_batch(inputs: Sequence[str], out_dir: str, *, scheduler: str | None = No
         from logs.errors import LogWriteError
 
         raise LogWriteError("exists and is not a folder (the batch output is a folder)", path=out_dir)
+    parse_remap(remap)  # a malformed item is an error before anything is written
     os.makedirs(out_dir, exist_ok=True)
     paths = discover(inputs, out_dir)
     if not paths:
         raise ValueError(f"no .mcap logs found in {', '.join(inputs)}")
     jobs = make_jobs(paths, out_dir, config_path=config_path, force=force, pages=pages,
-                     cv_threads=0 if scheduler is None else 1)
+                     cv_threads=0 if scheduler is None else 1, remap=remap)
     t_prepared = time.perf_counter()
     startup_s = 0.0
     if scheduler is None:
@@ -536,6 +545,7 @@ def run_batch(inputs: Sequence[str], out_dir: str, *, scheduler: str | None = No
     doc: dict[str, Any] = {
         "version": build_id(),
         "config_digest": jobs[0].config_digest,
+        "remap": list(jobs[0].remap),
         "results": aggregate(results),
         "run": {
             "scheduler": scheduler or "in-process", "workers": n_workers, "pages": pages,
@@ -677,6 +687,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="LocalCluster worker processes (default: CPU count); with an address, wait for N workers")
     p.add_argument("--config", metavar="FILE.toml", default=None, help="configuration passed to every replay")
+    from tools.common import add_remap_option
+
+    add_remap_option(p)  # as fieldroll replay's (same syntax and checks); passed to every replay
     p.add_argument("--pages", action="store_true", help="also write a per-log HTML page (fieldroll report)")
     p.add_argument("--force", action="store_true", help="redo every log even when its outputs are up to date")
     p.add_argument("--json", action="store_true", help="print a JSON summary of the batch")
@@ -691,7 +704,7 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.scheduler is None:
         raise UsageError("--workers needs --scheduler local or an address")
     doc = run_batch(args.inputs, args.out, scheduler=args.scheduler, workers=args.workers, config_path=args.config,
-                    force=args.force, pages=args.pages, show_progress=not args.json)
+                    force=args.force, pages=args.pages, show_progress=not args.json, remap=args.remap)
     res, rn = doc["results"], doc["run"]
     if args.json:
         print_json({"out": args.out, "files": doc["files"], "n_logs": res["n_logs"], "n_done": rn["n_done"],
