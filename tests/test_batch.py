@@ -223,6 +223,50 @@ def test_cli_remap_is_checked_as_replay_checks_it(season: dict, tmp_path: Path,
     assert not (tmp_path / "o").exists()
 
 
+REAL_IMU = DATA / "mcap_samples" / "converted_real_imu"  # real ROS bags: IMU only, no level-ruler truth
+
+
+def test_cli_a_real_bag_without_truth_is_replayed_and_not_a_failure(tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """The reviewer's ardrone bag: without --remap it fails with the hint to use it; with it the log is replayed,
+    has no truth to evaluate against and is reported as "replayed, no truth": not a failure (exit 0), not in the
+    pooled statistics, in batch.json and in the HTML."""
+    from logs.reader import topic_summary
+    from tools.cli import main
+
+    log = (REAL_IMU / "ardrone_imu" / "ardrone_imu.mcap").resolve()  # batch names inputs by their real path
+    assert main(["batch", str(log), "-o", str(tmp_path / "plain")]) == 1
+    assert "failed" in capsys.readouterr().out and "use --remap /ardrone/imu:=/imu/data_raw" in json.loads(
+        (tmp_path / "plain" / "batch.json").read_text())["results"]["failures"][0]["reason"]
+    out = tmp_path / "o"
+    assert main(["batch", str(log), "-o", str(out), "--remap", "/ardrone/imu:=/imu/data_raw"]) == 0
+    text = capsys.readouterr().out
+    assert f"replayed, no truth: {log}" in text and "failed:" not in text
+    res = json.loads((out / "batch.json").read_text())["results"]
+    assert (res["n_logs"], res["n_ok"], res["n_no_truth"], res["n_failed"]) == (1, 0, 1, 0)
+    assert res["failures"] == [] and res["estimators"] == {}  # nothing pooled
+    (lg,) = res["logs"]
+    assert lg["status"] == b.LOG_NO_TRUTH == "replayed, no truth" and lg["ok"] is True
+    assert res["no_truth"] == [{"input": str(log), "name": lg["name"], "reason": lg["reason"]}]
+    assert "/truth/inclinometer" in lg["reason"]
+    assert topic_summary(out / "logs" / lg["name"] / b.REPLAYED)["/fieldroll/fused/rpy"][1] > 0  # estimates
+    page = (out / "batch.html").read_text()
+    assert "0 evaluated, 1 replayed without truth, 0 failed" in page and "<td>replayed, no truth" in page
+
+
+def test_a_log_without_truth_stays_up_to_date_with_pages(tmp_path: Path) -> None:
+    """A rerun skips it like an evaluated log (same status); --pages writes no page for it (nothing to evaluate)
+    and does not make it incomplete."""
+    log = str((REAL_IMU / "sparkfun_razor" / "sparkfun_razor.mcap").resolve())
+    out = tmp_path / "out"
+    first = b.run_batch([log], str(out), pages=True, show_progress=False)
+    assert first["run"]["n_done"] == 1 and first["results"]["n_no_truth"] == 1 and first["results"]["n_failed"] == 0
+    assert sorted(p.name for p in (out / "logs" / b.log_name(log)).iterdir()) == [b.REPLAYED, b.MANIFEST]
+    again = b.run_batch([log], str(out), pages=True, show_progress=False)
+    assert again["run"]["n_skipped"] == 1 and again["results"] == first["results"]
+    assert "report/index.html" not in (out / "batch.html").read_text()  # no link to a page that is not there
+
+
 def test_config_digest_is_of_the_resolved_configuration(tmp_path: Path) -> None:
     a, c = tmp_path / "a.toml", tmp_path / "c.toml"
     a.write_text("output_hz = 50.0\n")  # the default, written out
@@ -282,3 +326,15 @@ def test_pages_are_part_of_complete(season: dict, tmp_path: Path) -> None:
     assert b.run_batch([src], str(out), pages=True, show_progress=False)["run"]["n_done"] == 1
     assert page.is_file()
     assert "report/index.html" in (out / "batch.html").read_text()
+
+
+def test_aggregate_keeps_logs_without_truth_out_of_the_statistics() -> None:
+    rs = [_result("/l/a.mcap", {"fused": [0.1, 0.3]}),
+          b.LogResult("/l/n.mcap", "n-0", b.STATUS_SKIPPED, reason="no truth", no_truth=True),
+          b.LogResult("/l/c.mcap", "c-0", b.STATUS_FAILED, reason="LogOpenError: bad magic")]
+    agg = b.aggregate(rs)
+    assert (agg["n_logs"], agg["n_ok"], agg["n_no_truth"], agg["n_failed"]) == (3, 1, 1, 1)
+    assert agg["estimators"]["fused"]["n_logs"] == 1 and agg["estimators"]["fused"]["n"] == 2
+    assert [lg["status"] for lg in agg["logs"]] == [b.LOG_EVALUATED, b.LOG_FAILED, b.LOG_NO_TRUTH]
+    assert agg["no_truth"] == [{"input": "/l/n.mcap", "name": "n-0", "reason": "no truth"}]
+    assert [f["input"] for f in agg["failures"]] == ["/l/c.mcap"]

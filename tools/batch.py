@@ -22,7 +22,8 @@ Every file is written to a temporary name and renamed. A log is "complete and up
 exists, its content key equals sha256(input bytes, resolved configuration, ``--remap`` items, fieldroll version)
 and the files it lists are present with the recorded sizes; such logs are skipped on a rerun (``--force`` redoes
 them). A log that fails is reported with a one-line reason and is retried on the next run; the batch always
-completes.
+completes. A log that replays but has no truth messages is "replayed, no truth": not a failure, not evaluated
+(no ``evaluate.json``, no page), out of the pooled statistics, and up to date on a rerun as an evaluated log.
 """
 
 from __future__ import annotations
@@ -43,6 +44,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from logs.contract import TOPIC_TRUTH
+from logs.errors import LogFormatError
+
 HELP = "replay and evaluate many logs (files or folders) in-process or on a Dask cluster, with one report"
 EXAMPLE = "fieldroll batch season/ -o batch_out --scheduler local --workers 2"
 
@@ -59,6 +63,8 @@ REPORT_DIR = "report"
 # evaluate_log keys copied into the compared part of batch.json (never its "log" path, never timings)
 EVALUATE_KEYS = ("truth_topic", "n_truth", "estimators", "floor")
 STATUS_DONE, STATUS_SKIPPED, STATUS_FAILED = "done", "skipped", "failed"
+# what became of a log (``status`` of its entry in batch.json's results): the same however often it ran
+LOG_EVALUATED, LOG_NO_TRUTH, LOG_FAILED = "evaluated", "replayed, no truth", "failed"
 
 
 # -- value types -------------------------------------------------------------------------------------------
@@ -98,6 +104,8 @@ class LogResult:
     """What one task returns (and what the manifest stores).
 
     status : ``done`` (replayed now), ``skipped`` (outputs up to date) or ``failed`` (``reason`` says why).
+    no_truth : replayed, but the log has no truth messages: not evaluated (``evaluate`` None, no errors), not a
+        failure; ``reason`` says so.
     key : content key (sha256 hex of input bytes + resolved configuration + version); '' if not computed.
     evaluate : the ``evaluate_log`` dict of the replayed log (``None`` when failed).
     abs_errors_deg : per estimator, |roll error| at each truth point where it has an estimate (truth order), deg.
@@ -115,6 +123,7 @@ class LogResult:
     name: str
     status: str
     reason: str = ""
+    no_truth: bool = False
     key: str = ""
     evaluate: dict[str, Any] | None = None
     abs_errors_deg: dict[str, list[float]] = field(default_factory=dict)
@@ -222,7 +231,7 @@ def _load_complete(job: LogJob, key: str) -> LogResult | None:
         return None
     if stored.key != key or stored.status != STATUS_DONE:
         return None
-    if job.pages and not any(n.startswith(REPORT_DIR + "/") for n in stored.files):
+    if job.pages and not stored.no_truth and not any(n.startswith(REPORT_DIR + "/") for n in stored.files):
         return None
     for rel, size in stored.files.items():
         p = os.path.join(job.out_dir, rel)
@@ -300,11 +309,17 @@ def process_log(job: LogJob) -> LogResult:
             replay_warnings = _replay(job, replayed)
             t2 = time.perf_counter()
             timing["replay"] = t2 - t1
-            ev, abs_errors, worst = _evaluate(replayed)
+            try:
+                ev, abs_errors, worst = _evaluate(replayed)
+            except LogFormatError as e:
+                if not _has_no_truth(e, replayed):
+                    raise
+                ev, abs_errors, worst = None, {}, {}
             from tools.common import dumps_json
 
-            _atomic_write(os.path.join(job.out_dir, EVALUATE), dumps_json(ev) + "\n")
-            if job.pages:
+            if ev is not None:
+                _atomic_write(os.path.join(job.out_dir, EVALUATE), dumps_json(ev) + "\n")
+            if job.pages and ev is not None:
                 from tools.report import write_report
 
                 write_report([replayed], os.path.join(job.out_dir, REPORT_DIR), str(ev["truth_topic"]), force=True)
@@ -316,7 +331,9 @@ def process_log(job: LogJob) -> LogResult:
                 if rel != MANIFEST and ".tmp-" not in rel:
                     files[rel] = os.path.getsize(os.path.join(root, n))
         _finish(timing, t0)
-        result = LogResult(job.input_path, job.name, STATUS_DONE, key=key, evaluate=_json_safe(ev),
+        no_truth = f"topic {TOPIC_TRUTH}: no truth messages; replayed, not evaluated" if ev is None else ""
+        result = LogResult(job.input_path, job.name, STATUS_DONE, reason=no_truth, no_truth=bool(no_truth),
+                           key=key, evaluate=_json_safe(ev),
                            abs_errors_deg=abs_errors, worst_moments=_json_safe(worst),
                            files=dict(sorted(files.items())), timing_s=timing,
                            input_bytes=size, worker=_worker_id(),
@@ -331,6 +348,14 @@ def process_log(job: LogJob) -> LogResult:
         _finish(timing, t0)
         return LogResult(job.input_path, job.name, STATUS_FAILED, reason=_one_line(e), key=key,
                          warnings=_warning_lines(caught), timing_s=timing, input_bytes=size, worker=_worker_id())
+
+
+def _has_no_truth(e: LogFormatError, replayed: str) -> bool:
+    """Whether ``evaluate``'s error is only that the log has no messages on the truth topic (a log that was never
+    measured against the level ruler), not a bad truth topic (messages of another type, none finite)."""
+    from logs.reader import topic_summary
+
+    return e.topic == TOPIC_TRUTH and topic_summary(replayed).get(TOPIC_TRUTH, ("", 0))[1] == 0
 
 
 def _finish(timing: dict[str, float], t0: float) -> None:
@@ -376,11 +401,13 @@ def pooled_stats(errors_deg: Sequence[float]) -> dict[str, Any]:
 def aggregate(results: Sequence[LogResult]) -> dict[str, Any]:
     """The compared part of ``batch.json``: depends only on the results, never on timing or order of completion."""
     rs = sorted(results, key=lambda r: r.input_path)
-    ok = [r for r in rs if r.status != STATUS_FAILED]
+    ok = [r for r in rs if r.status != STATUS_FAILED and not r.no_truth]  # evaluated: pooled
+    no_truth = [r for r in rs if r.status != STATUS_FAILED and r.no_truth]
     logs = []
     for r in rs:
+        status = LOG_FAILED if r.status == STATUS_FAILED else LOG_NO_TRUTH if r.no_truth else LOG_EVALUATED
         entry: dict[str, Any] = {"input": r.input_path, "name": r.name, "ok": r.status != STATUS_FAILED,
-                                 "reason": r.reason, "warnings": list(r.warnings)}
+                                 "status": status, "reason": r.reason, "warnings": list(r.warnings)}
         if r.evaluate is not None:
             entry.update({k: r.evaluate[k] for k in EVALUATE_KEYS if k in r.evaluate})
         logs.append(entry)
@@ -410,10 +437,11 @@ def aggregate(results: Sequence[LogResult]) -> dict[str, Any]:
         moments.sort(key=lambda m: (-m["abs_error_deg"], m["input"], m["t_s"]))
         worst_moments[e] = moments[:N_WORST_MOMENTS]
     return {
-        "n_logs": len(rs), "n_ok": len(ok), "n_failed": len(rs) - len(ok),
+        "n_logs": len(rs), "n_ok": len(ok), "n_no_truth": len(no_truth), "n_failed": len(rs) - len(ok) - len(no_truth),
         "estimators": pooled, "worst_logs": worst_logs, "worst_moments": worst_moments,
         "failures": [{"input": r.input_path, "name": r.name, "reason": r.reason} for r in rs
                      if r.status == STATUS_FAILED],
+        "no_truth": [{"input": r.input_path, "name": r.name, "reason": r.reason} for r in no_truth],
         "logs": logs,
     }
 
@@ -612,7 +640,8 @@ def render_html(doc: dict[str, Any], png: bytes | None) -> str:
     parts = [
         f"<!doctype html><html><head><meta charset='utf-8'><title>fieldroll batch</title><style>{_CSS}</style>"
         f"</head><body><h1>fieldroll batch report</h1><p>fieldroll {esc(doc['version'])}: {res['n_logs']} logs, "
-        f"{res['n_ok']} evaluated, {res['n_failed']} failed ({run['n_done']} replayed now, {run['n_skipped']} "
+        f"{res['n_ok']} evaluated, {res['n_no_truth']} replayed without truth, {res['n_failed']} failed "
+        f"({run['n_done']} replayed now, {run['n_skipped']} "
         f"up to date; {esc(run['scheduler'])}, {run['workers']} worker(s)). Errors are absolute roll errors against "
         "the level-ruler truth at its stamps, in degrees; the paper's field test: mean 0.61, max 0.97 "
         "(vision only).</p>",
@@ -625,6 +654,12 @@ def render_html(doc: dict[str, Any], png: bytes | None) -> str:
     if res["failures"]:
         parts.append("<h2>Failures</h2><table><tr><th>log</th><th>reason</th></tr>" + "".join(
             f"<tr><td>{esc(f['input'])}</td><td>{esc(f['reason'])}</td></tr>" for f in res["failures"]) + "</table>")
+    if res["no_truth"]:
+        parts.append("<h2>Replayed, no truth</h2><p>Replayed (estimates in the log's <code>replayed.mcap</code>), "
+                     "but without truth messages to evaluate against: not failures, not in the statistics.</p>"
+                     "<table><tr><th>log</th><th>reason</th></tr>" + "".join(
+                         f"<tr><td>{_link(n['name'], n['input'], False)}</td><td>{esc(n['reason'])}</td></tr>"
+                         for n in res["no_truth"]) + "</table>")
     for e, worst in res["worst_logs"].items():
         parts.append(f"<h2>Worst logs: {esc(e)}</h2><table><tr><th>log</th><th>points</th><th>mean</th><th>max</th>"
                      "</tr>" + "".join(
@@ -643,11 +678,12 @@ def render_html(doc: dict[str, Any], png: bytes | None) -> str:
         est = lg.get("estimators") or {}
         cells = "".join(f"<td>{_f((est.get(e) or {}).get('mean_abs_deg'))}</td>"
                         f"<td>{_f((est.get(e) or {}).get('max_abs_deg'))}</td>" for e in res["estimators"])
-        status = "ok" if lg["ok"] else esc(lg["reason"])
+        no_truth = lg.get("status") == LOG_NO_TRUTH
+        status = LOG_NO_TRUTH if no_truth else "ok" if lg["ok"] else esc(lg["reason"])
         if lg["warnings"]:
             status += "<br><small>" + esc("; ".join(lg["warnings"])) + "</small>"
-        parts.append(f"<tr><td>{_link(lg['name'], lg['input'], pages)}</td><td>{lg.get('n_truth', '-')}</td>{cells}"
-                     f"<td>{status}</td></tr>")
+        parts.append(f"<tr><td>{_link(lg['name'], lg['input'], pages and not no_truth)}</td>"
+                     f"<td>{lg.get('n_truth', '-')}</td>{cells}<td>{status}</td></tr>")
     parts.append("</table></body></html>")
     return "".join(parts)
 
@@ -709,16 +745,20 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_json({"out": args.out, "files": doc["files"], "n_logs": res["n_logs"], "n_done": rn["n_done"],
                     "n_skipped": rn["n_skipped"], "n_failed": rn["n_failed"], "failures": res["failures"],
+                    "n_no_truth": res["n_no_truth"], "no_truth": res["no_truth"],
                     "estimators": {e: {k: s.get(k) for k in ("n_logs", "n", "mean_abs_deg", "max_abs_deg",
                                                              "min_abs_deg")} for e, s in res["estimators"].items()},
                     "scheduler": rn["scheduler"], "workers": rn["workers"], "total_s": rn["total_s"]})
     else:
         print(f"{res['n_logs']} logs: {rn['n_done']} replayed, {rn['n_skipped']} up to date, {rn['n_failed']} failed "
-              f"({rn['scheduler']}, {rn['workers']} worker(s), {rn['total_s']:.1f} s)")
+              f"({rn['scheduler']}, {rn['workers']} worker(s), {rn['total_s']:.1f} s)"
+              + (f"; {res['n_no_truth']} without truth (not evaluated)" if res["n_no_truth"] else ""))
         print(f"  {'estimator':10s} {'logs':>5s} {'points':>7s} {'mean':>6s} {'max':>6s} {'min':>6s}  (abs error, deg)")
         for e, s in res["estimators"].items():
             print(f"  {e:10s} {s['n_logs']:5d} {s['n']:7d} {_f(s['mean_abs_deg']):>6s} {_f(s['max_abs_deg']):>6s} "
                   f"{_f(s['min_abs_deg']):>6s}")
+        for n in res["no_truth"]:
+            print(f"  {LOG_NO_TRUTH}: {n['input']}")
         for f in res["failures"]:
             print(f"  failed: {f['input']}: {f['reason']}")
         print(f"report: {doc['files']['html']}")
