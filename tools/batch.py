@@ -106,8 +106,9 @@ class LogResult:
     status : ``done`` (replayed now), ``skipped`` (outputs up to date) or ``failed`` (``reason`` says why).
     no_truth : replayed, but the log has no truth messages: not evaluated (``evaluate`` None, no errors), not a
         failure; ``reason`` says so.
-    key : content key (sha256 hex of input bytes + resolved configuration + version); '' if not computed.
-    evaluate : the ``evaluate_log`` dict of the replayed log (``None`` when failed).
+    key : content key (sha256 hex of input bytes + resolved configuration + remaps + version); '' if not
+        computed.
+    evaluate : the ``evaluate_log`` dict of the replayed log (``None`` when failed or without truth).
     abs_errors_deg : per estimator, |roll error| at each truth point where it has an estimate (truth order), deg.
     worst_moments : per estimator, this log's ``N_WORST_MOMENTS`` largest errors, largest first: ``t_ns`` (stamp),
         ``t_s`` (since the first truth reading), ``actual_deg``, ``measured_deg``, ``abs_error_deg``.
