@@ -19,9 +19,11 @@ Output folder::
     DIR/batch.html, DIR/batch_errors.png    the aggregated report and the pooled error histograms
 
 Every file is written to a temporary name and renamed. A log is "complete and up to date" when its manifest
-exists, its content key equals sha256(input bytes, resolved configuration, fieldroll version) and the files it
-lists are present with the recorded sizes; such logs are skipped on a rerun (``--force`` redoes them). A log
-that fails is reported with a one-line reason and is retried on the next run; the batch always completes.
+exists, its content key equals sha256(input bytes, resolved configuration, ``--remap`` items, fieldroll version)
+and the files it lists are present with the recorded sizes; such logs are skipped on a rerun (``--force`` redoes
+them). A log that fails is reported with a one-line reason and is retried on the next run; the batch always
+completes. A log that replays but has no truth messages is "replayed, no truth": not a failure, not evaluated
+(no ``evaluate.json``, no page), out of the pooled statistics, and up to date on a rerun as an evaluated log.
 """
 
 from __future__ import annotations
@@ -42,6 +44,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from logs.contract import TOPIC_TRUTH
+from logs.errors import LogFormatError
+
 HELP = "replay and evaluate many logs (files or folders) in-process or on a Dask cluster, with one report"
 EXAMPLE = "fieldroll batch season/ -o batch_out --scheduler local --workers 2"
 
@@ -58,6 +63,8 @@ REPORT_DIR = "report"
 # evaluate_log keys copied into the compared part of batch.json (never its "log" path, never timings)
 EVALUATE_KEYS = ("truth_topic", "n_truth", "estimators", "floor")
 STATUS_DONE, STATUS_SKIPPED, STATUS_FAILED = "done", "skipped", "failed"
+# what became of a log (``status`` of its entry in batch.json's results): the same however often it ran
+LOG_EVALUATED, LOG_NO_TRUTH, LOG_FAILED = "evaluated", "replayed, no truth", "failed"
 
 
 # -- value types -------------------------------------------------------------------------------------------
@@ -71,6 +78,7 @@ class LogJob:
     config_toml : text of the ``--config`` file ('' = the defaults); shipped to the worker (no shared file needed).
     config_path : where that text came from (for error messages only).
     config_digest : sha256 of the resolved configuration (part of the content key).
+    remap : the ``--remap OLD:=NEW`` items passed to the replay (part of the content key).
     version : fieldroll version (part of the content key).
     force : redo the log even when its outputs are complete and up to date.
     pages : also write the per-log HTML page (``tools.report.write_report``).
@@ -84,6 +92,7 @@ class LogJob:
     config_toml: str = ""
     config_path: str = ""
     config_digest: str = ""
+    remap: tuple[str, ...] = ()
     version: str = ""
     force: bool = False
     pages: bool = False
@@ -95,8 +104,11 @@ class LogResult:
     """What one task returns (and what the manifest stores).
 
     status : ``done`` (replayed now), ``skipped`` (outputs up to date) or ``failed`` (``reason`` says why).
-    key : content key (sha256 hex of input bytes + resolved configuration + version); '' if not computed.
-    evaluate : the ``evaluate_log`` dict of the replayed log (``None`` when failed).
+    no_truth : replayed, but the log has no truth messages: not evaluated (``evaluate`` None, no errors), not a
+        failure; ``reason`` says so.
+    key : content key (sha256 hex of input bytes + resolved configuration + remaps + version); '' if not
+        computed.
+    evaluate : the ``evaluate_log`` dict of the replayed log (``None`` when failed or without truth).
     abs_errors_deg : per estimator, |roll error| at each truth point where it has an estimate (truth order), deg.
     worst_moments : per estimator, this log's ``N_WORST_MOMENTS`` largest errors, largest first: ``t_ns`` (stamp),
         ``t_s`` (since the first truth reading), ``actual_deg``, ``measured_deg``, ``abs_error_deg``.
@@ -112,6 +124,7 @@ class LogResult:
     name: str
     status: str
     reason: str = ""
+    no_truth: bool = False
     key: str = ""
     evaluate: dict[str, Any] | None = None
     abs_errors_deg: dict[str, list[float]] = field(default_factory=dict)
@@ -136,9 +149,11 @@ def _sha256_file(path: str) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
-def content_key(file_sha256: str, config_digest: str, version: str) -> str:
-    """The key that decides "up to date": sha256 over the input's sha256, the resolved configuration, the version."""
-    return hashlib.sha256(f"fieldroll-batch\n{file_sha256}\n{config_digest}\n{version}\n".encode()).hexdigest()
+def content_key(file_sha256: str, config_digest: str, version: str, remap: Iterable[str] = ()) -> str:
+    """The key that decides "up to date": sha256 over the input's sha256, the resolved configuration, the version
+    and the ``--remap`` items (in any order: remaps do not chain; none gives the key of a batch without them)."""
+    remaps = "".join(f"remap {item}\n" for item in sorted(remap))
+    return hashlib.sha256(f"fieldroll-batch\n{file_sha256}\n{config_digest}\n{version}\n{remaps}".encode()).hexdigest()
 
 
 def log_name(input_path: str) -> str:
@@ -217,7 +232,7 @@ def _load_complete(job: LogJob, key: str) -> LogResult | None:
         return None
     if stored.key != key or stored.status != STATUS_DONE:
         return None
-    if job.pages and not any(n.startswith(REPORT_DIR + "/") for n in stored.files):
+    if job.pages and not stored.no_truth and not any(n.startswith(REPORT_DIR + "/") for n in stored.files):
         return None
     for rel, size in stored.files.items():
         p = os.path.join(job.out_dir, rel)
@@ -228,13 +243,14 @@ def _load_complete(job: LogJob, key: str) -> LogResult | None:
 
 def _replay(job: LogJob, out_path: str) -> list[str]:
     """``tools.replay.replay`` of the job's input with its configuration; returns replay's warnings."""
+    from logs.reader import parse_remap
     from tools.config_io import loads_config
     from tools.replay import ReplayConfig, replay
 
     cfg = ReplayConfig()
     if job.config_toml:
         cfg = loads_config(job.config_toml, ReplayConfig, src=job.config_path or "<config>")
-    summary = replay(job.input_path, out_path, cfg, force=True, show_progress=False)
+    summary = replay(job.input_path, out_path, cfg, remap=parse_remap(job.remap), force=True, show_progress=False)
     return [str(w) for w in summary.get("warnings", [])]
 
 
@@ -279,7 +295,7 @@ def process_log(job: LogJob) -> LogResult:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             size = os.path.getsize(job.input_path)
-            key = content_key(_sha256_file(job.input_path), job.config_digest, job.version)
+            key = content_key(_sha256_file(job.input_path), job.config_digest, job.version, job.remap)
             timing["hash"] = time.perf_counter() - t0
             if not job.force:
                 stored = _load_complete(job, key)
@@ -294,11 +310,17 @@ def process_log(job: LogJob) -> LogResult:
             replay_warnings = _replay(job, replayed)
             t2 = time.perf_counter()
             timing["replay"] = t2 - t1
-            ev, abs_errors, worst = _evaluate(replayed)
+            try:
+                ev, abs_errors, worst = _evaluate(replayed)
+            except LogFormatError as e:
+                if not _has_no_truth(e, replayed):
+                    raise
+                ev, abs_errors, worst = None, {}, {}
             from tools.common import dumps_json
 
-            _atomic_write(os.path.join(job.out_dir, EVALUATE), dumps_json(ev) + "\n")
-            if job.pages:
+            if ev is not None:
+                _atomic_write(os.path.join(job.out_dir, EVALUATE), dumps_json(ev) + "\n")
+            if job.pages and ev is not None:
                 from tools.report import write_report
 
                 write_report([replayed], os.path.join(job.out_dir, REPORT_DIR), str(ev["truth_topic"]), force=True)
@@ -310,7 +332,9 @@ def process_log(job: LogJob) -> LogResult:
                 if rel != MANIFEST and ".tmp-" not in rel:
                     files[rel] = os.path.getsize(os.path.join(root, n))
         _finish(timing, t0)
-        result = LogResult(job.input_path, job.name, STATUS_DONE, key=key, evaluate=_json_safe(ev),
+        no_truth = f"topic {TOPIC_TRUTH}: no truth messages; replayed, not evaluated" if ev is None else ""
+        result = LogResult(job.input_path, job.name, STATUS_DONE, reason=no_truth, no_truth=bool(no_truth),
+                           key=key, evaluate=_json_safe(ev),
                            abs_errors_deg=abs_errors, worst_moments=_json_safe(worst),
                            files=dict(sorted(files.items())), timing_s=timing,
                            input_bytes=size, worker=_worker_id(),
@@ -325,6 +349,14 @@ def process_log(job: LogJob) -> LogResult:
         _finish(timing, t0)
         return LogResult(job.input_path, job.name, STATUS_FAILED, reason=_one_line(e), key=key,
                          warnings=_warning_lines(caught), timing_s=timing, input_bytes=size, worker=_worker_id())
+
+
+def _has_no_truth(e: LogFormatError, replayed: str) -> bool:
+    """Whether ``evaluate``'s error is only that the log has no messages on the truth topic (a log that was never
+    measured against the level ruler), not a bad truth topic (messages of another type, none finite)."""
+    from logs.reader import topic_summary
+
+    return e.topic == TOPIC_TRUTH and topic_summary(replayed).get(TOPIC_TRUTH, ("", 0))[1] == 0
 
 
 def _finish(timing: dict[str, float], t0: float) -> None:
@@ -370,11 +402,13 @@ def pooled_stats(errors_deg: Sequence[float]) -> dict[str, Any]:
 def aggregate(results: Sequence[LogResult]) -> dict[str, Any]:
     """The compared part of ``batch.json``: depends only on the results, never on timing or order of completion."""
     rs = sorted(results, key=lambda r: r.input_path)
-    ok = [r for r in rs if r.status != STATUS_FAILED]
+    ok = [r for r in rs if r.status != STATUS_FAILED and not r.no_truth]  # evaluated: pooled
+    no_truth = [r for r in rs if r.status != STATUS_FAILED and r.no_truth]
     logs = []
     for r in rs:
+        status = LOG_FAILED if r.status == STATUS_FAILED else LOG_NO_TRUTH if r.no_truth else LOG_EVALUATED
         entry: dict[str, Any] = {"input": r.input_path, "name": r.name, "ok": r.status != STATUS_FAILED,
-                                 "reason": r.reason, "warnings": list(r.warnings)}
+                                 "status": status, "reason": r.reason, "warnings": list(r.warnings)}
         if r.evaluate is not None:
             entry.update({k: r.evaluate[k] for k in EVALUATE_KEYS if k in r.evaluate})
         logs.append(entry)
@@ -404,10 +438,11 @@ def aggregate(results: Sequence[LogResult]) -> dict[str, Any]:
         moments.sort(key=lambda m: (-m["abs_error_deg"], m["input"], m["t_s"]))
         worst_moments[e] = moments[:N_WORST_MOMENTS]
     return {
-        "n_logs": len(rs), "n_ok": len(ok), "n_failed": len(rs) - len(ok),
+        "n_logs": len(rs), "n_ok": len(ok), "n_no_truth": len(no_truth), "n_failed": len(rs) - len(ok) - len(no_truth),
         "estimators": pooled, "worst_logs": worst_logs, "worst_moments": worst_moments,
         "failures": [{"input": r.input_path, "name": r.name, "reason": r.reason} for r in rs
                      if r.status == STATUS_FAILED],
+        "no_truth": [{"input": r.input_path, "name": r.name, "reason": r.reason} for r in no_truth],
         "logs": logs,
     }
 
@@ -480,25 +515,27 @@ def dask_client(scheduler: str, workers: int | None) -> Any:
 
 
 def make_jobs(paths: Sequence[str], out_dir: str, *, config_path: str | None = None, force: bool = False,
-              pages: bool = False, cv_threads: int = 0) -> list[LogJob]:
+              pages: bool = False, cv_threads: int = 0, remap: Sequence[str] = ()) -> list[LogJob]:
     from tools import build_id
 
     text, digest = resolve_config(config_path)
     logs_dir = os.path.join(os.path.abspath(out_dir), "logs")
     return [LogJob(p, log_name(p), os.path.join(logs_dir, log_name(p)), config_toml=text,
-                   config_path=config_path or "", config_digest=digest, version=build_id(), force=force, pages=pages,
-                   cv_threads=cv_threads)
+                   config_path=config_path or "", config_digest=digest, remap=tuple(remap), version=build_id(),
+                   force=force, pages=pages, cv_threads=cv_threads)
             for p in paths]
 
 
 def run_batch(inputs: Sequence[str], out_dir: str, *, scheduler: str | None = None, workers: int | None = None,
               config_path: str | None = None, force: bool = False, pages: bool = False,
-              show_progress: bool = True, write_outputs: bool = True) -> dict[str, Any]:
+              show_progress: bool = True, write_outputs: bool = True, remap: Sequence[str] = ()) -> dict[str, Any]:
     """Run the whole batch and write ``batch.json``/``batch.html``; return the ``batch.json`` content.
 
     ``scheduler``: ``None`` in-process (Dask not imported), ``"local"`` a LocalCluster of ``workers`` processes,
-    otherwise the address of a running Dask scheduler (``workers``: wait for that many).
+    otherwise the address of a running Dask scheduler (``workers``: wait for that many). ``remap``: ``--remap
+    OLD:=NEW`` items, passed to every replay (validated as ``fieldroll replay`` does).
     """
+    from logs.reader import parse_remap
     from tools import build_id
 
     t_start = time.perf_counter()
@@ -506,12 +543,13 @@ def run_batch(inputs: Sequence[str], out_dir: str, *, scheduler: str | None = No
         from logs.errors import LogWriteError
 
         raise LogWriteError("exists and is not a folder (the batch output is a folder)", path=out_dir)
+    parse_remap(remap)  # a malformed item is an error before anything is written
     os.makedirs(out_dir, exist_ok=True)
     paths = discover(inputs, out_dir)
     if not paths:
         raise ValueError(f"no .mcap logs found in {', '.join(inputs)}")
     jobs = make_jobs(paths, out_dir, config_path=config_path, force=force, pages=pages,
-                     cv_threads=0 if scheduler is None else 1)
+                     cv_threads=0 if scheduler is None else 1, remap=remap)
     t_prepared = time.perf_counter()
     startup_s = 0.0
     if scheduler is None:
@@ -536,6 +574,7 @@ def run_batch(inputs: Sequence[str], out_dir: str, *, scheduler: str | None = No
     doc: dict[str, Any] = {
         "version": build_id(),
         "config_digest": jobs[0].config_digest,
+        "remap": list(jobs[0].remap),
         "results": aggregate(results),
         "run": {
             "scheduler": scheduler or "in-process", "workers": n_workers, "pages": pages,
@@ -602,7 +641,8 @@ def render_html(doc: dict[str, Any], png: bytes | None) -> str:
     parts = [
         f"<!doctype html><html><head><meta charset='utf-8'><title>fieldroll batch</title><style>{_CSS}</style>"
         f"</head><body><h1>fieldroll batch report</h1><p>fieldroll {esc(doc['version'])}: {res['n_logs']} logs, "
-        f"{res['n_ok']} evaluated, {res['n_failed']} failed ({run['n_done']} replayed now, {run['n_skipped']} "
+        f"{res['n_ok']} evaluated, {res['n_no_truth']} replayed without truth, {res['n_failed']} failed "
+        f"({run['n_done']} replayed now, {run['n_skipped']} "
         f"up to date; {esc(run['scheduler'])}, {run['workers']} worker(s)). Errors are absolute roll errors against "
         "the level-ruler truth at its stamps, in degrees; the paper's field test: mean 0.61, max 0.97 "
         "(vision only).</p>",
@@ -615,6 +655,12 @@ def render_html(doc: dict[str, Any], png: bytes | None) -> str:
     if res["failures"]:
         parts.append("<h2>Failures</h2><table><tr><th>log</th><th>reason</th></tr>" + "".join(
             f"<tr><td>{esc(f['input'])}</td><td>{esc(f['reason'])}</td></tr>" for f in res["failures"]) + "</table>")
+    if res["no_truth"]:
+        parts.append("<h2>Replayed, no truth</h2><p>Replayed (estimates in the log's <code>replayed.mcap</code>), "
+                     "but without truth messages to evaluate against: not failures, not in the statistics.</p>"
+                     "<table><tr><th>log</th><th>reason</th></tr>" + "".join(
+                         f"<tr><td>{_link(n['name'], n['input'], False)}</td><td>{esc(n['reason'])}</td></tr>"
+                         for n in res["no_truth"]) + "</table>")
     for e, worst in res["worst_logs"].items():
         parts.append(f"<h2>Worst logs: {esc(e)}</h2><table><tr><th>log</th><th>points</th><th>mean</th><th>max</th>"
                      "</tr>" + "".join(
@@ -633,11 +679,12 @@ def render_html(doc: dict[str, Any], png: bytes | None) -> str:
         est = lg.get("estimators") or {}
         cells = "".join(f"<td>{_f((est.get(e) or {}).get('mean_abs_deg'))}</td>"
                         f"<td>{_f((est.get(e) or {}).get('max_abs_deg'))}</td>" for e in res["estimators"])
-        status = "ok" if lg["ok"] else esc(lg["reason"])
+        no_truth = lg.get("status") == LOG_NO_TRUTH
+        status = LOG_NO_TRUTH if no_truth else "ok" if lg["ok"] else esc(lg["reason"])
         if lg["warnings"]:
             status += "<br><small>" + esc("; ".join(lg["warnings"])) + "</small>"
-        parts.append(f"<tr><td>{_link(lg['name'], lg['input'], pages)}</td><td>{lg.get('n_truth', '-')}</td>{cells}"
-                     f"<td>{status}</td></tr>")
+        parts.append(f"<tr><td>{_link(lg['name'], lg['input'], pages and not no_truth)}</td>"
+                     f"<td>{lg.get('n_truth', '-')}</td>{cells}<td>{status}</td></tr>")
     parts.append("</table></body></html>")
     return "".join(parts)
 
@@ -677,6 +724,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="LocalCluster worker processes (default: CPU count); with an address, wait for N workers")
     p.add_argument("--config", metavar="FILE.toml", default=None, help="configuration passed to every replay")
+    from tools.common import add_remap_option
+
+    add_remap_option(p)  # as fieldroll replay's (same syntax and checks); passed to every replay
     p.add_argument("--pages", action="store_true", help="also write a per-log HTML page (fieldroll report)")
     p.add_argument("--force", action="store_true", help="redo every log even when its outputs are up to date")
     p.add_argument("--json", action="store_true", help="print a JSON summary of the batch")
@@ -691,21 +741,25 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.scheduler is None:
         raise UsageError("--workers needs --scheduler local or an address")
     doc = run_batch(args.inputs, args.out, scheduler=args.scheduler, workers=args.workers, config_path=args.config,
-                    force=args.force, pages=args.pages, show_progress=not args.json)
+                    force=args.force, pages=args.pages, show_progress=not args.json, remap=args.remap)
     res, rn = doc["results"], doc["run"]
     if args.json:
         print_json({"out": args.out, "files": doc["files"], "n_logs": res["n_logs"], "n_done": rn["n_done"],
                     "n_skipped": rn["n_skipped"], "n_failed": rn["n_failed"], "failures": res["failures"],
+                    "n_no_truth": res["n_no_truth"], "no_truth": res["no_truth"],
                     "estimators": {e: {k: s.get(k) for k in ("n_logs", "n", "mean_abs_deg", "max_abs_deg",
                                                              "min_abs_deg")} for e, s in res["estimators"].items()},
                     "scheduler": rn["scheduler"], "workers": rn["workers"], "total_s": rn["total_s"]})
     else:
         print(f"{res['n_logs']} logs: {rn['n_done']} replayed, {rn['n_skipped']} up to date, {rn['n_failed']} failed "
-              f"({rn['scheduler']}, {rn['workers']} worker(s), {rn['total_s']:.1f} s)")
+              f"({rn['scheduler']}, {rn['workers']} worker(s), {rn['total_s']:.1f} s)"
+              + (f"; {res['n_no_truth']} without truth (not evaluated)" if res["n_no_truth"] else ""))
         print(f"  {'estimator':10s} {'logs':>5s} {'points':>7s} {'mean':>6s} {'max':>6s} {'min':>6s}  (abs error, deg)")
         for e, s in res["estimators"].items():
             print(f"  {e:10s} {s['n_logs']:5d} {s['n']:7d} {_f(s['mean_abs_deg']):>6s} {_f(s['max_abs_deg']):>6s} "
                   f"{_f(s['min_abs_deg']):>6s}")
+        for n in res["no_truth"]:
+            print(f"  {LOG_NO_TRUTH}: {n['input']}")
         for f in res["failures"]:
             print(f"  failed: {f['input']}: {f['reason']}")
         print(f"report: {doc['files']['html']}")
