@@ -197,6 +197,15 @@ def check_output_path(out_path: str | os.PathLike[str], *, force: bool,
         raise LogWriteError("output exists; pass --force to overwrite", path=p)
 
 
+def check_output_folder(out_path: str | os.PathLike[str]) -> None:
+    """Refuse an output whose folder does not exist (``LogWriteError``, one line), before any work: a typo in the
+    folder is not created, nor found only at the end. :class:`LogWriter` checks it; outputs that are not written by
+    one (a TOML, a report folder) call it beside :func:`check_output_path`."""
+    parent = os.path.dirname(os.path.abspath(out_path))
+    if not os.path.isdir(parent):
+        raise LogWriteError(f"output folder {parent} does not exist", path=os.fspath(out_path))
+
+
 class LogWriter:
     """Write an MCAP field log atomically.
 
@@ -224,9 +233,7 @@ class LogWriter:
             raise ValueError(f"compression {compression!r}: expected one of {sorted(kinds)}")
         self._compression = kinds[compression]
         check_output_path(self.path, force=force)
-        parent = os.path.dirname(os.path.abspath(self.path))
-        if not os.path.isdir(parent):
-            raise LogWriteError(f"output folder {parent} does not exist", path=self.path)
+        check_output_folder(self.path)
         self.tmp_path = f"{self.path}.tmp-{os.getpid()}"
         self._chunk_bytes = chunk_bytes
         self._flush_interval_ns = flush_interval_ns

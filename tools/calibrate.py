@@ -289,9 +289,9 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from logs.reader import parse_remap
-    from logs.writer import check_output_path
+    from logs.writer import check_output_folder, check_output_path
     from tools.cli import CliError
-    from tools.common import check_output_folder, print_json
+    from tools.common import print_json
     from tools.config_io import load_config, loads_config
     from tools.replay import ReplayConfig
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 from collections.abc import Iterable, Iterator
 from typing import Any, TypeVar
@@ -22,17 +21,6 @@ def progress(it: Iterable[T], *, total: int | None = None, desc: str = "", enabl
     from tqdm import tqdm
 
     yield from tqdm(it, total=total, desc=desc, unit=unit, leave=False, file=sys.stderr)
-
-
-def check_output_folder(out_path: str | os.PathLike[str]) -> None:
-    """Refuse an output whose folder does not exist (``LogWriteError``, one line, the words of
-    :class:`logs.writer.LogWriter`), before any work: a typo in the folder is not created, nor found only at the end.
-    Use it beside :func:`logs.writer.check_output_path` for outputs that are not written by a ``LogWriter``."""
-    parent = os.path.dirname(os.path.abspath(out_path))
-    if not os.path.isdir(parent):
-        from logs.errors import LogWriteError
-
-        raise LogWriteError(f"output folder {parent} does not exist", path=os.fspath(out_path))
 
 
 def add_remap_option(p: argparse.ArgumentParser) -> None:

@@ -335,7 +335,7 @@ def write_report(log_paths: list[str], out_dir: str, truth_topic: str = "/truth/
     logs stay), provided it holds only a report's files (``index.html``, ``report.json``, ``*.png``)."""
     import shutil
 
-    from tools.common import check_output_folder
+    from logs.writer import check_output_folder
 
     check_output_folder(out_dir)  # the report folder is created, its parent never (a typo would make a new tree)
     replace = _check_out_dir(out_dir, force)
