@@ -30,6 +30,9 @@ import numpy as np
 HELP = "write an HTML error-analysis report (figures + numbers) for replayed logs"
 EXAMPLE = "fieldroll report out/replayed.mcap -o out/report"
 
+TRUTH_MARKERS_MAX_HZ = 2.0
+"""Truth denser than this (motion capture) is drawn as a line, a level ruler's readings as markers."""
+
 ESTIMATORS = ("vision", "imu", "fused", "smoothed")
 COLORS = {"truth": "black", "vision": "tab:orange", "imu": "tab:green", "fused": "tab:blue", "smoothed": "tab:purple"}
 DIAG_TOPIC = "/fieldroll/diagnostics"
@@ -177,7 +180,12 @@ def figures(d: LogData) -> dict[str, bytes]:
         ax.fill_between(s.t_s, r - 3 * np.degrees(sig), r + 3 * np.degrees(sig), color=COLORS["fused"], alpha=0.15,
                         label="fused ±3σ")
     if d.truth is not None:
-        ax.plot(d.truth.t_s, np.degrees(d.truth.cols["x"]), "k+", ms=7, mew=1.5, label="truth (level ruler)")
+        tt = np.asarray(d.truth.t_s)
+        dense = len(tt) > 1 and (tt[-1] - tt[0]) > 0 and (len(tt) - 1) / (tt[-1] - tt[0]) > TRUTH_MARKERS_MAX_HZ
+        if dense:  # motion capture at 100+ Hz: markers would hide every estimate
+            ax.plot(tt, np.degrees(d.truth.cols["x"]), "k-", lw=0.8, alpha=0.8, label="truth")
+        else:
+            ax.plot(tt, np.degrees(d.truth.cols["x"]), "k+", ms=7, mew=1.5, label="truth (level ruler)")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("roll [deg]")
     ax.grid(alpha=0.3)
