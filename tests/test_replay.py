@@ -348,8 +348,10 @@ def test_documented_zero_and_inf_settings_still_load_and_replay(tmp_path: Path) 
 def test_config_round_trip_and_type_errors() -> None:
     cfg = ReplayConfig()
     assert loads_config(to_toml(cfg), ReplayConfig) == cfg
-    with pytest.raises(ValueError, match="expected a number"):
+    with pytest.raises(ValueError, match="expected a number, got \"fast\""):
         from_dict(ReplayConfig, {"output_hz": "fast"})
+    with pytest.raises(ValueError, match="expected an integer, got true$"):  # as the TOML spells it, not True
+        from_dict(ReplayConfig, {"tracker": {"max_failures_before_reset": True}})
     with pytest.raises(ValueError, match="expected true/false"):
         from_dict(ReplayConfig, {"estimator": {"accel": {"enabled": 1}}})
     c2 = loads_config("[[estimator.vibration.modes]]\nfreq_hz = 2.0\ndamping = 0.3\nsigma_rad = 0.002\n",

@@ -164,6 +164,8 @@ def test_opencv_warnings_stay_off_stderr_unless_verbose(opencv_warns: Any, capfd
     assert opencv_warns.getLogLevel() == opencv_warns.LOG_LEVEL_WARNING
     assert main(["register", str(GEOTIFF), str(GEOTIFF), "-v"]) == 0
     assert "TIFF_Warning" in capfd.readouterr().err
+    assert main(["-v", "register", str(GEOTIFF), str(GEOTIFF)]) == 0  # -v before the command works too
+    assert "TIFF_Warning" in capfd.readouterr().err
 
 
 def test_bench_registration_smoke(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:

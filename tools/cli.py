@@ -89,7 +89,9 @@ def _add(sub: argparse._SubParsersAction, name: str, mod: ModuleType) -> None:
         name, help=mod.HELP, description=mod.HELP + (f"\n\nexample:\n  {example}" if example else ""),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("-v", "--verbose", action="store_true", help="show tracebacks and warnings in full")
+    # SUPPRESS: not given here leaves the top-level -v (fieldroll -v CMD ...) as it is
+    p.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                   help="show tracebacks and warnings in full")
     mod.configure(p)
     p.set_defaults(_run=mod.run)
 
@@ -101,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="example:\n  fieldroll demo -o demo_out", formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"fieldroll {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="show tracebacks and warnings in full (also "
+                        "after the command)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module in COMMANDS:
         mod = _load(module)

@@ -53,21 +53,34 @@ def _coerce(value: Any, tp: Any, key: str, src: str) -> Any:
         return tuple(_coerce(v, a, f"{key}[{i}]", src) for i, (v, a) in enumerate(zip(value, args, strict=True)))
     if tp is bool:
         if not isinstance(value, bool):
-            raise ValueError(f"{src}: {key}: expected true/false, got {value!r}")
+            raise ValueError(f"{src}: {key}: expected true/false, got {_toml_repr(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{src}: {key}: expected an integer, got {value!r}")
+            raise ValueError(f"{src}: {key}: expected an integer, got {_toml_repr(value)}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{src}: {key}: expected a number, got {value!r}")
+            raise ValueError(f"{src}: {key}: expected a number, got {_toml_repr(value)}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
-            raise ValueError(f"{src}: {key}: expected a string, got {value!r}")
+            raise ValueError(f"{src}: {key}: expected a string, got {_toml_repr(value)}")
         return value
     return value
+
+
+def _toml_repr(value: object) -> str:
+    """A value as the TOML file spells it (``true``, ``"text"``, ``[1, 2]``), for error messages."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_repr(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "a table"
+    return repr(value)
 
 
 def from_dict(cls: type[T], data: dict[str, Any], *, src: str = "<config>", prefix: str = "") -> T:
