@@ -717,7 +717,8 @@ def write_outputs_files(doc: dict[str, Any], out_dir: str) -> dict[str, str]:
 # -- CLI ---------------------------------------------------------------------------------------------------
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="field logs (.mcap) or folders (searched recursively)")
-    p.add_argument("-o", "--out", required=True, metavar="DIR", help="output folder (created; reused by reruns)")
+    p.add_argument("-o", "--out", "--output", required=True, metavar="DIR",
+                   help="output folder (created; reused by reruns)")
     p.add_argument("--scheduler", metavar="ADDRESS|local", default=None,
                    help="run on Dask: 'local' starts a LocalCluster, an address (tcp://host:8786) connects to one; "
                         "default: in-process, no Dask")

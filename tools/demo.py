@@ -16,7 +16,8 @@ EXAMPLE = "fieldroll demo -o demo_out"
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-o", "--out", default="demo_out", metavar="DIR", help="output folder (default %(default)s)")
+    p.add_argument("-o", "--out", "--output", default="demo_out", metavar="DIR",
+                   help="output folder (default %(default)s)")
     p.add_argument("--duration-s", type=float, default=60.0, help="simulated duration, s (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="simulation seed (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")

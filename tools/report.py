@@ -43,7 +43,7 @@ HEALTH_WORDS = ("reject", "failed", "nonfinite", "out_of_range", "backwards", "g
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("logs", nargs="+", metavar="LOG.mcap", help="logs written by `fieldroll replay`")
-    p.add_argument("-o", "--out", required=True, metavar="DIR", help="output folder (created)")
+    p.add_argument("-o", "--out", "--output", required=True, metavar="DIR", help="output folder (created)")
     p.add_argument("--truth-topic", default="/truth/inclinometer", help="truth topic (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print a JSON summary of what was written")
     p.add_argument("--force", action="store_true", help="replace an existing report folder")
