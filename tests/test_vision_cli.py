@@ -83,6 +83,8 @@ def test_register_bad_inputs(pair: tuple[Path, Path, Path], capsys: pytest.Captu
     assert err == f"fieldroll: error: {tiny}: 1x1 px is too small to register (at least 16x16)"
     assert main(["register", str(pa), str(pb), "--camera-pitch-deg", "nan"]) == 2
     assert "--camera-pitch-deg nan: must be a finite angle" in capsys.readouterr().err
+    assert main(["register", str(pa), str(pb), "--camera-pitch-deg", "15"]) == 2  # without intrinsics: not ignored
+    assert "give --camera-info" in capsys.readouterr().err
     (tmp_path / "notimg.png").write_bytes(b"not an image")
     rc, out = _run(capsys, ["register", str(pa), str(tmp_path / "notimg.png"), "--json"])  # JSON either way
     assert rc == 1 and out["ok"] is False and "notimg.png: not a readable image" in out["reason"]

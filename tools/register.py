@@ -193,6 +193,8 @@ def run(args: argparse.Namespace) -> int:
     if args.camera_pitch_deg is not None and not (math.isfinite(args.camera_pitch_deg)
                                                   and -90.0 < args.camera_pitch_deg < 90.0):
         raise UsageError(f"--camera-pitch-deg {args.camera_pitch_deg}: must be a finite angle within (-90, 90)")
+    if args.camera_pitch_deg is not None and not args.camera_info:  # it was silently ignored
+        raise UsageError("--camera-pitch-deg: the mount needs intrinsics too; give --camera-info")
     if R_bo is None and args.camera_pitch_deg is not None:
         R_bo = rot_y(math.radians(args.camera_pitch_deg)) @ R_CAMBODY_FROM_OPTICAL
     try:
