@@ -190,6 +190,8 @@ def evaluate_log(path: str, *, truth_topic: str = c.TOPIC_TRUTH, remap: dict[str
         rows["instantaneous_roll_rad"] = r_i.tolist()
     if points:
         result["points"] = rows
+        # the text's time origin: the earliest stamp of the truth and estimate topics, as in fieldroll report
+        result["t0_ns"] = int(min(int(v[0][0]) for v in data.values() if len(v[0])))
     return result
 
 
@@ -209,7 +211,7 @@ def format_table(res: dict[str, Any], *, all_points: bool = False) -> str:
     if pts:
         hdr = f"{'#':>3} {'t_s':>8} {'ruler_deg':>9} " + " ".join(f"{n + '_deg':>12} {'err':>6}" for n in names)
         lines.append(hdr)
-        t0 = pts["t_ns"][0]
+        t0 = res.get("t0_ns", pts["t_ns"][0])
         for i, t in enumerate(pts["t_ns"]):
             tr = pts["truth_roll_rad"][i]
             cells = []
