@@ -147,6 +147,17 @@ def test_truncated_log_is_replayable_with_a_warning(clean, tmp_path, capsys, fra
     assert any(p["code"] == "truncated" for p in rep["problems"])
 
 
+def test_a_log_cut_before_its_first_chunk_says_so(data_dir, tmp_path, capsys):
+    """Nothing recoverable (the first 30 kB of a real recording, inside its first chunk): the headline reason is the
+    cut, not a missing IMU topic with a remap hint."""
+    src = next((data_dir / "mcap_samples").rglob("phidgets_imu_upside_down.mcap"))
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(src.read_bytes()[:30000])
+    rc, rep = _run_json(capsys, str(cut))
+    assert rc == 1 and rep["truncated"]
+    assert rep["reason"] == "/imu/data_raw: no message recovered: the file is cut before its first complete chunk"
+
+
 def test_corrupt_chunk_is_reported(clean, tmp_path):
     bad = tmp_path / "crc.mcap"
     F.corrupt_chunk(clean, bad, 3)

@@ -381,7 +381,9 @@ def diagnose(path: str, *, remap: dict[str, str] | None = None, config: DoctorCo
     by_topic = {r.topic: r for r in reports}
     imu = by_topic.get(topics_in.imu)
     reason = ""
-    if imu is None or imu.count == 0:
+    if (imu is None or imu.count == 0) and st.truncated and not all_topics:
+        reason = f"{topics_in.imu}: no message recovered: the file is cut before its first complete chunk"
+    elif imu is None or imu.count == 0:
         from logs.reader import remap_hint
 
         why = "undecodable" if topics_in.imu in st.undecodable else "missing"
