@@ -772,6 +772,7 @@ class Estimator:
         self._init_thz = 0.0  # integral of the z rate over the levelling, rad
         self._init_g0 = (0.0, 0.0, 0.0)  # rate of the first levelling sample, rad/s (the plain mean's lever arm)
         self._init_t0: int | None = None
+        self._init_u0: tuple[int, float] | None = None  # first odometry (t_ns, speed) within the levelling
         self._init_tg: list[tuple[int, float, float, float, float]] = []  # with vision: levelling samples (t_ns, body
         # rates, weight)
         # levelling frames (t_ns, delta roll, delta pitch, delta yaw from their keyframe, variance, keyframe id)
@@ -798,7 +799,8 @@ class Estimator:
         self._bridge_n = 0  # samples rejected since the last accepted one (see _bridge)
         self._acc_g_start = (0.0, 0.0, 0.0)
         self._g_step_end = (0.0, 0.0, 0.0)  # mean gyro rate of the last step (the lateral velocity's lever arm)
-        self._init_theta = [0.0] * 6  # integral of p, q; weighted sums of those integrals; their plain sums
+        self._init_theta = [0.0] * 8  # integral of p, q; weighted sums of those integrals; their plain sums; the
+        # weighted and plain sums of the r integral (_init_thz)
         self._acc_t_ns = 0
         # standstill test (_standstill_rate): windows (t_ns, unit mean force, mean rate or None), the last one tested
         self._hold: deque[tuple[int, float, float, float, tuple[float, float, float] | None]] = deque()
@@ -943,6 +945,8 @@ class Estimator:
         if abs(speed_m_s) <= MAX_SPEED_M_S:  # (False for NaN)
             self._odom_prev = self._odom
             self._odom = (int(t_ns), float(speed_m_s))
+            if self._initialising and self._init_t0 is not None and self._init_u0 is None:
+                self._init_u0 = self._odom  # the levelling's first speed (its mean longitudinal acceleration)
 
     def feed_roll(self, m: RollMeasurement) -> bool:
         """A vision measurement (any time after its capture). True when it was queued for fusion, or kept for the
@@ -1073,6 +1077,8 @@ class Estimator:
         th[3] += wt * th[1]
         th[4] += th[0]
         th[5] += th[1]
+        th[6] += wt * self._init_thz
+        th[7] += self._init_thz
         self._t_last_ns = t_ns
         self._raw_last = self._raw_in
         self._g_last = (gx, gy, gz)
@@ -1100,7 +1106,7 @@ class Estimator:
             f_mean = np.array(ws[:3]) / W
             alpha = (wa[0] / wa[3], wa[1] / wa[3], wa[2] / wa[3])
             omega = (wo[0] / wa[3], wo[1] / wa[3], wo[2] / wa[3])
-            move_r, move_p = th[0] - th[2] / W, th[1] - th[3] / W
+            move_r, move_p, move_y = th[0] - th[2] / W, th[1] - th[3] / W, self._init_thz - th[6] / W
         else:
             n = self._init_n
             f_mean = np.array(s) / n
@@ -1108,16 +1114,28 @@ class Estimator:
             Ti = 1.0 / T_s if T_s > 0.0 else 0.0
             alpha = ((g1[0] - g0[0]) * Ti, (g1[1] - g0[1]) * Ti, (g1[2] - g0[2]) * Ti)
             omega = (th[0] * Ti, th[1] * Ti, self._init_thz * Ti)
-            move_r, move_p = th[0] - th[4] / n, th[1] - th[5] / n
+            move_r, move_p, move_y = th[0] - th[4] / n, th[1] - th[5] / n, self._init_thz - th[7] / n
         if self._has_lever:
             # lever arm, as in the accelerometer windows: the weighted mean angular acceleration over the window is
             # the weighted sum of the rate changes over the weighted time (plain mean: the rate difference of its
             # ends over its length; the bias cancels either way); centripetal from the weighted mean rate (its bias
             # enters only times the rate: small on a vehicle)
             f_mean = f_mean - np.array(lever_arm_accel_m_s2(alpha, omega, self._lever))
+        od = self._odom
+        if od is not None and abs(t_ns - od[0]) <= self._odom_age_ns:
+            # a start while moving, as in the accelerometer windows: a_body = (du/dt, r u, -q u) with the window's mean
+            # rates and the speed change over the levelling (a start in a 25 deg/s headland turn at 2 m/s levelled
+            # 5.1 deg off without it, at a sigma of 0.58 deg)
+            u, u0 = od[1], self._init_u0
+            du = (u - u0[1]) / ((od[0] - u0[0]) * 1e-9) if u0 is not None and od[0] > u0[0] else 0.0
+            f_mean = f_mean - np.array((du, omega[2] * u, -omega[1] * u))
         roll0, pitch0 = roll_pitch_from_accel(f_mean)
         # the (weighted) mean specific force gives the mean attitude over the window; move it to the window's end
-        # with the gyro (small-angle: the weighted mean over samples of the rate integral from each sample to the end)
+        # with the gyro (small-angle: the weighted mean over samples of the rate integral from each sample to the end),
+        # body rates as Euler rates at the mean attitude: a turn while rolled puts r sin(roll) on the body y axis,
+        # which is no pitch change (a start in a 25 deg/s turn on a 2 deg slope levelled pitch 0.44 deg off)
+        sr, cr = math.sin(roll0), math.cos(roll0)
+        move_r, move_p = move_r + math.tan(pitch0) * (sr * move_p + cr * move_y), cr * move_p - sr * move_y
         lev = self._levelling_bias(roll0, pitch0, weighted) if self._init_vis else None
         if lev is None:
             roll0 += move_r

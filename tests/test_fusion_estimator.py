@@ -101,8 +101,9 @@ def test_shell_equals_pure_functions(window: str) -> None:
     w = np.sin(np.pi * (t[:n0] - t[0]) * 1e-9 / cfg.timing.init_s) ** 2 if window == "hann" else np.ones(n0)
     r0, p0 = roll_pitch_from_accel((w[:, None] * a[:n0]).sum(axis=0) / w.sum())
     th = np.cumsum(np.vstack([[0.0, 0.0, 0.0], g[1:n0] * 0.005]), axis=0)
-    r0 += th[-1, 0] - (w @ th[:, 0]) / w.sum()
-    p0 += th[-1, 1] - (w @ th[:, 1]) / w.sum()
+    mp, mq, mr = th[-1] - (w @ th) / w.sum()  # the body rates' move to the window's end, as Euler rates:
+    r0, p0 = (r0 + mp + math.tan(p0) * (math.sin(r0) * mq + math.cos(r0) * mr),
+              p0 + math.cos(r0) * mq - math.sin(r0) * mr)
     x, P = initial_state(r0, p0, cfg)
     assert outs[0].flags & FLAG_INITIALISING
     assert outs[0].roll_inst_rad == pytest.approx(r0, abs=SHELL_TOL)

@@ -190,3 +190,30 @@ def test_weighted_move_to_the_end() -> None:
     # weights on the second half only: mean time to the end 0.25 s
     half = (t >= 0.5).astype(float)
     assert move_to_end_rad(t, rate, 0.0, half) == pytest.approx(0.02 * 0.25, abs=1e-12)
+
+
+START_TOL_RAD = math.radians(0.01)  # noise-free: the levelling's own error
+
+
+@pytest.mark.parametrize("turn_deg_s, accel_m_s2", [(25.0, 0.0), (0.0, 1.0)])
+def test_a_start_while_moving_levels_with_the_odometry(turn_deg_s: float, accel_m_s2: float) -> None:
+    """A start (or restart) in a 25 deg/s headland turn at 2 m/s on a 2 deg side slope, or pulling away at 1 m/s^2:
+    with odometry the levelling subtracts the centripetal and longitudinal acceleration, as the accelerometer windows
+    do, and moves its mean attitude to its end with Euler rates (the turn's r sin(roll) on the body y axis is no
+    pitch change). A reviewer measured the first output 5.1 deg off in roll (at a sigma of 0.58 deg) in the turn,
+    and -6.0 deg in pitch pulling away."""
+    g, phi, r = 9.80665, math.radians(2.0), math.radians(turn_deg_s)
+    est = Estimator(EstimatorConfig())
+    first = None
+    for k in range(2 * 200):
+        t = k / 200
+        u = 2.0 + accel_m_s2 * t
+        gyro = (0.0, r * math.sin(phi), r * math.cos(phi))
+        acc = (accel_m_s2, u * r * math.cos(phi) + g * math.sin(phi), -u * r * math.sin(phi) + g * math.cos(phi))
+        if k % 10 == 0:
+            est.feed_odom(int(t * 1e9), u)
+        st = est.feed_imu(int(t * 1e9), gyro, acc)
+        if st is not None and first is None:
+            first = st
+    assert first is not None
+    assert abs(first.roll_rad - phi) < START_TOL_RAD and abs(first.pitch_rad) < START_TOL_RAD
