@@ -21,6 +21,7 @@ and ``MSG: pkg/msg/Type``); messages are ``cdr`` encoded.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 TOPIC_IMU = "/imu/data_raw"
@@ -168,6 +169,32 @@ _MAIN: dict[str, tuple[str, list[str]]] = {
     TYPE_FLOAT64: ("float64 data\n", []),
     TYPE_STRING: ("string data\n", []),
 }
+
+
+ACCEL_NORM_RANGE_M_S2 = (5.0, 15.0)
+"""The median |linear_acceleration| of an IMU log must lie in this range (gravity, 9.81 m/s^2, and a vehicle's own
+accelerations); outside it the accelerometer is not in m/s^2 (about 1: in g)."""
+GYRO_NORM_SUSPECT_RAD_S = 2.0
+"""A median |angular_velocity| above this (115 deg/s, no field machine) suggests deg/s instead of rad/s."""
+UNIT_CHECK_SAMPLES = 400
+"""The unit checks use the median over the first this many finite IMU samples (2 s at 200 Hz)."""
+
+
+def imu_units_problems(median_accel_m_s2: float, median_gyro_rad_s: float) -> tuple[str | None, str | None]:
+    """(error, warning) about the IMU's units from the median norms of its samples: the accelerometer must be in
+    m/s^2 (an error: every attitude would be wrong), a gyro far too fast for a field machine is likely deg/s (a
+    warning: a handheld or flying IMU may turn that fast). None where the units look right."""
+    lo, hi = ACCEL_NORM_RANGE_M_S2
+    err = None
+    if not lo <= median_accel_m_s2 <= hi:
+        guess = " (in g? multiply by 9.80665)" if 0.5 <= median_accel_m_s2 <= 2.0 else ""
+        err = (f"linear_acceleration: median norm {median_accel_m_s2:.3g} m/s^2, not gravity's 9.81: not in m/s^2"
+               f"{guess}; the contract is m/s^2")
+    warn = None
+    if median_gyro_rad_s > GYRO_NORM_SUSPECT_RAD_S:
+        warn = (f"angular_velocity: median norm {median_gyro_rad_s:.3g} rad/s ({math.degrees(median_gyro_rad_s):.0f} "
+                "deg/s): in deg/s? the contract is rad/s")
+    return err, warn
 
 
 def msgdef(type_name: str) -> str:

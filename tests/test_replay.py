@@ -618,6 +618,40 @@ def test_frames_without_camera_info_say_so(tmp_path: Path) -> None:
     assert "48 camera frames but no usable /camera/camera_info (the intrinsics): vision not run" in summary["warnings"]
 
 
+def test_an_accelerometer_in_g_is_an_error_and_a_gyro_in_deg_s_a_warning(tmp_path: Path) -> None:
+    """Some ROS drivers publish g or deg/s. An accelerometer in g made every attitude wrong (a reviewer's copy of a
+    simulated log: imu 54 deg mean) while doctor said replayable and replay printed counters only: now replay refuses
+    it in one line naming the topic, and doctor says why it is not replayable; a gyro far too fast for a vehicle
+    (median 115 deg/s and more) is warned about."""
+    from logs import contract as c
+    from logs.errors import LogFormatError
+    from logs.writer import LogWriter
+    from tools.doctor import diagnose
+
+    def log(name: str, gyro_scale: float, accel_scale: float) -> Path:
+        p = tmp_path / name
+        rng = np.random.default_rng(1)
+        with LogWriter(p) as w:
+            for k in range(3 * 200):
+                g = rng.normal(0.0, 0.05, 3) + np.array([0.0, 0.0, 0.5])  # turning at 0.5 rad/s (29 deg/s)
+                w.write_imu(c.TOPIC_IMU, 10**18 + k * 5_000_000, g * gyro_scale,
+                            np.array([0.0, 0.3, 9.80665]) * accel_scale)
+        return p
+
+    in_g = log("g.mcap", 1.0, 1.0 / 9.80665)
+    with pytest.raises(LogFormatError, match=r"topic /imu/data_raw.*median norm 1 m/s\^2.*in g\?"):
+        replay(str(in_g), str(tmp_path / "o.mcap"))
+    assert not (tmp_path / "o.mcap").exists()
+    rep = diagnose(str(in_g))
+    assert not rep.replayable and "in g?" in rep.reason
+    in_deg = log("d.mcap", math.degrees(1.0), 1.0)
+    summary = replay(str(in_deg), str(tmp_path / "d.out.mcap"))
+    assert any("angular_velocity: median norm" in w and "in deg/s?" in w for w in summary["warnings"])
+    assert "units" in {p.code for p in diagnose(str(in_deg)).problems}
+    fine = replay(str(log("ok.mcap", 1.0, 1.0)), str(tmp_path / "ok.out.mcap"))
+    assert not any("median norm" in w for w in fine["warnings"])
+
+
 def test_a_wrong_remap_gets_a_hint_naming_the_logs_own_topic(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     """A remap applies to the log's own names: after a wrong --remap /imu0:=/imu/data the hint names /imu0, not
     the renamed /imu/data (following that hint failed again)."""

@@ -392,6 +392,15 @@ def diagnose(path: str, *, remap: dict[str, str] | None = None, config: DoctorCo
         reason = f"{topics_in.imu}: only {imu.count} decodable IMU samples"
     elif imu.nonfinite > cfg.max_nonfinite_fraction * imu.count:
         reason = f"{topics_in.imu}: {imu.nonfinite} of {imu.count} IMU samples are NaN/Inf"
+    imu_acc = accs.get(topics_in.imu)
+    if not reason and imu_acc is not None and len(imu_acc.imu_values):
+        v = np.frombuffer(imu_acc.imu_values, dtype=float).reshape(-1, 6)[:c.UNIT_CHECK_SAMPLES]
+        unit_err, unit_warn = c.imu_units_problems(float(np.median(np.linalg.norm(v[:, 3:], axis=1))),
+                                                   float(np.median(np.linalg.norm(v[:, :3], axis=1))))
+        if unit_err:
+            reason = f"{topics_in.imu}: {unit_err}"
+        elif unit_warn:
+            problems.append(Problem("warning", "units", unit_warn, topics_in.imu))
     if reason:
         problems.insert(0, Problem("error", "imu", reason.split(": ", 1)[1], topics_in.imu))
     for topic, accepted in topics_in.types().items():  # a contract topic carrying another type (a wrong --remap)

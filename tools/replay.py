@@ -410,6 +410,23 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             t_out, _, r_out = heapq.heappop(heap)
             yield t_out, r_out
 
+    unit_norms: list[tuple[float, float]] | None = []  # squared norms of the first IMU samples (unit check), then None
+
+    def check_units(t_ns: int) -> None:
+        """The IMU's units from its first samples (``logs.contract.imu_units_problems``): an accelerometer not in
+        m/s^2 is an error (every attitude would be wrong: 54 deg mean in g), a gyro too fast for a vehicle a warning."""
+        nonlocal unit_norms
+        assert unit_norms is not None
+        if unit_norms:
+            a = np.sqrt(np.median([x[0] for x in unit_norms]))
+            g = np.sqrt(np.median([x[1] for x in unit_norms]))
+            err, warn = c.imu_units_problems(float(a), float(g))
+            if err:
+                raise LogFormatError(err, path=in_path, topic=tp.imu, t_ns=t_ns)
+            if warn:
+                warnings_.append(f"{tp.imu}: {warn}")
+        unit_norms = None
+
     g2max, a2max = ecfg.imu.gyro_range_rad_s**2, ecfg.imu.accel_range_m_s2**2
     accepted = tp.types()
     for t_eff, rec in progress(remapped(), desc="replay", enabled=show_progress, unit="msg"):
@@ -434,6 +451,12 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             while queue and queue[0][0] <= t:
                 fused_est.feed_roll(queue.popleft()[1])
             gyro, acc = s.gyro_rad_s, s.accel_m_s2  # float tuples (logs.reader.ImuTuple)
+            if unit_norms is not None:
+                a2, g2 = acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2], gyro[0] ** 2 + gyro[1] ** 2 + gyro[2] ** 2
+                if math.isfinite(a2 + g2):
+                    unit_norms.append((a2, g2))
+                if len(unit_norms) >= c.UNIT_CHECK_SAMPLES:
+                    check_units(rec.t_ns)
             # the offline levelling gets the samples the estimators accept (finite, within the sensor's range)
             if keep_imu and (gyro[0] * gyro[0] + gyro[1] * gyro[1] + gyro[2] * gyro[2] <= g2max
                              and acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2] <= a2max):
@@ -496,6 +519,8 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             if imu_est is not None and fused_est is not None:
                 imu_est.feed_odom(rec.t_ns, rec.value.speed_m_s)
                 fused_est.feed_odom(rec.t_ns, rec.value.speed_m_s)
+    if unit_norms:  # fewer samples than the check's count
+        check_units(t_last or 0)
     if imu_est is None or fused_est is None:
         from logs.reader import remap_hint
 
