@@ -260,9 +260,13 @@ def accel_gravity_windows(imu: ImuArrays, *, R_body_from_imu: np.ndarray | None 
     f = (acc - np.asarray(accel_bias_m_s2, dtype=float)) @ R.T
     w = gyr @ R.T
     r = np.zeros(3) if p_imu_in_body_m is None else np.asarray(p_imu_in_body_m, dtype=float)
-    dt_s = float(np.median(np.diff(t))) * 1e-9
-    if not dt_s > 0.0:  # most stamps repeated: no sample interval, no window
+    steps = np.diff(t)
+    pos = steps[steps > 0]
+    if not len(pos):  # every stamp the same: no sample interval, no window
         return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+    # the sample interval: the median step between distinct stamps over the samples per stamp (an IMU stamping its
+    # samples in batches repeats stamps, and the plain median step was 0: no windows, the chain not re-levelled)
+    dt_s = float(np.median(pos)) * 1e-9 * (len(pos) + 1) / len(t)
     nb = max(int(round(window_s / dt_s)), 2)
     m = len(t) // nb
     if m == 0:

@@ -652,6 +652,49 @@ def test_an_accelerometer_in_g_is_an_error_and_a_gyro_in_deg_s_a_warning(tmp_pat
     assert not any("median norm" in w for w in fine["warnings"])
 
 
+def test_an_imu_stamping_its_samples_in_batches_keeps_its_samples(tmp_path: Path) -> None:
+    """Many drivers stamp every sample of a FIFO read with the read time. A simulated 20 s log's IMU re-stamped in
+    batches of two (t // 10 ms * 10 ms): the estimator dropped every repeated stamp (half the samples) and
+    the offline re-levelling found no window (its median sample interval was 0; a reviewer measured vision 0.062 ->
+    0.113 deg mean on a 60 s log). Now every sample is used, spread over its batch interval, and the outputs stay
+    next to the original log's."""
+    from logs import contract as c
+    from logs.reader import LogReader
+    from logs.writer import LogWriter
+    from tools.evaluate import evaluate_log
+    from tools.simulator import SimConfig, simulate
+
+    src = tmp_path / "src.mcap"
+    simulate(SimConfig(duration_s=20.0, seed=0), src)
+    batched = tmp_path / "batched.mcap"
+    q = 10_000_000
+    imu = [r for r in LogReader(str(src)).records([c.TOPIC_IMU])]
+    raw = [x for x in LogReader(str(src)).iter_raw() if x[0] != c.TOPIC_IMU]
+    merged = sorted([(r.t_ns // q * q, 0, i) for i, r in enumerate(imu)] + [(x[2].log_time, 1, i) for i, x in
+                                                                           enumerate(raw)])
+    with LogWriter(batched) as w:  # in log-time order, as a recorder writes
+        for tb, kind, i in merged:
+            if kind == 0:
+                v = imu[i].value
+                w.write_imu(c.TOPIC_IMU, tb, v.gyro_rad_s, v.accel_m_s2, log_time_ns=tb)
+            else:
+                topic, _type, msg, sch = raw[i]
+                assert sch is not None
+                w.write_raw(topic, sch.name, sch.encoding, sch.data, "cdr", msg.data, msg.log_time, msg.publish_time)
+    base = replay(str(src), str(tmp_path / "base.out.mcap"))
+    got = replay(str(batched), str(tmp_path / "batched.out.mcap"))
+    assert got["counters"]["imu_accepted"] >= base["counters"]["imu_accepted"] - 2
+    assert any("spread evenly over the interval" in w for w in got["warnings"])
+    assert not any("not re-levelled" in w for w in got["warnings"])
+    e0 = evaluate_log(str(tmp_path / "base.out.mcap"))["estimators"]
+    e1 = evaluate_log(str(tmp_path / "batched.out.mcap"))["estimators"]
+    for name in ("vision", "fused", "smoothed"):
+        assert abs(e1[name]["mean_abs_deg"] - e0[name]["mean_abs_deg"]) < BATCH_MEAN_TOL_DEG, (name, e0, e1)
+
+
+BATCH_MEAN_TOL_DEG = 0.02  # the re-spaced samples are up to 5 ms off their true times
+
+
 def test_a_wrong_remap_gets_a_hint_naming_the_logs_own_topic(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     """A remap applies to the log's own names: after a wrong --remap /imu0:=/imu/data the hint names /imu0, not
     the renamed /imu/data (following that hint failed again)."""

@@ -429,7 +429,53 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
 
     g2max, a2max = ecfg.imu.gyro_range_rad_s**2, ecfg.imu.accel_range_m_s2**2
     accepted = tp.types()
-    for t_eff, rec in progress(remapped(), desc="replay", enabled=show_progress, unit="msg"):
+    respaced_n = [0, 0]  # IMU samples re-spaced (a batch-stamping driver), exact duplicates dropped
+
+    def respaced(stream: Any) -> Any:
+        """IMU samples sharing one stamp with different values (a driver stamping each FIFO or USB read with the read
+        time) spread evenly over the interval since the previous stamp, the last at the stamp: the estimator drops
+        a repeated stamp, and half or more of such an IMU's samples were lost. An exact duplicate (same stamp, same
+        values: a message delivered twice) stays dropped. Other records pass through (a held batch is at most one
+        stamp interval late)."""
+        held: list[tuple[int, Any]] = []
+        after: list[tuple[int, Any]] = []  # other records that came after the held samples (kept in order)
+        last: int | None = None  # the stamp of the last IMU sample passed on
+
+        def flush() -> Any:
+            nonlocal last
+            n, t_b = len(held), held[0][0]
+            if n == 1 or last is None or last >= t_b:
+                yield from held
+            else:
+                respaced_n[0] += n - 1
+                for i, (_, r) in enumerate(held):
+                    yield last + (i + 1) * (t_b - last) // n, r
+            last = t_b
+            held.clear()
+            yield from after
+            after.clear()
+
+        for t, r in stream:
+            if r.topic != tp.imu:
+                if held:
+                    after.append((t, r))
+                else:
+                    yield t, r
+                continue
+            if held and t == held[0][0] and not after:
+                v, h = r.value, held[-1][1].value
+                if v.gyro_rad_s == h.gyro_rad_s and v.accel_m_s2 == h.accel_m_s2:
+                    respaced_n[1] += 1
+                    continue
+                held.append((t, r))
+                continue
+            if held:
+                yield from flush()
+            held.append((t, r))
+        if held:
+            yield from flush()
+
+    for t_eff, rec in progress(respaced(remapped()), desc="replay", enabled=show_progress, unit="msg"):
         topic = rec.topic
         if rec.type_name not in accepted[topic]:  # e.g. a wrong --remap
             raise LogFormatError(f"carries {rec.type_name or 'an unknown type'}, the contract's type is "
@@ -519,6 +565,11 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             if imu_est is not None and fused_est is not None:
                 imu_est.feed_odom(rec.t_ns, rec.value.speed_m_s)
                 fused_est.feed_odom(rec.t_ns, rec.value.speed_m_s)
+    if respaced_n[0]:
+        warnings_.append(f"{tp.imu}: {respaced_n[0]} samples shared a stamp with the one before (an IMU stamping its "
+                         "samples in batches): spread evenly over the interval since the previous stamp")
+    if respaced_n[1]:
+        warnings_.append(f"{tp.imu}: {respaced_n[1]} exact duplicate samples (same stamp and values) dropped")
     if unit_norms:  # fewer samples than the check's count
         check_units(t_last or 0)
     if imu_est is None or fused_est is None:
