@@ -695,6 +695,47 @@ def test_an_imu_stamping_its_samples_in_batches_keeps_its_samples(tmp_path: Path
 BATCH_MEAN_TOL_DEG = 0.02  # the re-spaced samples are up to 5 ms off their true times
 
 
+def test_the_imu_mount_of_a_log_without_tf_static_comes_from_the_configuration(tmp_path: Path) -> None:
+    """Many bags have no static transform for the IMU (a reviewer's Husky log: IMU mounted y-up). An IMU yawed by
+    90 deg on a vehicle standing at 3 deg roll, 1 deg pitch: without a mount its roll reads the vehicle's pitch; with
+    ``imu_mount_rpy_deg`` the vehicle's roll is estimated. A log with the mount in /tf_static keeps the log's."""
+    from fusion.conventions import R_world_from_body, quat_xyzw_from_R
+    from logs import contract as c
+    from logs.writer import LogWriter
+    from tools.evaluate import evaluate_log
+
+    roll, pitch = math.radians(3.0), math.radians(1.0)
+    R_bi = R_world_from_body(0.0, 0.0, math.radians(90.0))  # base_link <- IMU
+    f_imu = R_bi.T @ (R_world_from_body(roll, pitch, 0.0).T @ np.array([0.0, 0.0, 9.80665]))
+
+    def log(name: str, tf: bool) -> Path:
+        p = tmp_path / name
+        rng = np.random.default_rng(2)
+        with LogWriter(p) as w:
+            if tf:
+                q = quat_xyzw_from_R(R_bi)
+                w.write_tf_static(c.TOPIC_TF_STATIC, 10**18, [(c.FRAME_BASE, c.FRAME_IMU, (0.0, 0.0, 0.0), q)])
+            for k in range(10 * 200):
+                t = 10**18 + k * 5_000_000
+                w.write_imu(c.TOPIC_IMU, t, rng.normal(0.0, 1e-3, 3), f_imu + rng.normal(0.0, 0.01, 3))
+                if k % 200 == 100:
+                    w.write_vector3(c.TOPIC_TRUTH, t, (roll, pitch, 0.0))
+        return p
+
+    bare = log("bare.mcap", tf=False)
+    mounted = ReplayConfig(imu_mount_rpy_deg=(0.0, 0.0, 90.0))
+    for cfg, want_err in ((ReplayConfig(), True), (mounted, False)):
+        out = tmp_path / "out.mcap"
+        summary = replay(str(bare), str(out), cfg, force=True)
+        err = evaluate_log(str(out))["estimators"]["fused"]["mean_abs_deg"]
+        assert (err > 1.0) == want_err, (cfg.imu_mount_rpy_deg, err, summary["warnings"])
+        assert any("imu_mount_rpy_deg" in w for w in summary["warnings"]) == want_err
+    with_tf = replay(str(log("tf.mcap", tf=True)), str(tmp_path / "tf.out.mcap"),
+                     ReplayConfig(imu_mount_rpy_deg=(0.0, 0.0, -90.0)))
+    assert any("configuration ignored" in w for w in with_tf["warnings"])
+    assert evaluate_log(str(tmp_path / "tf.out.mcap"))["estimators"]["fused"]["mean_abs_deg"] < 0.1
+
+
 def test_a_wrong_remap_gets_a_hint_naming_the_logs_own_topic(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     """A remap applies to the log's own names: after a wrong --remap /imu0:=/imu/data the hint names /imu0, not
     the renamed /imu/data (following that hint failed again)."""

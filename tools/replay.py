@@ -139,6 +139,13 @@ class ReplayConfig:
     """The vision output (the paper's chain alone) takes its absolute level from the accelerometer over the whole
     log (:func:`fusion.offline.level_chain`) instead of the fused attitude at its first frame; offline only: the
     causal imu/fused outputs and the smoother over the fused filter do not use it."""
+    imu_mount_rpy_deg: tuple[float, ...] = ()
+    """The IMU's mount in ``base_link`` for a log whose ``/tf_static`` has none (many bags: the IMU driver publishes
+    no static transform), deg: roll, pitch, yaw of the IMU frame (``R_base_from_imu = Rz(yaw) Ry(pitch) Rx(roll)``,
+    as ``fieldroll import csv --mount-rpy-deg``); empty: none (the IMU taken as aligned with base_link, warned). A
+    mount in ``/tf_static`` wins over it (warned when they differ)."""
+    imu_mount_xyz_m: tuple[float, ...] = ()
+    """... and its position in ``base_link`` (the lever arm), m; empty: at the origin."""
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
@@ -151,6 +158,10 @@ class ReplayConfig:
             v = getattr(self, key)
             if not (math.isfinite(v) and (v == 0.0 or MIN_SETTING <= v <= MAX_SETTING)):
                 raise ValueError(f"{key}: {v!r} is not 0 or a finite number within {MIN_SETTING:g}..{MAX_SETTING:g}")
+        for key, limit in (("imu_mount_rpy_deg", 360.0), ("imu_mount_xyz_m", 100.0)):
+            v = getattr(self, key)
+            if len(v) not in (0, 3) or not all(math.isfinite(x) and abs(x) <= limit for x in v):
+                raise ValueError(f"{key}: {list(v)!r} is not empty or three finite numbers within +-{limit:g}")
         check_estimator_config(self.estimator)
         det = self.tracker.register.detector
         if det != RegisterConfig().detector:  # (the default is always built; checking another imports OpenCV)
@@ -200,6 +211,24 @@ def _mounts(transforms: list[Any]) -> tuple[np.ndarray | None, np.ndarray | None
         elif tr.child == c.FRAME_CAMERA_OPTICAL or "optical" in tr.child:
             R_cam = R_from_quat_xyzw(tr.quat_xyzw)
     return R_imu, p_imu, R_cam
+
+
+def _configured_imu_mount(cfg: ReplayConfig, R_imu: np.ndarray | None, p_imu: np.ndarray | None,
+                          warnings_: list[str]) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The IMU mount to use: ``/tf_static``'s (``R_imu``, ``p_imu``; None when it has none), else the configuration's
+    ``imu_mount_*`` (``ReplayConfig``), else none; what was chosen is said in ``warnings_`` when it is not the log's."""
+    if not cfg.imu_mount_rpy_deg:
+        if R_imu is None:
+            warnings_.append("no base_link -> imu transform in /tf_static: IMU taken as aligned with base_link (give "
+                             "imu_mount_rpy_deg in the configuration)")
+        return R_imu, p_imu
+    R_cfg = R_world_from_body(*(math.radians(a) for a in cfg.imu_mount_rpy_deg))
+    p_cfg = np.array(cfg.imu_mount_xyz_m, float) if cfg.imu_mount_xyz_m else np.zeros(3)
+    if R_imu is None:
+        return R_cfg, p_cfg
+    if not (np.allclose(R_imu, R_cfg, atol=1e-6) and np.allclose(p_imu if p_imu is not None else 0.0, p_cfg)):
+        warnings_.append("imu_mount_* of the configuration ignored: /tf_static has the IMU's mount, and it differs")
+    return R_imu, p_imu
 
 
 MAX_DISTORTION_COEFF = 1e3
@@ -487,8 +516,7 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             s = rec.value
             if imu_est is None:
                 R_imu, p_imu, _ = _mounts(transforms)
-                if R_imu is None:
-                    warnings_.append("no base_link -> imu transform in /tf_static: IMU taken as aligned with base_link")
+                R_imu, p_imu = _configured_imu_mount(cfg, R_imu, p_imu, warnings_)
                 imu_est = Estimator(ecfg, R_body_from_imu=R_imu, p_imu_in_body_m=p_imu, use_vision=False)
                 fused_est = Estimator(ecfg, R_body_from_imu=R_imu, p_imu_in_body_m=p_imu, store_history=True)
             assert fused_est is not None
