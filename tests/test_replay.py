@@ -728,7 +728,7 @@ def test_the_imu_mount_of_a_log_without_tf_static_comes_from_the_configuration(t
         out = tmp_path / "out.mcap"
         summary = replay(str(bare), str(out), cfg, force=True)
         err = evaluate_log(str(out))["estimators"]["fused"]["mean_abs_deg"]
-        assert (err > 1.0) == want_err, (cfg.imu_mount_rpy_deg, err, summary["warnings"])
+        assert (err > 1.0 if want_err else err < 0.1), (cfg.imu_mount_rpy_deg, err, summary["warnings"])
         assert any("imu_mount_rpy_deg" in w for w in summary["warnings"]) == want_err
     with_tf = replay(str(log("tf.mcap", tf=True)), str(tmp_path / "tf.out.mcap"),
                      ReplayConfig(imu_mount_rpy_deg=(0.0, 0.0, -90.0)))
