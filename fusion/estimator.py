@@ -418,6 +418,12 @@ class _VisionPayload:
         self.bias_nis = math.nan
 
 
+ODOM_INTERVALS = 5
+"""The odometry's interval is the median of its last this many intervals (its freshness limit follows it)."""
+ODOM_MAX_AGE_NS = 3 * NS_PER_S
+"""No speed is fresh for longer than this, however slow the odometry."""
+
+
 class _Step:
     """One filter step's inputs and (after running) its posterior."""
 
@@ -728,7 +734,8 @@ class Estimator:
         self._acc_period_s = cfg.accel.period_s
         mode = cfg.accel.lowpass_mode
         self._nhc_on = self.use_accel and cfg.nhc.enabled
-        self._odom_age_ns = int(round(cfg.accel.odom_max_age_s * NS_PER_S))
+        self._odom_age_cfg_ns = self._odom_age_ns = int(round(cfg.accel.odom_max_age_s * NS_PER_S))
+        self._odom_dts: deque[int] = deque(maxlen=ODOM_INTERVALS)  # the last odometry intervals, ns
         self._lp_on = cfg.accel.lowpass_tau_s > 0.0 and mode != "never"
         self._lp_always = mode == "always" and self._lp_on
         self._lp_fill = max(math.ceil(cfg.accel.lowpass_tau_s / max(cfg.accel.period_s, 1e-9)), 1)
@@ -945,6 +952,13 @@ class Estimator:
         if abs(speed_m_s) <= MAX_SPEED_M_S:  # (False for NaN)
             self._odom_prev = self._odom
             self._odom = (int(t_ns), float(speed_m_s))
+            if self._odom_prev is not None and self._odom[0] > self._odom_prev[0]:
+                # a speed stays fresh for accel.odom_max_age_s, or 1.5 of the odometry's own (median) interval when
+                # it is slower (1 Hz odometry was stale half the time: the centripetal compensation and the lateral
+                # constraint switched off in every turn), up to ODOM_MAX_AGE_NS
+                self._odom_dts.append(self._odom[0] - self._odom_prev[0])
+                med = sorted(self._odom_dts)[len(self._odom_dts) // 2]
+                self._odom_age_ns = max(self._odom_age_cfg_ns, min(int(1.5 * med), ODOM_MAX_AGE_NS))
             if self._initialising and self._init_t0 is not None and self._init_u0 is None:
                 self._init_u0 = self._odom  # the levelling's first speed (its mean longitudinal acceleration)
 
@@ -1471,7 +1485,7 @@ class Estimator:
             fx, fy, fz = fx - lx, fy - ly, fz - lz
         speed_known = False
         od = self._odom
-        if od is not None and abs(t_ns - od[0]) * 1e-9 <= cfg.odom_max_age_s:
+        if od is not None and abs(t_ns - od[0]) <= self._odom_age_ns:
             speed_known = True
             u = od[1]
             du = 0.0

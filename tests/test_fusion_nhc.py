@@ -153,3 +153,24 @@ def test_constraint_recovers_from_a_drifted_roll() -> None:
     err = np.degrees(np.abs(np.array([s.roll_rad for s in out])[late] - truth))
     assert float(err.max()) < GLITCH_RECOVERY_TOL_DEG, float(err.max())
     assert est._x is not None and abs(float(est._x[models.VY])) < 1.0
+
+
+def test_slow_odometry_stays_fresh_between_its_messages() -> None:
+    """Odometry at 1 Hz (a slow CAN speed message) was stale half the time with the 0.5 s freshness limit: the
+    lateral-velocity constraint and the centripetal compensation switched off for half of every second (a
+    reviewer measured about double the error in a turn). A speed now stays fresh for 1.5 odometry intervals: the
+    constraint is fused as often as with 10 Hz odometry."""
+    from fusion.config import EstimatorConfig
+    from fusion.estimator import Estimator
+
+    fused = {}
+    for odom_hz in (10.0, 1.0):
+        est = Estimator(EstimatorConfig())
+        step = int(round(200 / odom_hz))
+        for k in range(20 * 200):
+            t_ns = k * 5_000_000
+            if k % step == 0:
+                est.feed_odom(t_ns, 1.0)
+            est.feed_imu(t_ns, (0.0, 0.0, 0.0), (0.0, 0.0, 9.80665))
+        fused[odom_hz] = est.state.counters.nhc_fused
+    assert fused[10.0] > 50 and fused[1.0] >= 0.95 * fused[10.0], fused
