@@ -1068,6 +1068,8 @@ class Estimator:
         if self._init_t0 is None:
             self._init_t0 = t_ns
             self._init_g0 = (gx, gy, gz)
+            od = self._odom  # the speed at the start: the latest one, when fresh (1 Hz odometry has one inside)
+            self._init_u0 = od if od is not None and abs(t_ns - od[0]) <= self._odom_age_ns else None
             wt = levelling_weight(tcfg.levelling_window, 0.0, tcfg.init_s)
         else:
             dt = (t_ns - self._t_last_ns) * 1e-9  # type: ignore[operator]

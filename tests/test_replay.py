@@ -14,6 +14,7 @@ import math
 import re
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -446,6 +447,13 @@ def test_evaluate_makes_up_no_value_in_an_output_gap_and_wraps_roll(tmp_path: Pa
             w.write_vector3(topic_sigma("vision"), t, (0.01, 0.01, 1e3))
     res = evaluate_log(str(log))["estimators"]["vision"]
     assert res["n"] == 21 - 9  # 2.5 ... 6.5 s left out; 2.0 and 7.0 s are outputs themselves
+    first = tmp_path / "f.mcap"  # a truth point on the first output, the next output beyond a gap: an output itself
+    with LogWriter(first) as w:
+        for k, t in enumerate((0, 5_000_000_000, 5_200_000_000)):
+            w.write_vector3(c.TOPIC_TRUTH, t0 + t, (roll, 0.0, 0.0))
+            w.write_vector3(topic_rpy("vision"), t0 + t, (roll + 0.01 * k, 0.0, 0.0))
+            w.write_vector3(topic_sigma("vision"), t0 + t, (0.01, 0.01, 1e3))
+    assert evaluate_log(str(first))["estimators"]["vision"]["n"] == 3
     assert res["max_abs_deg"] == pytest.approx(math.degrees(0.1), rel=1e-9)
     wrap = tmp_path / "w.mcap"
     with LogWriter(wrap) as w:
@@ -577,6 +585,9 @@ def test_the_inputs_metadata_is_kept(tmp_path: Path, replayed) -> None:  # type:
     meta = read_metadata(str(again))
     assert meta["input.fieldroll.config"] == out["fieldroll.config"]
     assert all(meta[name] == data for name, data in src.items())
+    third = tmp_path / "third.mcap"  # the first replay's configuration is still there after two more
+    replay(str(again), str(third))
+    assert read_metadata(str(third))["input.input.fieldroll.config"] == out["fieldroll.config"]
 
 
 def test_output_angles_stay_within_plus_minus_180_deg_on_a_real_recording(tmp_path: Path) -> None:
@@ -652,15 +663,35 @@ def test_an_accelerometer_in_g_is_an_error_and_a_gyro_in_deg_s_a_warning(tmp_pat
     assert not any("median norm" in w for w in fine["warnings"])
 
 
+def _restamped_imu(src: Path, dst: Path, stamp: Any) -> None:
+    """``src`` with each IMU sample at ``stamp(t_ns)`` (None: dropped), every other message as it was, written in
+    log-time order as a recorder writes."""
+    from logs import contract as c
+    from logs.reader import LogReader
+    from logs.writer import LogWriter
+
+    imu = [r for r in LogReader(str(src)).records([c.TOPIC_IMU])]
+    raw = [x for x in LogReader(str(src)).iter_raw() if x[0] != c.TOPIC_IMU]
+    new_t = [stamp(r.t_ns) for r in imu]
+    merged = sorted([(t, 0, i) for i, t in enumerate(new_t) if t is not None]
+                    + [(x[2].log_time, 1, i) for i, x in enumerate(raw)])
+    with LogWriter(dst) as w:
+        for t, kind, i in merged:
+            if kind == 0:
+                v = imu[i].value
+                w.write_imu(c.TOPIC_IMU, t, v.gyro_rad_s, v.accel_m_s2, log_time_ns=t)
+            else:
+                topic, _type, msg, sch = raw[i]
+                assert sch is not None
+                w.write_raw(topic, sch.name, sch.encoding, sch.data, "cdr", msg.data, msg.log_time, msg.publish_time)
+
+
 def test_an_imu_stamping_its_samples_in_batches_keeps_its_samples(tmp_path: Path) -> None:
     """Many drivers stamp every sample of a FIFO read with the read time. A simulated 20 s log's IMU re-stamped in
     batches of two (t // 10 ms * 10 ms): the estimator dropped every repeated stamp (half the samples) and
     the offline re-levelling found no window (its median sample interval was 0; a reviewer measured vision 0.062 ->
     0.113 deg mean on a 60 s log). Now every sample is used, spread over its batch interval, and the outputs stay
     next to the original log's."""
-    from logs import contract as c
-    from logs.reader import LogReader
-    from logs.writer import LogWriter
     from tools.evaluate import evaluate_log
     from tools.simulator import SimConfig, simulate
 
@@ -668,19 +699,7 @@ def test_an_imu_stamping_its_samples_in_batches_keeps_its_samples(tmp_path: Path
     simulate(SimConfig(duration_s=20.0, seed=0), src)
     batched = tmp_path / "batched.mcap"
     q = 10_000_000
-    imu = [r for r in LogReader(str(src)).records([c.TOPIC_IMU])]
-    raw = [x for x in LogReader(str(src)).iter_raw() if x[0] != c.TOPIC_IMU]
-    merged = sorted([(r.t_ns // q * q, 0, i) for i, r in enumerate(imu)] + [(x[2].log_time, 1, i) for i, x in
-                                                                           enumerate(raw)])
-    with LogWriter(batched) as w:  # in log-time order, as a recorder writes
-        for tb, kind, i in merged:
-            if kind == 0:
-                v = imu[i].value
-                w.write_imu(c.TOPIC_IMU, tb, v.gyro_rad_s, v.accel_m_s2, log_time_ns=tb)
-            else:
-                topic, _type, msg, sch = raw[i]
-                assert sch is not None
-                w.write_raw(topic, sch.name, sch.encoding, sch.data, "cdr", msg.data, msg.log_time, msg.publish_time)
+    _restamped_imu(src, batched, lambda t: t // q * q)
     base = replay(str(src), str(tmp_path / "base.out.mcap"))
     got = replay(str(batched), str(tmp_path / "batched.out.mcap"))
     assert got["counters"]["imu_accepted"] >= base["counters"]["imu_accepted"] - 2
@@ -690,6 +709,28 @@ def test_an_imu_stamping_its_samples_in_batches_keeps_its_samples(tmp_path: Path
     e1 = evaluate_log(str(tmp_path / "batched.out.mcap"))["estimators"]
     for name in ("vision", "fused", "smoothed"):
         assert abs(e1[name]["mean_abs_deg"] - e0[name]["mean_abs_deg"]) < BATCH_MEAN_TOL_DEG, (name, e0, e1)
+    # a 6 s IMU outage in such a log is one gap and a reset, not the batch after it spread over the outage
+    gap = tmp_path / "gap.mcap"
+    t0 = SimConfig().start_ns
+    _restamped_imu(src, gap, lambda t: None if 8e9 <= t - t0 < 14e9 else t // q * q)
+    counters = replay(str(gap), str(tmp_path / "gap.out.mcap"))["counters"]
+    assert counters["gaps"] == 1 and counters["resets"] == 1, counters
+
+
+def test_a_camera_running_through_an_imu_gap_keeps_registering(tmp_path: Path) -> None:
+    """A reviewer's log: the IMU drops out for 6 s while the camera keeps running. The tracker's hint was the last
+    fused state extrapolated with its last rate, and the hint check refused 18 good frames as false registrations
+    (vision 0.143 -> 0.469 deg mean). A hint older than a filter gap is not compared."""
+    from tools.evaluate import evaluate_log
+    from tools.simulator import SimConfig, simulate
+
+    src, cut = tmp_path / "src.mcap", tmp_path / "cut.mcap"
+    simulate(SimConfig(duration_s=30.0, seed=1), src)
+    t0 = SimConfig().start_ns
+    _restamped_imu(src, cut, lambda t: None if 12e9 <= t - t0 < 18e9 else t)
+    summary = replay(str(cut), str(tmp_path / "cut.out.mcap"))
+    assert summary["vision_failed"] == 0, summary["vision_failed"]
+    assert evaluate_log(str(tmp_path / "cut.out.mcap"))["estimators"]["vision"]["mean_abs_deg"] <= 0.30
 
 
 BATCH_MEAN_TOL_DEG = 0.02  # the re-spaced samples are up to 5 ms off their true times

@@ -59,7 +59,7 @@ def _interp(t_src: np.ndarray, v_src: np.ndarray, t_dst: np.ndarray, *, angle: b
         dt = np.diff(ts)
         max_gap = max(MAX_GAP_PERIODS * float(np.median(dt)), MAX_GAP_MIN_S * 1e9)
         j = np.clip(np.searchsorted(ts, t_dst.astype(float), side="left"), 1, len(ts) - 1)  # ts[j-1] < t <= ts[j]
-        exact = ts[j] == t_dst
+        exact = (ts[j] == t_dst) | (ts[j - 1] == t_dst)
         out[(dt[j - 1] > max_gap) & ~exact] = np.nan
     return out
 

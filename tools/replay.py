@@ -71,8 +71,8 @@ EXAMPLE = "fieldroll replay field.mcap -o field.replay.mcap --config replay.toml
 ESTIMATOR_NAMES = ("vision", "imu", "fused", "smoothed")
 OUTPUT_PREFIX = c.OUTPUT_PREFIX
 OWN_METADATA = frozenset({"fieldroll.config", "fieldroll.version", "fieldroll.chain_level"})
-"""The metadata a replay writes; an input's records of these names (an earlier replay's) are kept as ``input.NAME``,
-every other input record under its own name."""
+"""The metadata a replay writes; an input's records of these names (an earlier replay's), and its ``input.*`` ones,
+are kept as ``input.NAME`` (``input.input.NAME`` after two replays), every other input record under its own name."""
 TOPIC_DIAG = "/fieldroll/diagnostics"
 TOPIC_VISION_QUALITY = "/fieldroll/vision/quality"
 TOPIC_FUSED_IMU = "/fieldroll/fused/imu"
@@ -217,12 +217,12 @@ def _configured_imu_mount(cfg: ReplayConfig, R_imu: np.ndarray | None, p_imu: np
                           warnings_: list[str]) -> tuple[np.ndarray | None, np.ndarray | None]:
     """The IMU mount to use: ``/tf_static``'s (``R_imu``, ``p_imu``; None when it has none), else the configuration's
     ``imu_mount_*`` (``ReplayConfig``), else none; what was chosen is said in ``warnings_`` when it is not the log's."""
-    if not cfg.imu_mount_rpy_deg:
+    if not cfg.imu_mount_rpy_deg and not cfg.imu_mount_xyz_m:
         if R_imu is None:
             warnings_.append("no base_link -> imu transform in /tf_static: IMU taken as aligned with base_link (give "
                              "imu_mount_rpy_deg in the configuration)")
         return R_imu, p_imu
-    R_cfg = R_world_from_body(*(math.radians(a) for a in cfg.imu_mount_rpy_deg))
+    R_cfg = R_world_from_body(*(math.radians(a) for a in (cfg.imu_mount_rpy_deg or (0.0, 0.0, 0.0))))
     p_cfg = np.array(cfg.imu_mount_xyz_m, float) if cfg.imu_mount_xyz_m else np.zeros(3)
     if R_imu is None:
         return R_cfg, p_cfg
@@ -344,6 +344,7 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
     wanted = {tp.imu, tp.image_compressed, tp.image_raw, tp.camera_info, tp.tf_static, tp.odom}
     ecfg = cfg.estimator
     lat_ns = int(round(ecfg.vision.latency_s * NS_PER_S))
+    max_gap_ns = int(round(ecfg.timing.max_gap_s * NS_PER_S))
     transforms: list[Any] = []
     cam_info: Any = None
     imu_est: Estimator | None = None
@@ -396,7 +397,10 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
                                     f"not camera_info's {cam_info.width}x{cam_info.height}")
                 n_bad_size[0] += 1
             else:
-                m = tracker.feed(fr.t_ns, gray, attitude_hint=hint_at(fr.t_ns), hint_levelled=bool(fused_states))
+                # compared with the registrations only when fresh: across an IMU gap or a re-levelling the hint is the
+                # last state extrapolated with its last rate (a 6 s gap refused 18 good frames)
+                fresh = bool(fused_states) and fr.t_ns - fused_states[-1].t_ns <= max_gap_ns
+                m = tracker.feed(fr.t_ns, gray, attitude_hint=hint_at(fr.t_ns), hint_levelled=fresh)
             if not m.ok and (m.extra.get("reanchored") or "re-anchored" in (m.reason or "")
                              or (last_kf[0] is not None and m.keyframe_id != last_kf[0])):
                 m.extra["reanchored"] = 1.0
@@ -469,16 +473,24 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
         held: list[tuple[int, Any]] = []
         after: list[tuple[int, Any]] = []  # other records that came after the held samples (kept in order)
         last: int | None = None  # the stamp of the last IMU sample passed on
+        per_sample: list[int] = []  # the last batch's interval per sample, ns (for a batch after a gap)
 
         def flush() -> Any:
             nonlocal last
             n, t_b = len(held), held[0][0]
-            if n == 1 or last is None or last >= t_b:
+            start = last
+            if n > 1 and start is not None and t_b - start > max_gap_ns:
+                # after a gap: over the interval such a batch takes (spread over the gap, the estimator saw several
+                # short gaps instead of one, and no reset after a long one)
+                start = t_b - n * per_sample[0] if per_sample else None
+            if n == 1 or start is None or start >= t_b:
                 yield from held
             else:
                 respaced_n[0] += n - 1
+                if last is not None and t_b - last <= max_gap_ns:
+                    per_sample[:] = [(t_b - last) // n]
                 for i, (_, r) in enumerate(held):
-                    yield last + (i + 1) * (t_b - last) // n, r
+                    yield start + (i + 1) * (t_b - start) // n, r
             last = t_b
             held.clear()
             yield from after
@@ -491,7 +503,7 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
                 else:
                     yield t, r
                 continue
-            if held and t == held[0][0] and not after:
+            if held and t == held[0][0]:  # (records of the same stamp between its samples wait in after)
                 v, h = r.value, held[-1][1].value
                 if v.gyro_rad_s == h.gyro_rad_s and v.accel_m_s2 == h.accel_m_s2:
                     respaced_n[1] += 1
@@ -708,7 +720,7 @@ def _write_estimates(w: Any, res: ReplayResult, cfg: ReplayConfig) -> dict[str, 
         return (math.remainder(a[0], TAU), a[1], math.remainder(a[2], TAU)), sg
 
     for name, data in res.input_metadata.items():  # provenance (simulation, import); an earlier replay's as input.*
-        w.add_metadata(f"input.{name}" if name in OWN_METADATA else name, data)
+        w.add_metadata(f"input.{name}" if name in OWN_METADATA or name.startswith("input.") else name, data)
     w.add_metadata("fieldroll.config", {"toml": to_toml(cfg)})
     w.add_metadata("fieldroll.version", {"version": __version__})
     for name, states in (("imu", imu), ("fused", fused)):
