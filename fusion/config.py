@@ -266,8 +266,9 @@ class ZeroRateUpdate:
     a slope passes the two tests above (1 deg/s is below the gyro limit, which must admit the gyro bias) but turns
     the gravity direction; without this test such a roll was taken as standstill and learnt as gyro bias ..."""
     hold_tilt_max_rad: float = math.radians(0.3)
-    """... within this angle of the window's own, rad: no window of a roll faster than hold_tilt_max_rad / hold_s
-    (0.2 deg/s) is standstill; a slower one is, to this test (odometry's speed tells them apart) ..."""
+    """... the mean direction over the hold_s before the window within this angle of the mean over the hold_s after
+    it, rad: no window of a roll faster than hold_tilt_max_rad / hold_s (0.2 deg/s) is standstill; a slower one is,
+    to this test (odometry's speed tells them apart) ..."""
     speed_max_m_s: float = 0.05
     """... and, when odometry is known, |speed| below this, m/s."""
     sigma_rad_s: float = math.radians(0.3)

@@ -1421,11 +1421,12 @@ class Estimator:
                          rate: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
         """The standstill test over time: this window (ending at ``t_ns``, mean specific force ``f``, mean rate
         ``rate`` when it passed the instantaneous tests, else None) joins the history, and the window of
-        ``zero_rate.hold_s`` ago is standstill when it passed those tests and the direction of the specific force
-        stayed within ``zero_rate.hold_tilt_max_rad`` of its own from ``hold_s`` before it to now. Returns that
+        ``zero_rate.hold_s`` ago is standstill when it passed those tests and the mean direction of the specific
+        force over the ``hold_s`` before it is within ``zero_rate.hold_tilt_max_rad`` of the mean over the ``hold_s``
+        after it. Returns that
         window's mean rate (a bias measurement, fused ``hold_s`` late: the bias does not change meanwhile), or None.
-        A window where a roll starts, or within a roll faster than ``hold_tilt_max_rad / hold_s``, is never
-        standstill: the direction has turned before or after it. After a gap the history starts again."""
+        A window within a roll faster than ``hold_tilt_max_rad / hold_s`` is never standstill (the two means are
+        ``rate * hold_s`` apart), nor one where a roll of twice that starts. After a gap the history starts again."""
         zr = self.cfg.zero_rate
         hold = self._hold
         n = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
@@ -1447,10 +1448,19 @@ class Estimator:
         if cand is None or cand[4] is None or cand[0] <= self._zupt_last_ns:
             return None
         self._zupt_last_ns = cand[0]
-        c_min = math.cos(zr.hold_tilt_max_rad)
-        _, cx, cy, cz, r = cand
-        if all(cx * e[1] + cy * e[2] + cz * e[3] >= c_min for e in hold):
-            return r
+        # the mean directions over hold_s before and after it (means: an idle engine's vibration leaves a residual of a
+        # few tenths of a degree in each 0.2 s window mean, which failed a test on the windows one by one)
+        t_c = cand[0]
+        bx = by = bz = ax = ay = az = 0.0
+        for e in hold:
+            if e[0] <= t_c:
+                bx, by, bz = bx + e[1], by + e[2], bz + e[3]
+            if e[0] >= t_c:
+                ax, ay, az = ax + e[1], ay + e[2], az + e[3]
+        nb = math.sqrt(bx * bx + by * by + bz * bz)
+        na = math.sqrt(ax * ax + ay * ay + az * az)
+        if nb > 0.0 and na > 0.0 and (bx * ax + by * ay + bz * az) / (nb * na) >= math.cos(zr.hold_tilt_max_rad):
+            return cand[4]
         return None
 
     def _make_accel_payload(self, step: _Step, t_ns: int) -> None:

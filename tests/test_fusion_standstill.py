@@ -82,3 +82,21 @@ def test_a_gap_restarts_the_standstill_history() -> None:
     st = est.state
     assert st.counters.gaps == 1 and st.counters.resets == 0
     assert st.counters.zero_rate_updates == before
+
+
+def test_an_idling_engine_still_lets_the_imu_measure_its_bias() -> None:
+    """A standing tractor with its engine idling: 1 m/s^2 of vibration at 27.3 Hz on the accelerometer leaves a few
+    tenths of a degree in each 0.2 s window's mean direction. Testing the windows one by one against 0.3 deg
+    (a reviewer's case) allowed no zero-rate update at all, and the z gyro bias was never learnt; the means over the
+    1.5 s before and after a window agree."""
+    bias = np.radians([0.2, -0.1, 0.1])
+    est = Estimator(EstimatorConfig())
+    rng = np.random.default_rng(1)
+    for i in range(30 * RATE_HZ):
+        t = i / RATE_HZ
+        shake = 1.0 * math.sin(2 * math.pi * 27.3 * t) * np.array([0.3, 1.0, 0.6])
+        g = bias + rng.normal(0.0, math.radians(0.05), 3)
+        est.feed_imu(int(round(t * 1e9)), tuple(g), tuple(np.array([0.0, 0.0, G_M_S2]) + shake))
+    st = est.state
+    assert st.counters.zero_rate_updates >= 100  # of ~140 windows after the levelling and the hold
+    assert abs(st.gyro_bias_rad_s[2] - bias[2]) < NOISY_BIAS_TOL_RAD_S
