@@ -458,11 +458,12 @@ def format_report(rep: DoctorReport) -> str:
              + (f", chunks ok {rep.chunks_ok} bad {rep.chunks_bad}, bytes lost {rep.bytes_lost}")]
     if rep.topics:
         w = max(len(t.topic) for t in rep.topics)
-        lines.append(f"{'topic':<{w}}  {'type':<32} {'count':>7} {'rate_hz':>8} {'gaps':>5} {'max_gap_s':>9} "
+        tw = max(32, *(len(t.type_name) for t in rep.topics))
+        lines.append(f"{'topic':<{w}}  {'type':<{tw}} {'count':>7} {'rate_hz':>8} {'gaps':>5} {'max_gap_s':>9} "
                      f"{'back':>5} {'dup':>5} {'nan':>5} {'sat':>5} {'badfr':>5} {'undec':>5}")
         for t in rep.topics:
             rate = f"{t.rate_hz:8.2f}" if math.isfinite(t.rate_hz) else f"{'-':>8}"
-            lines.append(f"{t.topic:<{w}}  {t.type_name:<32} {t.count:>7} {rate} {t.gaps:>5} {t.max_gap_s:>9.3f} "
+            lines.append(f"{t.topic:<{w}}  {t.type_name:<{tw}} {t.count:>7} {rate} {t.gaps:>5} {t.max_gap_s:>9.3f} "
                          f"{t.backwards:>5} {t.duplicates:>5} {t.nonfinite:>5} {t.saturated:>5} {t.bad_frames:>5} "
                          f"{t.decode_errors:>5}")
     lines.extend(p.line() for p in rep.problems)
