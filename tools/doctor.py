@@ -476,7 +476,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     from tools.common import add_remap_option, positive_float
 
     add_remap_option(parser)
-    parser.add_argument("--gyro-range-deg-s", "--gyro-range-dps", dest="gyro_range_dps", type=positive_float,
+    parser.add_argument("--gyro-range-deg-s", "--gyro-range-dps", dest="gyro_range_dps", metavar="DEG_S",
+                        type=positive_float,
                         default=2000.0,
                         help="gyro full scale in deg/s; samples at it count as saturated (default 2000)")
     parser.add_argument("--accel-range-g", type=positive_float, default=16.0,
