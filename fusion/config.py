@@ -349,6 +349,11 @@ class Timing:
     side lobes fall as 1/f^3 (0.02 at 2.5 Hz; but 0.17 at 1.5 Hz, inside its main lobe: little gain there); its
     centroid stays at the window's middle, so the gyro bias enters the move to the end as before. Measured:
     ``fieldroll bench fusion --first-output``."""
+    levelling_speed_bound_m_s: float = 3.0
+    """Without odometry, the speed assumed for the centripetal acceleration that a turn during the levelling hides,
+    m/s: the first roll variance grows by ``(r u / g)^2`` with the levelling's mean yaw rate ``r``, so that its sigma
+    covers it (a start in a 25 deg/s headland turn at 2 m/s levelled 5.1 deg off at a sigma of 1.34 deg); 0: off.
+    With odometry the acceleration is subtracted instead."""
 
 
 @dataclass(frozen=True, slots=True)

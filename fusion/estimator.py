@@ -1138,7 +1138,11 @@ class Estimator:
             # enters only times the rate: small on a vehicle)
             f_mean = f_mean - np.array(lever_arm_accel_m_s2(alpha, omega, self._lever))
         od = self._odom
-        if od is not None and abs(t_ns - od[0]) <= self._odom_age_ns:
+        turn_var = 0.0
+        if od is None or abs(t_ns - od[0]) > self._odom_age_ns:
+            # no speed: a turn's centripetal acceleration stays in the mean; its roll variance, at a bounded speed
+            turn_var = (omega[2] * tcfg.levelling_speed_bound_m_s / GRAVITY_M_S2) ** 2
+        else:
             # a start while moving, as in the accelerometer windows: a_body = (du/dt, r u, -q u) with the window's mean
             # rates and the speed change over the levelling (a start in a 25 deg/s headland turn at 2 m/s levelled
             # 5.1 deg off without it, at a sigma of 0.58 deg)
@@ -1157,6 +1161,8 @@ class Estimator:
             roll0 += move_r
         pitch0 += move_p
         self._x, self._P = initial_state(roll0, pitch0, self.cfg)
+        if turn_var > 0.0:
+            self._P[ROLL, ROLL] += turn_var
         if lev is not None:
             # the move to the end with the Euler roll rate the fit used, minus its bias (h . b over the fitted biases)
             move_rad, b, Pb = lev

@@ -83,7 +83,9 @@ def test_shell_equals_pure_functions(window: str) -> None:
 
     cfg = EstimatorConfig(accel=AccelUpdate(enabled=False), vibration=Vibration(enabled=False),
                           vision=VisionUpdate(use_pitch=True),
-                          timing=dataclasses.replace(EstimatorConfig().timing, levelling_window=window))
+                          # (the turn variance of a levelling without odometry is tested in test_fusion_levelling)
+                          timing=dataclasses.replace(EstimatorConfig().timing, levelling_window=window,
+                                                     levelling_speed_bound_m_s=0.0))
     sc = synthetic_scenario(seed=3, duration_s=4.0)
     t, g, a = sc.imu.t_ns, sc.imu.gyro_rad_s, sc.imu.accel_m_s2
     est = Estimator(cfg)

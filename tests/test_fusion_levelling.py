@@ -195,6 +195,35 @@ def test_weighted_move_to_the_end() -> None:
 START_TOL_RAD = math.radians(0.01)  # noise-free: the levelling's own error
 
 
+def _start_while_moving(turn_deg_s: float, accel_m_s2: float, odometry: bool) -> object:
+    """The first output of a start at 2 m/s (noise-free), turning at ``turn_deg_s`` on a 2 deg side slope or
+    accelerating at ``accel_m_s2``, with or without 20 Hz odometry."""
+    g, phi, r = 9.80665, math.radians(2.0), math.radians(turn_deg_s)
+    est = Estimator(EstimatorConfig())
+    for k in range(2 * 200):
+        t = k / 200
+        u = 2.0 + accel_m_s2 * t
+        gyro = (0.0, r * math.sin(phi), r * math.cos(phi))
+        acc = (accel_m_s2, u * r * math.cos(phi) + g * math.sin(phi), -u * r * math.sin(phi) + g * math.cos(phi))
+        if odometry and k % 10 == 0:
+            est.feed_odom(int(t * 1e9), u)
+        st = est.feed_imu(int(t * 1e9), gyro, acc)
+        if st is not None:
+            return st
+    raise AssertionError("no output")
+
+
+def test_a_start_in_a_turn_without_odometry_claims_a_sigma_that_covers_it() -> None:
+    """Without a speed the turn's centripetal acceleration stays in the levelling's mean (5.1 deg in this case), and
+    its first roll sigma said 1.34 deg; it now grows with the mean yaw rate at timing.levelling_speed_bound_m_s, so
+    the error is inside 3 sigma. A start at rest without odometry keeps its sigma."""
+    st = _start_while_moving(25.0, 0.0, odometry=False)
+    err = abs(st.roll_rad - math.radians(2.0))  # type: ignore[attr-defined]
+    assert err > math.radians(4.0) and err < 3.0 * st.sigma_roll_rad  # type: ignore[attr-defined]
+    still = _start_while_moving(0.0, 0.0, odometry=False)
+    assert still.sigma_roll_rad < math.radians(1.5)  # type: ignore[attr-defined]
+
+
 @pytest.mark.parametrize("turn_deg_s, accel_m_s2", [(25.0, 0.0), (0.0, 1.0)])
 def test_a_start_while_moving_levels_with_the_odometry(turn_deg_s: float, accel_m_s2: float) -> None:
     """A start (or restart) in a 25 deg/s headland turn at 2 m/s on a 2 deg side slope, or pulling away at 1 m/s^2:
@@ -202,18 +231,6 @@ def test_a_start_while_moving_levels_with_the_odometry(turn_deg_s: float, accel_
     do, and moves its mean attitude to its end with Euler rates (the turn's r sin(roll) on the body y axis is no
     pitch change). A reviewer measured the first output 5.1 deg off in roll (at a sigma of 0.58 deg) in the turn,
     and -6.0 deg in pitch pulling away."""
-    g, phi, r = 9.80665, math.radians(2.0), math.radians(turn_deg_s)
-    est = Estimator(EstimatorConfig())
-    first = None
-    for k in range(2 * 200):
-        t = k / 200
-        u = 2.0 + accel_m_s2 * t
-        gyro = (0.0, r * math.sin(phi), r * math.cos(phi))
-        acc = (accel_m_s2, u * r * math.cos(phi) + g * math.sin(phi), -u * r * math.sin(phi) + g * math.cos(phi))
-        if k % 10 == 0:
-            est.feed_odom(int(t * 1e9), u)
-        st = est.feed_imu(int(t * 1e9), gyro, acc)
-        if st is not None and first is None:
-            first = st
-    assert first is not None
-    assert abs(first.roll_rad - phi) < START_TOL_RAD and abs(first.pitch_rad) < START_TOL_RAD
+    first = _start_while_moving(turn_deg_s, accel_m_s2, odometry=True)
+    assert abs(first.roll_rad - math.radians(2.0)) < START_TOL_RAD  # type: ignore[attr-defined]
+    assert abs(first.pitch_rad) < START_TOL_RAD  # type: ignore[attr-defined]
