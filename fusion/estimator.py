@@ -779,7 +779,7 @@ class Estimator:
         self._init_thz = 0.0  # integral of the z rate over the levelling, rad
         self._init_g0 = (0.0, 0.0, 0.0)  # rate of the first levelling sample, rad/s (the plain mean's lever arm)
         self._init_t0: int | None = None
-        self._init_u0: tuple[int, float] | None = None  # first odometry (t_ns, speed) within the levelling
+        self._init_u0: tuple[int, float] | None = None  # odometry (t_ns, speed) at the levelling's start, or its first
         self._init_tg: list[tuple[int, float, float, float, float]] = []  # with vision: levelling samples (t_ns, body
         # rates, weight)
         # levelling frames (t_ns, delta roll, delta pitch, delta yaw from their keyframe, variance, keyframe id)
@@ -962,6 +962,11 @@ class Estimator:
             if self._initialising and self._init_t0 is not None and self._init_u0 is None:
                 self._init_u0 = self._odom  # the levelling's first speed (its mean longitudinal acceleration)
 
+    def _fresh_odom(self, t_ns: int) -> tuple[int, float] | None:
+        """The last odometry (t_ns, speed) when it is fresh at ``t_ns`` (``_odom_age_ns``, see :meth:`feed_odom`)."""
+        od = self._odom
+        return od if od is not None and abs(t_ns - od[0]) <= self._odom_age_ns else None
+
     def feed_roll(self, m: RollMeasurement) -> bool:
         """A vision measurement (any time after its capture). True when it was queued for fusion, or kept for the
         start-up levelling's gyro-bias fit (``vision_levelling``); False when rejected before fusion (failed,
@@ -1068,8 +1073,7 @@ class Estimator:
         if self._init_t0 is None:
             self._init_t0 = t_ns
             self._init_g0 = (gx, gy, gz)
-            od = self._odom  # the speed at the start: the latest one, when fresh (1 Hz odometry has one inside)
-            self._init_u0 = od if od is not None and abs(t_ns - od[0]) <= self._odom_age_ns else None
+            self._init_u0 = self._fresh_odom(t_ns)  # the speed at the start (1 Hz odometry may have none inside)
             wt = levelling_weight(tcfg.levelling_window, 0.0, tcfg.init_s)
         else:
             dt = (t_ns - self._t_last_ns) * 1e-9  # type: ignore[operator]
@@ -1137,9 +1141,9 @@ class Estimator:
             # ends over its length; the bias cancels either way); centripetal from the weighted mean rate (its bias
             # enters only times the rate: small on a vehicle)
             f_mean = f_mean - np.array(lever_arm_accel_m_s2(alpha, omega, self._lever))
-        od = self._odom
+        od = self._fresh_odom(t_ns)
         turn_var = 0.0
-        if od is None or abs(t_ns - od[0]) > self._odom_age_ns:
+        if od is None:
             # no speed: a turn's centripetal acceleration stays in the mean; its roll variance, at a bounded speed
             turn_var = (omega[2] * tcfg.levelling_speed_bound_m_s / GRAVITY_M_S2) ** 2
         else:
@@ -1171,8 +1175,7 @@ class Estimator:
             self._P[BX:BZ + 1, BX:BZ + 1] = Pb
         self._init_tg = []
         self._init_vis = []
-        od = self._odom
-        if self._nhc_on and not self._lp_always and od is not None and abs(t_ns - od[0]) <= self._odom_age_ns:
+        if self._nhc_on and not self._lp_always and od is not None:
             self._P = levelled_covariance(self._P, T_s, self.cfg, weighted=weighted)
         self._initialising = False
         self._t_step_start_ns = t_ns
@@ -1282,11 +1285,10 @@ class Estimator:
             step.extra_var = self._next_extra_var
             self._next_extra_var = 0.0
         if self._nhc_on:
-            od = self._odom
+            od = self._fresh_odom(t_ns)
             if self._nhc_restart:  # (step.vel None: v_y restarts at 0, uncorrelated)
                 self._nhc_restart = False
-            elif (od is not None and abs(t_ns - od[0]) <= self._odom_age_ns and not self._lp_mode
-                    and not self._lp_always):
+            elif od is not None and not self._lp_mode and not self._lp_always:
                 step.vel = self._lateral_force(gyro, inv, od[1])
             self._g_step_end = gyro
         if self.use_accel:
@@ -1502,8 +1504,8 @@ class Estimator:
                                               (ox, oy, oz), self._lever)
             fx, fy, fz = fx - lx, fy - ly, fz - lz
         speed_known = False
-        od = self._odom
-        if od is not None and abs(t_ns - od[0]) <= self._odom_age_ns:
+        od = self._fresh_odom(t_ns)
+        if od is not None:
             speed_known = True
             u = od[1]
             du = 0.0

@@ -24,6 +24,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 TOPIC_IMU = "/imu/data_raw"
 TOPIC_IMAGE_COMPRESSED = "/camera/image_raw/compressed"
 TOPIC_IMAGE_RAW = "/camera/image_raw"
@@ -180,10 +182,14 @@ UNIT_CHECK_SAMPLES = 400
 """The unit checks use the median over the first this many finite IMU samples (2 s at 200 Hz)."""
 
 
-def imu_units_problems(median_accel_m_s2: float, median_gyro_rad_s: float) -> tuple[str | None, str | None]:
-    """(error, warning) about the IMU's units from the median norms of its samples: the accelerometer must be in
-    m/s^2 (an error: every attitude would be wrong), a gyro far too fast for a field machine is likely deg/s (a
-    warning: a handheld or flying IMU may turn that fast). None where the units look right."""
+def imu_units_problems(samples: np.ndarray) -> tuple[str | None, str | None]:
+    """(error, warning) about the IMU's units from the median norms of its first finite ``samples`` (N, 6: gyro
+    xyz, accel xyz; up to :data:`UNIT_CHECK_SAMPLES` are used): the accelerometer must be in m/s^2 (an error: every
+    attitude would be wrong), a gyro far too fast for a field machine is likely deg/s (a warning: a handheld or flying
+    IMU may turn that fast). None where the units look right."""
+    v = np.asarray(samples, dtype=float).reshape(-1, 6)[:UNIT_CHECK_SAMPLES]
+    median_gyro_rad_s = float(np.median(np.linalg.norm(v[:, :3], axis=1)))
+    median_accel_m_s2 = float(np.median(np.linalg.norm(v[:, 3:], axis=1)))
     lo, hi = ACCEL_NORM_RANGE_M_S2
     err = None
     if not lo <= median_accel_m_s2 <= hi:

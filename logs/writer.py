@@ -180,8 +180,9 @@ def _quat(q_xyzw: Sequence[float] | np.ndarray) -> dict[str, float]:
 def check_output_path(out_path: str | os.PathLike[str], *, force: bool,
                       inputs: tuple[str | os.PathLike[str], ...] = ()) -> None:
     """Refuse an output path before any work (``LogWriteError``, one line): it is one of ``inputs`` (also through a
-    link), it is a folder, or it exists and ``force`` is not given. Every command that writes a file uses it. A
-    missing input is said first (``LogOpenError``): an error about the output would hide it."""
+    link), it is a folder, it exists and ``force`` is not given, or its folder does not exist
+    (:func:`check_output_folder`). Every command that writes a file uses it. A missing input is said first
+    (``LogOpenError``): an error about the output would hide it."""
     p = os.fspath(out_path)
     for i in inputs:
         if not os.path.exists(os.fspath(i)):
@@ -195,12 +196,13 @@ def check_output_path(out_path: str | os.PathLike[str], *, force: bool,
         raise LogWriteError("output is a folder; give a file name", path=p)
     if os.path.lexists(p) and not force:
         raise LogWriteError("output exists; pass --force to overwrite", path=p)
+    check_output_folder(p)
 
 
 def check_output_folder(out_path: str | os.PathLike[str]) -> None:
     """Refuse an output whose folder does not exist (``LogWriteError``, one line), before any work: a typo in the
-    folder is not created, nor found only at the end. :class:`LogWriter` checks it; outputs that are not written by
-    one (a TOML, a report folder) call it beside :func:`check_output_path`."""
+    folder is not created, nor found only at the end (part of :func:`check_output_path`; a report folder, created
+    itself, calls it alone for its parent)."""
     parent = os.path.dirname(os.path.abspath(out_path))
     if not os.path.isdir(parent):
         raise LogWriteError(f"output folder {parent} does not exist", path=os.fspath(out_path))
@@ -233,7 +235,6 @@ class LogWriter:
             raise ValueError(f"compression {compression!r}: expected one of {sorted(kinds)}")
         self._compression = kinds[compression]
         check_output_path(self.path, force=force)
-        check_output_folder(self.path)
         self.tmp_path = f"{self.path}.tmp-{os.getpid()}"
         self._chunk_bytes = chunk_bytes
         self._flush_interval_ns = flush_interval_ns

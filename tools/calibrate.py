@@ -289,7 +289,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from logs.reader import parse_remap
-    from logs.writer import check_output_folder, check_output_path
+    from logs.writer import check_output_path
     from tools.cli import CliError
     from tools.common import print_json
     from tools.config_io import load_config, loads_config
@@ -299,7 +299,6 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"{args.log}: no such file")
     # (the --base configuration may be the output: it is read before the output is written, an update in place)
     check_output_path(args.output, force=args.force, inputs=(args.log,))
-    check_output_folder(args.output)
     if args.up_axis is not None and not any(args.up_axis):
         from tools.cli import UsageError
 

@@ -303,7 +303,7 @@ def _stamp_stats(topic: str, acc: _TopicAcc, cfg: DoctorConfig) -> tuple[dict[st
 
 def diagnose(path: str, *, remap: dict[str, str] | None = None, config: DoctorConfig = DoctorConfig()) -> DoctorReport:
     """Read every message of ``path`` once and report what is wrong with it (never raises on bad content)."""
-    from logs.reader import LogReader
+    from logs.reader import LogReader, remap_hint
 
     cfg = config
     topics_in = c.InputTopics()
@@ -384,8 +384,6 @@ def diagnose(path: str, *, remap: dict[str, str] | None = None, config: DoctorCo
     if (imu is None or imu.count == 0) and st.truncated and not all_topics:
         reason = f"{topics_in.imu}: no message recovered: the file is cut before its first complete chunk"
     elif imu is None or imu.count == 0:
-        from logs.reader import remap_hint
-
         why = "undecodable" if topics_in.imu in st.undecodable else "missing"
         reason = f"{topics_in.imu}: IMU topic {why}" + remap_hint(topics_in.imu, st.topic_types, c.TYPE_IMU, remap)
     elif imu.count < cfg.min_imu_samples:
@@ -394,9 +392,7 @@ def diagnose(path: str, *, remap: dict[str, str] | None = None, config: DoctorCo
         reason = f"{topics_in.imu}: {imu.nonfinite} of {imu.count} IMU samples are NaN/Inf"
     imu_acc = accs.get(topics_in.imu)
     if not reason and imu_acc is not None and len(imu_acc.imu_values):
-        v = np.frombuffer(imu_acc.imu_values, dtype=float).reshape(-1, 6)[:c.UNIT_CHECK_SAMPLES]
-        unit_err, unit_warn = c.imu_units_problems(float(np.median(np.linalg.norm(v[:, 3:], axis=1))),
-                                                   float(np.median(np.linalg.norm(v[:, :3], axis=1))))
+        unit_err, unit_warn = c.imu_units_problems(np.frombuffer(imu_acc.imu_values, dtype=float))
         if unit_err:
             reason = f"{topics_in.imu}: {unit_err}"
         elif unit_warn:
@@ -417,8 +413,6 @@ def diagnose(path: str, *, remap: dict[str, str] | None = None, config: DoctorCo
         for cam_topic, cam_type in ((topics_in.image_compressed, c.TYPE_COMPRESSED_IMAGE),
                                     (topics_in.image_raw, c.TYPE_IMAGE)):
             if any(ty == cam_type and t != cam_topic for t, ty in st.topic_types.items()):
-                from logs.reader import remap_hint
-
                 hint = remap_hint(cam_topic, st.topic_types, cam_type, remap)
                 break
         problems.append(Problem("warning", "no_camera", "no camera frames: replay runs IMU-only (no vision)" + hint))

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from fusion.conventions import gravity_dir_body_batch
+from fusion.conventions import gravity_dir_body_batch, wrap_angle_rad
 from logs import contract as c
 
 HELP = "compare each estimator of a replayed log with the inclinometer truth (paper's Table 1 style)"
@@ -38,6 +38,11 @@ MAX_GAP_PERIODS = 2.5
 MAX_GAP_MIN_S = 0.5
 
 
+def _wrapped(a_rad: np.ndarray) -> np.ndarray:
+    """Angles (or their differences) wrapped to [-pi, pi)."""
+    return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
 def _interp(t_src: np.ndarray, v_src: np.ndarray, t_dst: np.ndarray, *, angle: bool = False) -> np.ndarray:
     """``v_src`` (at ``t_src``, ns) linearly interpolated to ``t_dst``; NaN outside the span of its finite values
     and inside its gaps (see :data:`MAX_GAP_PERIODS`). ``angle``: on the circle (unwrapped, then wrapped back to
@@ -53,7 +58,7 @@ def _interp(t_src: np.ndarray, v_src: np.ndarray, t_dst: np.ndarray, *, angle: b
         vs = np.unwrap(vs)
     out = np.interp(t_dst.astype(float), ts, vs)
     if angle:
-        out = (out + math.pi) % (2.0 * math.pi) - math.pi
+        out = _wrapped(out)
     out[(t_dst < t_ok[0]) | (t_dst > t_ok[-1])] = np.nan
     if len(t_ok) >= 2:
         dt = np.diff(ts)
@@ -62,11 +67,6 @@ def _interp(t_src: np.ndarray, v_src: np.ndarray, t_dst: np.ndarray, *, angle: b
         exact = (ts[j] == t_dst) | (ts[j - 1] == t_dst)
         out[(dt[j - 1] > max_gap) & ~exact] = np.nan
     return out
-
-
-def _wrapped(a_rad: np.ndarray) -> np.ndarray:
-    """Angle differences wrapped to [-pi, pi)."""
-    return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def error_stats(err_rad: np.ndarray) -> dict[str, Any]:
@@ -218,7 +218,7 @@ def format_table(res: dict[str, Any], *, all_points: bool = False) -> str:
             for n in names:
                 v = pts[f"{n}_roll_rad"][i]
                 if math.isfinite(v):
-                    err_deg = abs(math.degrees(math.remainder(v - tr, 2 * math.pi)))
+                    err_deg = abs(math.degrees(wrap_angle_rad(v - tr)))
                     cells.append(f"{math.degrees(v):>12.2f} {err_deg:>6.2f}")
                 else:
                     cells.append(f"{'-':>12} {'-':>6}")

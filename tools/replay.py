@@ -443,22 +443,20 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             t_out, _, r_out = heapq.heappop(heap)
             yield t_out, r_out
 
-    unit_norms: list[tuple[float, float]] | None = []  # squared norms of the first IMU samples (unit check), then None
+    unit_samples: list[tuple[float, ...]] | None = []  # the first finite IMU samples (unit check), then None
 
     def check_units(t_ns: int) -> None:
         """The IMU's units from its first samples (``logs.contract.imu_units_problems``): an accelerometer not in
         m/s^2 is an error (every attitude would be wrong: 54 deg mean in g), a gyro too fast for a vehicle a warning."""
-        nonlocal unit_norms
-        assert unit_norms is not None
-        if unit_norms:
-            a = np.sqrt(np.median([x[0] for x in unit_norms]))
-            g = np.sqrt(np.median([x[1] for x in unit_norms]))
-            err, warn = c.imu_units_problems(float(a), float(g))
+        nonlocal unit_samples
+        assert unit_samples is not None
+        if unit_samples:
+            err, warn = c.imu_units_problems(np.array(unit_samples))
             if err:
                 raise LogFormatError(err, path=in_path, topic=tp.imu, t_ns=t_ns)
             if warn:
                 warnings_.append(f"{tp.imu}: {warn}")
-        unit_norms = None
+        unit_samples = None
 
     g2max, a2max = ecfg.imu.gyro_range_rad_s**2, ecfg.imu.accel_range_m_s2**2
     accepted = tp.types()
@@ -473,22 +471,22 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
         held: list[tuple[int, Any]] = []
         after: list[tuple[int, Any]] = []  # other records that came after the held samples (kept in order)
         last: int | None = None  # the stamp of the last IMU sample passed on
-        per_sample: list[int] = []  # the last batch's interval per sample, ns (for a batch after a gap)
+        per_sample: int | None = None  # the last batch's interval per sample, ns (for a batch after a gap)
 
         def flush() -> Any:
-            nonlocal last
+            nonlocal last, per_sample
             n, t_b = len(held), held[0][0]
             start = last
             if n > 1 and start is not None and t_b - start > max_gap_ns:
                 # after a gap: over the interval such a batch takes (spread over the gap, the estimator saw several
                 # short gaps instead of one, and no reset after a long one)
-                start = t_b - n * per_sample[0] if per_sample else None
+                start = t_b - n * per_sample if per_sample is not None else None
             if n == 1 or start is None or start >= t_b:
                 yield from held
             else:
                 respaced_n[0] += n - 1
                 if last is not None and t_b - last <= max_gap_ns:
-                    per_sample[:] = [(t_b - last) // n]
+                    per_sample = (t_b - last) // n
                 for i, (_, r) in enumerate(held):
                     yield start + (i + 1) * (t_b - start) // n, r
             last = t_b
@@ -537,11 +535,10 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
             while queue and queue[0][0] <= t:
                 fused_est.feed_roll(queue.popleft()[1])
             gyro, acc = s.gyro_rad_s, s.accel_m_s2  # float tuples (logs.reader.ImuTuple)
-            if unit_norms is not None:
-                a2, g2 = acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2], gyro[0] ** 2 + gyro[1] ** 2 + gyro[2] ** 2
-                if math.isfinite(a2 + g2):
-                    unit_norms.append((a2, g2))
-                if len(unit_norms) >= c.UNIT_CHECK_SAMPLES:
+            if unit_samples is not None:
+                if math.isfinite(sum(gyro) + sum(acc)):
+                    unit_samples.append((*gyro, *acc))
+                if len(unit_samples) >= c.UNIT_CHECK_SAMPLES:
                     check_units(rec.t_ns)
             # the offline levelling gets the samples the estimators accept (finite, within the sensor's range)
             if keep_imu and (gyro[0] * gyro[0] + gyro[1] * gyro[1] + gyro[2] * gyro[2] <= g2max
@@ -610,7 +607,7 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
                          "samples in batches): spread evenly over the interval since the previous stamp")
     if respaced_n[1]:
         warnings_.append(f"{tp.imu}: {respaced_n[1]} exact duplicate samples (same stamp and values) dropped")
-    if unit_norms:  # fewer samples than the check's count
+    if unit_samples:  # fewer samples than the check's count
         check_units(t_last or 0)
     if imu_est is None or fused_est is None:
         from logs.reader import remap_hint
@@ -674,11 +671,6 @@ def _decimate(states: list[EstimatorState], hz: float) -> list[EstimatorState]:
     return out
 
 
-def _dropped_warning(n: int) -> str:
-    return (f"the input already carries {n} estimate messages on {OUTPUT_PREFIX}* topics (an earlier replay's "
-            "output?): not copied; the output's estimates are this replay's alone")
-
-
 def _diag_values(st: EstimatorState) -> dict[str, Any]:
     d: dict[str, Any] = {"flags": ",".join(flag_names(st.flags)) or "none",
                          "roll_deg": f"{math.degrees(st.roll_rad):.4f}",
@@ -699,24 +691,34 @@ def _write_estimates(w: Any, res: ReplayResult, cfg: ReplayConfig) -> dict[str, 
     keep = _decimate_idx(sm.t_ns, cfg.output_hz)
     replaced: dict[str, int] = {}
 
-    def finite(topic: str, angles: tuple[float, ...], sigmas: tuple[float, ...]) -> tuple[tuple[float, ...],
-                                                                                           tuple[float, ...]] | None:
+    def checked(topic: str, angles: tuple[float, ...], sigmas: tuple[float, ...]) -> tuple[tuple[float, ...],
+                                                                                            tuple[float, ...]] | None:
         """Angles and sigmas with every non-finite pitch/yaw/sigma replaced (0.0 / UNKNOWN_SIGMA_RAD); None
         (message not written) for a non-finite roll. Both counted in ``replaced``."""
         fin = math.isfinite
         if (fin(angles[0]) and fin(angles[1]) and fin(angles[2]) and fin(sigmas[0]) and fin(sigmas[1])
-                and fin(sigmas[2])):  # the common case: roll and yaw in [-pi, pi] (unchanged there: remainder's n = 0)
-            return (math.remainder(angles[0], TAU), angles[1], math.remainder(angles[2], TAU)), sigmas
+                and fin(sigmas[2])):
+            return angles, sigmas  # the common case, as given (the writer converts to float)
         a = tuple(float(v) for v in angles)
         sg = tuple(float(v) for v in sigmas)
         if all(map(math.isfinite, a)) and all(map(math.isfinite, sg)):
-            return (math.remainder(a[0], TAU), a[1], math.remainder(a[2], TAU)), sg
+            return a, sg
         replaced[topic] = replaced.get(topic, 0) + 1
         if not math.isfinite(a[0]):
             return None
         bad = [k for k in range(3) if not (math.isfinite(a[k]) and math.isfinite(sg[k]))]
         a = tuple(0.0 if k in bad else a[k] for k in range(3))
         sg = tuple(UNKNOWN_SIGMA_RAD if k in bad else sg[k] for k in range(3))
+        return a, sg
+
+    def finite(topic: str, angles: tuple[float, ...], sigmas: tuple[float, ...]) -> tuple[tuple[float, ...],
+                                                                                           tuple[float, ...]] | None:
+        """:func:`checked`, with roll and yaw wrapped to [-pi, pi] (``math.remainder``: exactly the value given
+        within that range, where ``fusion.conventions.wrap_angle_rad``'s atan2 may move the last bit)."""
+        f = checked(topic, angles, sigmas)
+        if f is None:
+            return None
+        a, sg = f
         return (math.remainder(a[0], TAU), a[1], math.remainder(a[2], TAU)), sg
 
     for name, data in res.input_metadata.items():  # provenance (simulation, import); an earlier replay's as input.*
@@ -856,7 +858,8 @@ def replay(in_path: str, out_path: str, cfg: ReplayConfig | None = None, *, rema
     t2, c2 = time.perf_counter(), time.thread_time()
     warnings_ = list(res.warnings)
     if copier.dropped:
-        warnings_.append(_dropped_warning(copier.dropped))
+        warnings_.append(f"the input already carries {copier.dropped} estimate messages on {OUTPUT_PREFIX}* topics "
+                         "(an earlier replay's output?): not copied; the output's estimates are this replay's alone")
     n_ok = sum(1 for m in res.vision if m.ok)
     return {"input": in_path, "output": out_path, "duration_s": res.duration_s, "imu_samples": res.n_imu,
             "images": res.n_images, "vision_ok": n_ok, "vision_failed": len(res.vision) - n_ok,

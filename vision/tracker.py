@@ -40,7 +40,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from fusion.conventions import NS_PER_S, R_world_from_body, euler_from_R
+from fusion.conventions import NS_PER_S, R_world_from_body, euler_from_R, wrap_angle_rad
 from fusion.types import RollMeasurement
 from vision.config import TrackerConfig, VarianceModel
 from vision.features import Features
@@ -128,7 +128,7 @@ class _Keyframe:
     track_xy_px: np.ndarray | None = None  # corners tracked on the predicted path (track_points)
     half: np.ndarray | None = None  # cv2.pyrDown(gray), made on first use by the predicted path's coarse pass
     full: np.ndarray | None = None  # the frame before downsample (TrackerConfig.full_resolution_pass)
-    hint_rad: tuple[float, float] | None = None  # the attitude hint at this frame (max_hint_disagreement_rad)
+    hint_roll_rad: float | None = None  # the attitude hint's roll at this frame (max_hint_disagreement_rad)
 
 
 class RollTracker:
@@ -250,14 +250,15 @@ class RollTracker:
     def _new_keyframe(self, t_ns: int, feats: Features, gray: np.ndarray, R_wb: np.ndarray,
                       rp: tuple[float, float], mask: _LazyMask | None = None, levelled: bool = False) -> None:
         self._kf = _Keyframe(self._next_id, int(t_ns), feats, gray, orthonormalize(R_wb), rp, mask,
-                             self._track_points(gray, mask), full=self._g_full, hint_rad=rp if levelled else None)
+                             self._track_points(gray, mask), full=self._g_full,
+                             hint_roll_rad=rp[0] if levelled else None)
         self._next_id += 1
 
     def _promote(self, cand: _Keyframe) -> _Keyframe:
         """``cand`` as a keyframe with the next id (taken when adopted); its features stay lazy (:meth:`_features`)."""
         return _Keyframe(self._next_id, cand.t_ns, cand.features, cand.gray, cand.R_world_from_body,
                          cand.roll_pitch_rad, cand.mask, self._track_points(cand.gray, cand.mask), full=cand.full,
-                         hint_rad=cand.hint_rad)
+                         hint_roll_rad=cand.hint_roll_rad)
 
     @property
     def chain_t_ns(self) -> int | None:
@@ -284,7 +285,7 @@ class RollTracker:
             k.R_world_from_body = orthonormalize(Rc @ k.R_world_from_body)
             r, p, _ = euler_from_R(k.R_world_from_body)
             k.roll_pitch_rad = (r, p)
-            k.hint_rad = (r, p)  # the re-levelled chain's attitude: levelled (a hint from the levelling was rough)
+            k.hint_roll_rad = r  # the re-levelled chain's roll: levelled (a hint from the levelling was rough)
         self._R_wb_last = orthonormalize(Rc @ self._R_wb_last)
         return Rc
 
@@ -403,7 +404,7 @@ class RollTracker:
             r, predicted = self._register(self._kf, g, H_pred, detected, accept_weak=True, usable=usable)
         kf = self._kf
         age_s = (t_ns - kf.t_ns) / NS_PER_S
-        if r.ok and levelled and kf.hint_rad is not None:
+        if r.ok and levelled and kf.hint_roll_rad is not None:
             bad = self._hint_disagreement(kf, r.R_bodyA_from_bodyB, rp)
             if bad:
                 r = replace(r, ok=False, reason=bad)
@@ -457,7 +458,7 @@ class RollTracker:
             keyframe_age_s=age_s, method=self._method(), extra=extra,
         )
         this = _Keyframe(-1, int(t_ns), feats, g, orthonormalize(R_wb), (roll, pitch) if not hinted else rp, mask,
-                         full=self._g_full, hint_rad=rp if levelled else None)
+                         full=self._g_full, hint_roll_rad=rp[0] if levelled else None)
         if self._weak(r, t_ns, kf):
             # even against the freshest keyframe the link is weak: this frame becomes the keyframe
             self._kf = self._promote(this)
@@ -474,11 +475,11 @@ class RollTracker:
         pitch is the weaker hint (right after the levelling it still moves by a degree or more as the accelerometer
         and odometry updates come in: seen on the committed short log)."""
         limit = self.config.max_hint_disagreement_rad
-        assert kf.hint_rad is not None
+        assert kf.hint_roll_rad is not None
         r_k, _, _ = euler_from_R(kf.R_world_from_body)
         r_b, _, _ = euler_from_R(kf.R_world_from_body @ R_ab)
-        d_roll = math.remainder(r_b - r_k, 2 * math.pi)
-        h_roll = math.remainder(rp[0] - kf.hint_rad[0], 2 * math.pi)
+        d_roll = wrap_angle_rad(r_b - r_k)
+        h_roll = wrap_angle_rad(rp[0] - kf.hint_roll_rad)
         if abs(d_roll - h_roll) <= limit:
             return ""
         return (f"roll change {math.degrees(d_roll):+.2f} deg since the keyframe against the attitude hint's "
