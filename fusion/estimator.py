@@ -37,10 +37,15 @@ Rules for bad input (each counted in :class:`Counters` and flagged in the step's
   sample (``Estimator._bridge``).
 * A stamp that does not increase is dropped (``imu_backwards``); ``timing.backwards_reset_count``
   consecutive ones are a clock reset and re-initialise the filter.
-* A stamp step above ``timing.max_gap_s`` is a gap: the missing interval is not integrated (the rate is
-  unknown), roll/pitch variance grows by ``(timing.gap_rate_sigma_rad_s * gap)^2``, the vibration model
-  restarts; above ``timing.reset_gap_s`` the filter re-initialises. Vision frames captured inside a gap
-  (more than ``max_gap_s`` before its end) are stale: the attitude at their capture time is not modelled.
+* A stamp step above ``timing.max_gap_s`` is a gap (counted in ``gaps``, flag ``gap`` on the next output). Up to
+  ``timing.bridge_gap_s`` it is bridged (``gaps_bridged``): stand-in samples on the line between the samples on
+  either side, as for rejected samples, integrate the rotation across it, and roll/pitch variance grows by the
+  rate change the line may miss (``(max(s_rate, timing.bridge_rate_floor_rad_s) * gap)^2``, ``s_rate`` the
+  recent spread of the step rates); the accelerometer windows, the standstill test, the low-pass, the vibration
+  model and the lateral velocity restart after it. A longer gap is not integrated (the rate is unknown),
+  roll/pitch variance grows by ``(timing.gap_rate_sigma_rad_s * gap)^2``, the same models restart, and vision
+  frames captured inside it (more than ``max_gap_s`` before its end) are stale: the attitude at their capture
+  time is not modelled. Above ``timing.reset_gap_s`` the filter re-initialises.
   During the start-up levelling both are handled alike (dropped and flagged; a run of backwards stamps levels
   again), and a gap starts the levelling again from the sample after it (flag ``gap`` on the first output).
 * The streaming estimator never raises on numbers and never emits NaN: an update whose innovation covariance
@@ -119,6 +124,9 @@ FLAG_NAMES = {FLAG_INITIALISING: "initialising", FLAG_VISION_REJECTED: "vision_r
               FLAG_VIBRATION_OFF: "vibration_model_off"}
 
 
+BRIDGE_RATE_TAU_S = 1.0
+"""Time constant of the running spread of the step rates that sizes a bridged gap's variance (``Estimator._bridge_gap``,
+``timing.bridge_rate_floor_rad_s``), s."""
 _ACC_ROT_MIN2 = math.radians(0.25) ** 2
 """Squared rotation per filter step (rad^2) below which the accelerometer window is summed without rotating."""
 _EYE9 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
@@ -313,6 +321,8 @@ class Counters(NamedTuple):
     imu_out_of_range: int = 0
     imu_backwards: int = 0
     gaps: int = 0
+    gaps_bridged: int = 0
+    """Gaps (of ``gaps``) up to ``timing.bridge_gap_s`` bridged with stand-in samples (not in ``imu_accepted``)."""
     resets: int = 0
     steps: int = 0
     accel_fused: int = 0
@@ -710,6 +720,8 @@ class Estimator:
         self._period_ns = int(round(t.filter_period_s * NS_PER_S))
         self._gap_ns = int(round(t.max_gap_s * NS_PER_S))
         self._reset_gap_ns = int(round(t.reset_gap_s * NS_PER_S))
+        self._bridge_gap_ns = int(round(t.bridge_gap_s * NS_PER_S))
+        self._rate_ema_a = min(t.filter_period_s / BRIDGE_RATE_TAU_S, 1.0)
         self._history_ns = int(round(t.history_s * NS_PER_S))
         self._ab = tuple(float(v) for v in cfg.imu.accel_bias_m_s2) if any(cfg.imu.accel_bias_m_s2) else None
         self._g2max = cfg.imu.gyro_range_rad_s**2
@@ -804,6 +816,10 @@ class Estimator:
         self._g_last = (0.0, 0.0, 0.0)
         self._raw_last: tuple[float, ...] | None = None  # the sample at _t_last_ns as given (gyro, accel)
         self._bridge_n = 0  # samples rejected since the last accepted one (see _bridge)
+        self._dtn_last = 0  # the last accepted sample interval, ns (a bridged gap's stand-in spacing)
+        self._rate_ema = [0.0, 0.0, 0.0, 0.0]  # running means of the step rates p, q and of p^2, q^2 (_bridge_gap)
+        self._bridge_var_left = 0.0  # a bridged gap's roll/pitch variance not yet added, rad^2 ...
+        self._bridge_var_rate = 0.0  # ... and its rate over the gap, rad^2/s
         self._acc_g_start = (0.0, 0.0, 0.0)
         self._g_step_end = (0.0, 0.0, 0.0)  # mean gyro rate of the last step (the lateral velocity's lever arm)
         self._init_theta = [0.0] * 8  # integral of p, q; weighted sums of those integrals; their plain sums; the
@@ -883,6 +899,7 @@ class Estimator:
         self._t_last_ns = t_ns
         self._raw_last = raw
         self._g_last = (gx, gy, gz)
+        self._dtn_last = dtn
         dt = dtn * 1e-9
         # rotation vector of the step to second order (Bortz: + 1/2 sum of (angle so far) x (this increment));
         # the non-commutativity of fast rotations about changing axes (coning) that a mean rate misses
@@ -1242,6 +1259,8 @@ class Estimator:
             cnt["resets"] += 1
             self._reset()
             return self._feed_init(t_ns, gx, gy, gz, ax, ay, az)
+        if dtn <= self._bridge_gap_ns and self._dtn_last > 0 and self._raw_last is not None:
+            return self._bridge_gap(t_ns, dtn)
         # close the step in progress at the last good sample, then a gap step without integration
         out = self._complete_step() if self._sdt > 0.0 else None
         assert self._x is not None
@@ -1251,21 +1270,79 @@ class Estimator:
         step.flags |= FLAG_GAP
         self._t_last_ns = t_ns
         self._raw_last = self._raw_in
+        self._restart_after_gap(t_ns)
+        self._g_last = (gx, gy, gz)
+        self._acc_g_start = self._g_step_end = self._g_last
+        out2 = self._finish_step(step, band=False)
+        self._t_step_start_ns = t_ns
+        self._t_step_end_ns = t_ns + self._period_ns
+        return out2 if out2 is not None else out
+
+    def _restart_after_gap(self, t_ns: int) -> None:
+        """What an IMU gap leaves unknown starts again at ``t_ns``: the accelerometer window, the standstill test, the
+        low-passed gravity and the vibration model's state."""
         self._acc_window = [0.0] * 25
         self._acc_Q = None
         self._acc_t_ns = t_ns
         self._hold.clear()  # the attitude across the gap is unknown: the standstill test starts again
         self._lp_reset()  # the rotation across the gap is unknown: the low-passed gravity is lost
         self._lp_seed_ok = False
-        self._g_last = (gx, gy, gz)
-        self._acc_g_start = self._g_step_end = self._g_last
         if self._band_s is not None:
             self._band_s[:] = 0.0
             self._band_chk[:] = 0.0
-        out2 = self._finish_step(step, band=False)
-        self._t_step_start_ns = t_ns
-        self._t_step_end_ns = t_ns + self._period_ns
-        return out2 if out2 is not None else out
+
+    def _bridge_gap(self, t_ns: int, dtn: int) -> EstimatorState | None:
+        """A gap of ``dtn`` ns up to ``timing.bridge_gap_s`` ending at the sample being fed (``_raw_in``, as given):
+        stand-in samples at the last sample interval, then the sample. Their roll- and pitch-axis rates are the running
+        means of the step rates (``BRIDGE_RATE_TAU_S``), their yaw-axis rate and their specific force on the line
+        between the two samples. The variance added to roll and pitch covers a rate change of the size the rates
+        have just shown; the models that the stand-ins' missing vibration would mislead restart after them
+        (:meth:`_restart_after_gap`, and the lateral velocity)."""
+        self._count["gaps_bridged"] += 1
+        m = self._rate_ema
+        s2 = max(m[2] - m[0] * m[0], m[3] - m[1] * m[1], self.cfg.timing.bridge_rate_floor_rad_s ** 2)
+        gap_s = dtn * 1e-9
+        # spread over the stand-in steps in proportion to their length (the stand-ins' error grows along the gap, and
+        # a vision frame captured in it is fused against what has grown by then); what is left at the end (the step
+        # in progress) goes to the next step
+        self._bridge_var_left = s2 * gap_s * gap_s
+        self._bridge_var_rate = s2 * gap_s
+        raw = self._raw_in
+        n_in = self._count["imu_accepted"]
+        self._acc_t_ns = t_ns  # no accelerometer window ends on the line (its sums are dropped below)
+        n = max(round(dtn / self._dtn_last), -(-dtn // self._gap_ns))
+        last, r0 = self._t_last_ns, self._raw_last
+        assert last is not None and r0 is not None
+        R = self._R
+        # body-frame stand-in rates: about the roll and pitch axes their running means (the line between the two
+        # samples would carry their vibration through the gap: on the simulated tractor logs 0.3 s gaps came out
+        # 0.1-0.5 deg further off than with the means), about the yaw axis the line (a turn's rate); to the IMU
+        # frame with R^T
+        z0 = r0[2] if R is None else R[6] * r0[0] + R[7] * r0[1] + R[8] * r0[2]
+        z1 = raw[2] if R is None else R[6] * raw[0] + R[7] * raw[1] + R[8] * raw[2]
+        bx, by = m[0], m[1]
+        out = None
+        for j in range(1, n):
+            k = j / n
+            bz = z0 + k * (z1 - z0)
+            g = (bx, by, bz) if R is None else (R[0] * bx + R[3] * by + R[6] * bz, R[1] * bx + R[4] * by + R[7] * bz,
+                                                R[2] * bx + R[5] * by + R[8] * bz)
+            st = self.feed_imu(last + (dtn * j) // n, g, (r0[3] + k * (raw[3] - r0[3]), r0[4] + k * (raw[4] - r0[4]),
+                                                         r0[5] + k * (raw[5] - r0[5])))
+            if st is not None:
+                out = st
+        self._count["imu_accepted"] = n_in  # stand-ins are not samples
+        self._next_extra_var += self._bridge_var_left
+        self._bridge_var_left = 0.0
+        last = self._t_last_ns
+        assert last is not None
+        self._restart_after_gap(last)
+        self._acc_g_start = self._g_step_end = self._g_last  # the window's angular acceleration starts here too
+        if self._nhc_on:
+            self._nhc_restart = True
+        self._pending_flags |= FLAG_GAP  # on the next output (a stand-in step's is not returned when a later one is)
+        st = self.feed_imu(t_ns, raw[:3], raw[3:])
+        return st if st is not None else out
 
     def _new_step(self, t_ns: int, dt_s: float, gyro: tuple[float, float, float]) -> _Step:
         step = _Step(self._step_idx, t_ns, dt_s, gyro)
@@ -1281,9 +1358,18 @@ class Estimator:
         assert t_ns is not None
         step = _Step(self._step_idx, t_ns, dt, gyro)  # = self._new_step, inlined (every filter step)
         self._step_idx += 1
+        m, a = self._rate_ema, self._rate_ema_a
+        m[0] += a * (gyro[0] - m[0])
+        m[1] += a * (gyro[1] - m[1])
+        m[2] += a * (gyro[0] * gyro[0] - m[2])
+        m[3] += a * (gyro[1] * gyro[1] - m[3])
         if self._next_extra_var > 0.0:
             step.extra_var = self._next_extra_var
             self._next_extra_var = 0.0
+        if self._bridge_var_left > 0.0:  # a stand-in step of a bridged gap (_bridge_gap)
+            v = min(self._bridge_var_rate * dt, self._bridge_var_left)
+            step.extra_var += v
+            self._bridge_var_left -= v
         if self._nhc_on:
             od = self._fresh_odom(t_ns)
             if self._nhc_restart:  # (step.vel None: v_y restarts at 0, uncorrelated)

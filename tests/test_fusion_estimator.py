@@ -347,10 +347,10 @@ def test_clock_reset_reinitialises() -> None:
 def test_gap_flagged_sigma_grows_and_filter_recovers() -> None:
     sc = synthetic_scenario(seed=6, duration_s=20.0)
     keep = np.ones(len(sc.imu.t_ns), bool)
-    keep[2000:2100] = False  # 0.5 s without IMU
+    keep[2000:2300] = False  # 1.5 s without IMU: longer than timing.bridge_gap_s, not integrated
     imu = ImuArrays(sc.imu.t_ns[keep], sc.imu.gyro_rad_s[keep], sc.imu.accel_m_s2[keep])
     out, est = run_filter(imu, (), use_vision=False)  # (with vision the chain re-pins roll at once)
-    assert est.counters.gaps == 1 and est.counters.resets == 0
+    assert est.counters.gaps == 1 and est.counters.resets == 0 and est.counters.gaps_bridged == 0
     i_gap = next(i for i, s in enumerate(out) if s.flags & FLAG_GAP)
     assert out[i_gap].sigma_roll_inst_rad > 3 * out[i_gap - 1].sigma_roll_inst_rad
     assert out[-1].sigma_roll_inst_rad < 0.5 * out[i_gap].sigma_roll_inst_rad  # the accelerometer brings it back
@@ -364,6 +364,94 @@ def test_gap_flagged_sigma_grows_and_filter_recovers() -> None:
     imu2 = ImuArrays(sc.imu.t_ns[keep2], sc.imu.gyro_rad_s[keep2], sc.imu.accel_m_s2[keep2])
     _, est2 = run_filter(imu2, sc.rolls)
     assert est2.counters.resets == 1
+
+
+BRIDGE_GAP_S = 0.3
+"""A short IMU dropout (a driver stall, a USB hiccup), bridged by default (``timing.bridge_gap_s``)."""
+BRIDGE_EXTRA_DEG = 0.5
+"""Max |roll| and |pitch| error over the 3 s after a bridged gap, at most this much above the same span without it."""
+UNBRIDGED_EXCESS_DEG = 1.0
+"""The same test with bridging off exceeds that by this much somewhere: the test tells the two apart."""
+
+
+@functools.lru_cache(maxsize=1)
+def _tractor_imu(duration_s: float = 45.0) -> tuple[ImuArrays, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                    np.ndarray]:
+    """The simulator's tractor (seed 0, vibration 1; its engine and chassis vibration in the accelerometer, which
+    ``synthetic_scenario`` does not have) as an IMU stream: arrays, truth t_ns, roll, pitch, IMU mount, lever arm."""
+    from tools import simulator as sim
+
+    cfg = sim.SimConfig(duration_s=duration_s, seed=0)
+    t_s = np.arange(int(duration_s * cfg.imu_hz)) / cfg.imu_hz
+    kin = sim.Trajectory(cfg).sample(t_s)
+    g, a = sim.imu_measured(*sim.imu_true(cfg, kin), sim.draw_imu_errors(cfg, len(t_s)))
+    R_bi, r = sim.imu_mount(cfg)
+    t_ns = (np.round(t_s * 1e9) + 1_000_000_000).astype(np.int64)
+    return ImuArrays(t_ns, g, a), t_ns, kin.roll_rad, kin.pitch_rad, R_bi, r
+
+
+def _max_error_after_deg(out, t_ns, roll, pitch, t0_ns: int) -> float:  # type: ignore[no-untyped-def]
+    """Max |roll| or |pitch| error (deg) of the outputs in [t0, t0 + 3 s), against the vibration-free truth."""
+    sel = [s for s in out if t0_ns <= s.t_ns < t0_ns + 3_000_000_000]
+    tt = np.array([s.t_ns for s in sel])
+    er = np.array([s.roll_rad for s in sel]) - np.interp(tt, t_ns, roll)
+    ep = np.array([s.pitch_rad for s in sel]) - np.interp(tt, t_ns, pitch)
+    return float(np.degrees(max(np.abs(er).max(), np.abs(ep).max())))
+
+
+def test_a_short_imu_gap_is_bridged_and_the_estimate_comes_out_where_it_went_in() -> None:
+    """The reviewer's finding: a 0.3 s gap used to inflate roll/pitch by 10 deg/s x 0.3 s = 3 deg of sigma, and the
+    next vibration-contaminated accelerometer window moved the attitude by 1.2-1.9 deg (roll) and up to 2.5 deg
+    (pitch). Bridged, the IMU-only filter (no camera, no odometry) comes out of the gap about where it went in."""
+    imu, t_ns, roll, pitch, R_bi, r = _tractor_imu()
+    ref, _ = run_filter(imu, (), use_vision=False, R_body_from_imu=R_bi, p_imu_in_body_m=r)
+    off = dataclasses.replace(EstimatorConfig(), timing=dataclasses.replace(EstimatorConfig().timing,
+                                                                            bridge_gap_s=0.0))
+    n_gap = int(round(BRIDGE_GAP_S / ((t_ns[1] - t_ns[0]) * 1e-9)))
+    excess = []
+    for t_gap_s in (20.0, 30.0, 40.0):
+        i0 = int(np.searchsorted(t_ns, t_ns[0] + int(t_gap_s * 1e9)))
+        keep = np.ones(len(t_ns), bool)
+        keep[i0:i0 + n_gap] = False
+        gapped = ImuArrays(imu.t_ns[keep], imu.gyro_rad_s[keep], imu.accel_m_s2[keep])
+        out, est = run_filter(gapped, (), use_vision=False, R_body_from_imu=R_bi, p_imu_in_body_m=r)
+        c = est.counters
+        assert (c.gaps, c.gaps_bridged, c.resets) == (1, 1, 0)
+        assert c.imu_accepted == len(gapped.t_ns)  # the stand-ins are not counted as samples
+        t_end = int(t_ns[i0 + n_gap])
+        flagged = [s for s in out if s.flags & FLAG_GAP]
+        assert len(flagged) == 1 and t_end <= flagged[0].t_ns <= t_end + 20_000_000
+        before = [s for s in out if s.t_ns < t_ns[i0]][-1]
+        assert flagged[0].sigma_roll_inst_rad > before.sigma_roll_inst_rad  # what the stand-ins may miss
+        base = _max_error_after_deg(ref, t_ns, roll, pitch, t_end)
+        assert _max_error_after_deg(out, t_ns, roll, pitch, t_end) <= base + BRIDGE_EXTRA_DEG, t_gap_s
+        unbridged, est_off = run_filter(gapped, (), cfg=off, use_vision=False, R_body_from_imu=R_bi,
+                                        p_imu_in_body_m=r)
+        assert est_off.counters.gaps_bridged == 0
+        excess.append(_max_error_after_deg(unbridged, t_ns, roll, pitch, t_end) - base)
+    assert max(excess) > BRIDGE_EXTRA_DEG + UNBRIDGED_EXCESS_DEG
+
+
+def test_a_bridged_gap_keeps_a_vision_frame_captured_in_it() -> None:
+    """A frame captured inside a bridged gap is fused at its capture time (a gap that is not bridged has no
+    attitude there: such a frame is rejected as stale)."""
+    sc = synthetic_scenario(seed=8, duration_s=12.0)
+    keep = np.ones(len(sc.imu.t_ns), bool)
+    i0 = 1400
+    keep[i0:i0 + 80] = False  # 0.4 s
+    imu = ImuArrays(sc.imu.t_ns[keep], sc.imu.gyro_rad_s[keep], sc.imu.accel_m_s2[keep])
+    inside = [m for m in sc.rolls if sc.imu.t_ns[i0] < m.t_ns < sc.imu.t_ns[i0 + 80] - 100_000_000]
+    assert inside
+    _, est_ref = run_filter(sc.imu, sc.rolls)  # no gap (its stale frames: before the first step, in the levelling)
+    _, est = run_filter(imu, sc.rolls)
+    off = dataclasses.replace(EstimatorConfig(), timing=dataclasses.replace(EstimatorConfig().timing,
+                                                                            bridge_gap_s=0.0))
+    _, est_off = run_filter(imu, sc.rolls, cfg=off)
+    ref = est_ref.counters
+    assert (est.counters.vision_rejected_stale, est.counters.vision_fused) == (ref.vision_rejected_stale,
+                                                                                ref.vision_fused)
+    assert est_off.counters.vision_rejected_stale >= ref.vision_rejected_stale + len(inside)
+    assert est_off.counters.vision_fused <= ref.vision_fused - len(inside)
 
 
 def test_vision_failures_and_invalid_measurements_never_fused() -> None:
