@@ -32,6 +32,14 @@ class ImuNoise:
     """Samples with |gyro| above this are rejected as out of range, rad/s."""
     accel_range_m_s2: float = 16 * 9.80665
     """Samples with |accel| above this are rejected as out of range, m/s^2."""
+    accel_clip_m_s2: float = 0.0
+    """The accelerometer's full scale per axis, m/s^2: a sample at 99.9 % of it on an axis has clipped there (its
+    true value is beyond it). 0 (default): found from the data, as ``fieldroll doctor`` does: an axis whose
+    largest magnitude, at least :data:`fusion.estimator.CLIP_MIN_ACCEL_M_S2` (1.5 g), repeats in
+    :data:`fusion.estimator.CLIP_MIN_REPEATS` samples, more than lie just below it (a plateau,
+    :data:`fusion.estimator.CLIP_PLATEAU`), clips at it from then on. ``inf``: no clipping. In a window
+    whose samples clipped on one axis that axis's mean is restored from gravity's norm (``Estimator._unclip``);
+    one clipped on more axes is not fused."""
     accel_bias_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Calibrated accelerometer bias in the IMU frame, subtracted from every sample, m/s^2 (e.g. from a
     two-position calibration on level ground). A bias along y is indistinguishable from roll while driving
@@ -455,9 +463,9 @@ a covariance singular; the settings where 0 disables something, or means "known"
 sigma floor, which the estimator handles, are not here)."""
 
 
-ESTIMATOR_INF_OK = frozenset({"accel.lowpass_switch_m_s2", "accel.gate_chi2", "nhc.gate_chi2", "vision.gate_chi2",
-                              "accel.norm_gate_m_s2", "accel.turn_gate_rad_s", "accel.lowpass_norm_gate_m_s2",
-                              "accel.lowpass_max_sigma_rad"})
+ESTIMATOR_INF_OK = frozenset({"imu.accel_clip_m_s2", "accel.lowpass_switch_m_s2", "accel.gate_chi2", "nhc.gate_chi2",
+                              "vision.gate_chi2", "accel.norm_gate_m_s2", "accel.turn_gate_rad_s",
+                              "accel.lowpass_norm_gate_m_s2", "accel.lowpass_max_sigma_rad"})
 """Estimator settings that may be ``inf``: gates and caps ("never gate"; only compared, never converted to a count
 or a time step) and ``accel.lowpass_switch_m_s2`` (``inf`` = first order only)."""
 

@@ -124,6 +124,15 @@ FLAG_NAMES = {FLAG_INITIALISING: "initialising", FLAG_VISION_REJECTED: "vision_r
               FLAG_VIBRATION_OFF: "vibration_model_off"}
 
 
+CLIP_MIN_ACCEL_M_S2 = 1.5 * GRAVITY_M_S2
+"""Below this an axis's repeated largest magnitude is not taken as a clip level (a still or slow vehicle repeats its
+values), m/s^2 (the same as ``fieldroll doctor``'s)."""
+CLIP_MIN_REPEATS = 3
+"""An axis's largest magnitude seen in this many samples ..."""
+CLIP_PLATEAU = 0.98
+"""... and in more samples than lie within this fraction below it since it was first seen, is its clip level
+(``imu.accel_clip_m_s2`` = 0): a clipped signal piles up at its level, an unclipped peak (a pure sinusoid's too, or
+a coarse ADC's largest step) has more samples just below its largest value than at it."""
 BRIDGE_RATE_TAU_S = 1.0
 """Time constant of the running spread of the step rates that sizes a bridged gap's variance (``Estimator._bridge_gap``,
 ``timing.bridge_rate_floor_rad_s``), s."""
@@ -320,6 +329,12 @@ class Counters(NamedTuple):
     imu_nonfinite: int = 0
     imu_out_of_range: int = 0
     imu_backwards: int = 0
+    accel_clipped: int = 0
+    """Samples with an accelerometer axis at its clip level (``imu.accel_clip_m_s2``) ..."""
+    accel_clipped_windows: int = 0
+    """... accelerometer windows that held them (their clipped axis restored from gravity's norm, ``_unclip``) ..."""
+    accel_rejected_clipped: int = 0
+    """... and those of them not fused (more than one axis clipped, or one that carries little of gravity)."""
     gaps: int = 0
     gaps_bridged: int = 0
     """Gaps (of ``gaps``) up to ``timing.bridge_gap_s`` bridged with stand-in samples (not in ``imu_accepted``)."""
@@ -726,6 +741,14 @@ class Estimator:
         self._ab = tuple(float(v) for v in cfg.imu.accel_bias_m_s2) if any(cfg.imu.accel_bias_m_s2) else None
         self._g2max = cfg.imu.gyro_range_rad_s**2
         self._a2max = cfg.imu.accel_range_m_s2**2
+        clip = cfg.imu.accel_clip_m_s2
+        self._clip_on = clip != math.inf and self.use_accel
+        self._clip_level = [clip] * 3  # per IMU axis, m/s^2 (0: not found yet)
+        self._clip_max = [0.0] * 3  # while finding it: the largest magnitude so far ...
+        self._clip_rep = [0] * 3  # ... in how many samples, and in how many just below it (CLIP_PLATEAU) since
+        self._clip_near = [0] * 3
+        # a sample is looked at (_clip_sample) when |a|^2 exceeds this: the slow path runs only near a clip level
+        self._clip_a2 = min(CLIP_MIN_ACCEL_M_S2, 0.999 * clip if clip > 0 else math.inf) ** 2
         self._band = ekf.band_model(cfg.vibration, t.filter_period_s) if cfg.vibration.enabled else None
         self._band_var = self._band.vibration_var_rad2() if self._band is not None else 0.0
         # the kernel takes arrays either way: without the band model a zero state whose vibration stays 0
@@ -818,6 +841,7 @@ class Estimator:
         self._bridge_n = 0  # samples rejected since the last accepted one (see _bridge)
         self._dtn_last = 0  # the last accepted sample interval, ns (a bridged gap's stand-in spacing)
         self._rate_ema = [0.0, 0.0, 0.0, 0.0]  # running means of the step rates p, q and of p^2, q^2 (_bridge_gap)
+        self._win_clip = [0, 0, 0]  # clipped samples per IMU axis in the accelerometer window (_clip_sample)
         self._bridge_var_left = 0.0  # a bridged gap's roll/pitch variance not yet added, rad^2 ...
         self._bridge_var_rate = 0.0  # ... and its rate over the gap, rad^2/s
         self._acc_g_start = (0.0, 0.0, 0.0)
@@ -876,6 +900,8 @@ class Estimator:
             if out is not None:  # a step completed at a stand-in: at most one output per call (the latest)
                 st = self.feed_imu(t_ns, gyro_rad_s, accel_m_s2)
                 return st if st is not None else out
+        if a2 > self._clip_a2 and self._clip_on:
+            self._clip_sample(ax, ay, az)
         raw = (gx, gy, gz, ax, ay, az)
         ab = self._ab
         if ab is not None:
@@ -937,6 +963,67 @@ class Estimator:
         if t_ns >= self._t_step_end_ns:
             return self._complete_step()
         return None
+
+    @property
+    def accel_clip_levels_m_s2(self) -> tuple[float, float, float]:
+        """The accelerometer's clip level per IMU axis (``imu.accel_clip_m_s2``, or found in the data; 0: none found,
+        ``inf``: no clipping)."""
+        c = self._clip_level
+        return (c[0], c[1], c[2])
+
+    def _clip_sample(self, ax: float, ay: float, az: float) -> None:
+        """A sample (IMU frame, as given) large enough to be at a clip level: count its clipped axes into the window
+        (``_win_clip``), or, where the level is not known yet, look for it (see ``imu.accel_clip_m_s2``)."""
+        for i, v in enumerate((ax, ay, az)):
+            a = abs(v)
+            if a < CLIP_MIN_ACCEL_M_S2 and self._clip_level[i] == 0.0:
+                continue
+            c = self._clip_level[i]
+            if c == 0.0:
+                mx = self._clip_max[i]
+                if a == mx:
+                    self._clip_rep[i] += 1
+                    if self._clip_rep[i] >= CLIP_MIN_REPEATS and self._clip_rep[i] > self._clip_near[i]:
+                        self._clip_level[i] = a
+                        self._clip_a2 = min(self._clip_a2, (0.999 * a) ** 2)
+                        self._win_clip[i] += 1
+                        self._count["accel_clipped"] += 1
+                elif a > mx:
+                    self._clip_max[i] = a
+                    self._clip_rep[i] = 1
+                    self._clip_near[i] = 0
+                elif a >= CLIP_PLATEAU * mx:
+                    self._clip_near[i] += 1
+            elif a >= 0.999 * c:
+                self._win_clip[i] += 1
+                self._count["accel_clipped"] += 1
+
+    def _unclip(self, f_body: tuple[float, float, float]) -> tuple[float, float, float] | None:
+        """The window mean ``f_body`` (compensated: gravity alone, body frame) with its one clipped IMU axis
+        (``_win_clip``) replaced by the value that gives it gravity's norm, its sign kept: clipping cuts the
+        vibration's peaks on that axis and biases its mean (a 2 g part under 15 m/s^2 of engine heave at 5 deg of
+        roll: +0.5 deg of roll without odometry), while the other two axes are whole. None when more than one axis
+        clipped, when the restored axis would carry less than half of gravity (the root is ill-conditioned there),
+        or when the clipped mean is too close to 0 for its sign (5 % of g)."""
+        wc = self._win_clip
+        axes = [i for i in range(3) if wc[i]]
+        if len(axes) != 1:
+            return None
+        k = axes[0]
+        R = self._R
+        fx, fy, fz = f_body
+        if R is not None:  # body -> IMU: R^T
+            fx, fy, fz = (R[0] * fx + R[3] * fy + R[6] * fz, R[1] * fx + R[4] * fy + R[7] * fz,
+                          R[2] * fx + R[5] * fy + R[8] * fz)
+        f = [fx, fy, fz]
+        rest2 = sum(f[i] * f[i] for i in range(3) if i != k)
+        if rest2 > 0.75 * GRAVITY_M_S2 * GRAVITY_M_S2 or abs(f[k]) < 0.05 * GRAVITY_M_S2:
+            return None
+        f[k] = math.copysign(math.sqrt(GRAVITY_M_S2 * GRAVITY_M_S2 - rest2), f[k])
+        if R is None:
+            return (f[0], f[1], f[2])
+        return (R[0] * f[0] + R[1] * f[1] + R[2] * f[2], R[3] * f[0] + R[4] * f[1] + R[5] * f[2],
+                R[6] * f[0] + R[7] * f[1] + R[8] * f[2])
 
     def _bridge(self, t_ns: int, gyro_rad_s: Sequence[float] | np.ndarray, accel_m_s2: Sequence[float] | np.ndarray,
                 ) -> EstimatorState | None:
@@ -1170,6 +1257,13 @@ class Estimator:
             u, u0 = od[1], self._init_u0
             du = (u - u0[1]) / ((od[0] - u0[0]) * 1e-9) if u0 is not None and od[0] > u0[0] else 0.0
             f_mean = f_mean - np.array((du, omega[2] * u, -omega[1] * u))
+        wc = self._win_clip
+        if wc[0] or wc[1] or wc[2]:  # clipped samples in the levelling: its clipped axis as in the windows
+            self._count["accel_clipped_windows"] += 1
+            fixed = self._unclip((float(f_mean[0]), float(f_mean[1]), float(f_mean[2])))
+            if fixed is not None:
+                f_mean = np.array(fixed)
+            self._win_clip = [0, 0, 0]
         roll0, pitch0 = roll_pitch_from_accel(f_mean)
         # the (weighted) mean specific force gives the mean attitude over the window; move it to the window's end
         # with the gyro (small-angle: the weighted mean over samples of the rate integral from each sample to the end),
@@ -1284,6 +1378,7 @@ class Estimator:
         self._acc_window = [0.0] * 25
         self._acc_Q = None
         self._acc_t_ns = t_ns
+        self._win_clip = [0, 0, 0]
         self._hold.clear()  # the attitude across the gap is unknown: the standstill test starts again
         self._lp_reset()  # the rotation across the gap is unknown: the low-passed gravity is lost
         self._lp_seed_ok = False
@@ -1600,6 +1695,23 @@ class Estimator:
             # a_body = du/dt x_hat + omega x (u x_hat) = (du, r u, -q u)
             fx, fy, fz = fx - du, fy - oz * u, fz - -oy * u
         win_norm_dev = abs(math.sqrt(fx * fx + fy * fy + fz * fz) - GRAVITY_M_S2)
+        wc = self._win_clip
+        clipped = bool(wc[0] or wc[1] or wc[2])
+        unclipped = None
+        if clipped:
+            # the window path with the clipped axis restored from gravity's norm (its norm gate then has nothing to
+            # test), or rejected where that is not possible; the low-pass neither takes the window nor counts it as a
+            # rejection (a clipping accelerometer is not a hand-held one), and restarts (its memory would skip one)
+            cnt["accel_clipped_windows"] += 1
+            unclipped = self._unclip((fx, fy, fz))
+            self._win_clip = [0, 0, 0]
+            if unclipped is not None:
+                fx, fy, fz = unclipped
+                win_norm_dev = 0.0
+            if self._lp is not None:
+                self._lp_reset()
+                self._lp_seed_ok = False
+            f_lp = None
         if f_lp is not None:  # the same compensations
             f = (f_lp[0] + fx - f0[0], f_lp[1] + fy - f0[1], f_lp[2] + fz - f0[2])
         self._acc_window = [0.0] * 25
@@ -1616,7 +1728,9 @@ class Estimator:
             step.pitch_only = True
         # the window path's hard gates (also the evidence for the automatic low-pass mode)
         win_reject = None
-        if win_norm_dev > cfg.norm_gate_m_s2:
+        if clipped and unclipped is None:
+            win_reject = "accel_rejected_clipped"
+        elif win_norm_dev > cfg.norm_gate_m_s2:
             win_reject = "accel_rejected_norm"
         elif not speed_known and abs(oz) > cfg.turn_gate_rad_s:
             win_reject = "accel_rejected_turn"
@@ -1648,8 +1762,8 @@ class Estimator:
             g = step.gyro
             self._lp_hist.append(((fx, fy, fz), w[9], w[10], w[11], Q, float(x[ROLL]), float(x[PITCH]),
                                   (g[0] - b[0]) * step.dt_s, (g[1] - b[1]) * step.dt_s, (g[2] - b[2]) * step.dt_s))
-        use_lp = self._lp_always
-        if self._lp_on and not use_lp:
+        use_lp = self._lp_always and not clipped
+        if self._lp_on and not use_lp and not clipped:
             # auto: the low-pass while the window path rejects a large fraction of the windows; it runs (warm)
             # from a small fraction on, started from the estimated gravity, and stops when hardly any is rejected
             rf = self._lp_rej_frac

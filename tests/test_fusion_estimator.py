@@ -454,6 +454,76 @@ def test_a_bridged_gap_keeps_a_vision_frame_captured_in_it() -> None:
     assert est_off.counters.vision_fused <= ref.vision_fused - len(inside)
 
 
+CLIP_TOL_DEG = 0.1
+"""Mean |roll error| of a clipping accelerometer, at most this much above the same IMU unclipped."""
+CLIP_BIAS_MIN_DEG = 0.3
+"""The same with clipping ignored (``accel_clip_m_s2 = inf``) is at least this much worse: the test tells them apart."""
+
+
+def _heaved_imu(heave_m_s2: float, lateral_m_s2: float, *, duration_s: float = 30.0, rate_hz: float = 400.0,
+                seed: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """A still IMU at 5 deg of roll under engine vibration (heave at 27 Hz along z, lateral at 31 Hz along y), MEMS
+    noise and gyro bias (the reviewer's repro): t_ns, gyro, accel (unclipped), true roll."""
+    rng = np.random.default_rng(seed)
+    g, roll = 9.80665, math.radians(5.0)
+    n = int(duration_s * rate_hz)
+    t = np.arange(n) / rate_hz
+    acc = np.column_stack([np.zeros(n), np.full(n, g * math.sin(roll)), np.full(n, g * math.cos(roll))])
+    acc[:, 2] += heave_m_s2 * np.sin(2 * math.pi * 27 * t)
+    acc[:, 1] += lateral_m_s2 * np.sin(2 * math.pi * 31 * t + 0.4)
+    acc += 1.5e-3 * math.sqrt(rate_hz) * rng.standard_normal((n, 3))
+    gyr = 2.4e-4 * math.sqrt(rate_hz) * rng.standard_normal((n, 3)) + np.radians([0.3, -0.2, 0.2])
+    return (np.arange(n) * int(1e9 / rate_hz) + 1_000_000_000).astype(np.int64), gyr, acc, roll
+
+
+def _mean_roll_error_deg(t_ns, gyr, acc, roll, cfg=None):  # type: ignore[no-untyped-def]
+    out, est = run_filter(ImuArrays(t_ns, gyr, acc), (), cfg=cfg, use_vision=False)
+    return float(np.degrees(np.mean([abs(s.roll_rad - roll) for s in out if not s.initialising]))), est
+
+
+@pytest.mark.parametrize("heave_m_s2", [15.0, 30.0])
+def test_a_clipping_accelerometer_is_found_and_its_clipped_axis_restored(heave_m_s2: float) -> None:
+    """A +-2 g part under engine heave clips the peaks on z and biases the window means (the reviewer's finding: +0.5
+    deg of roll at 15 m/s^2, no warning). The clip level is found in the data, and each window's clipped axis is
+    restored from gravity's norm; a configured full scale does the same."""
+    t_ns, gyr, acc, roll = _heaved_imu(heave_m_s2, 0.3 * 15.0)
+    two_g = 2 * 9.80665
+    clipped = np.clip(acc, -two_g, two_g)
+    assert np.mean(np.abs(acc[:, 2]) > two_g) > 0.2
+    whole, _ = _mean_roll_error_deg(t_ns, gyr, acc, roll)
+    found, est = _mean_roll_error_deg(t_ns, gyr, clipped, roll)
+    c = est.counters
+    assert c.accel_clipped == int(np.sum(np.abs(clipped[:, 2]) >= 0.999 * two_g)) - 2  # from the 3rd sample on
+    assert est.accel_clip_levels_m_s2[2] == pytest.approx(two_g) and est.accel_clip_levels_m_s2[:2] == (0.0, 0.0)
+    assert c.accel_clipped_windows > 0.9 * c.accel_fused and c.accel_rejected_clipped == 0
+    assert found <= whole + CLIP_TOL_DEG
+    imu = EstimatorConfig().imu
+    given, _ = _mean_roll_error_deg(t_ns, gyr, clipped, roll,
+                                    EstimatorConfig(imu=dataclasses.replace(imu, accel_clip_m_s2=two_g)))
+    assert given <= whole + CLIP_TOL_DEG
+    ignored, est_off = _mean_roll_error_deg(t_ns, gyr, clipped, roll,
+                                            EstimatorConfig(imu=dataclasses.replace(imu, accel_clip_m_s2=math.inf)))
+    assert est_off.counters.accel_clipped == 0
+    assert ignored >= whole + CLIP_BIAS_MIN_DEG
+
+
+def test_an_unclipped_strong_vibration_is_not_taken_for_clipping() -> None:
+    """The same heave (30 m/s^2, 3 g peaks) on a +-16 g part: its largest values do not pile up, no clip level."""
+    t_ns, gyr, acc, roll = _heaved_imu(30.0, 4.5, duration_s=10.0)
+    _, est = _mean_roll_error_deg(t_ns, gyr, acc, roll)
+    assert est.counters.accel_clipped == 0 and est.accel_clip_levels_m_s2 == (0.0, 0.0, 0.0)
+
+
+def test_windows_clipped_on_two_axes_are_not_fused() -> None:
+    """Two clipped axes leave one equation (the norm) for two unknowns: those windows are rejected and counted."""
+    t_ns, gyr, acc, roll = _heaved_imu(15.0, 25.0, duration_s=10.0)
+    two_g = 2 * 9.80665
+    _, est = _mean_roll_error_deg(t_ns, gyr, np.clip(acc, -two_g, two_g), roll)
+    c = est.counters
+    assert est.accel_clip_levels_m_s2[1:] == (pytest.approx(two_g), pytest.approx(two_g))
+    assert c.accel_rejected_clipped > 0.5 * c.accel_clipped_windows > 0
+
+
 def test_vision_failures_and_invalid_measurements_never_fused() -> None:
     sc = synthetic_scenario(seed=7, duration_s=8.0)
     rolls = list(sc.rolls)

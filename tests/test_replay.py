@@ -262,8 +262,8 @@ def _numeric_leaves(d: object, path: tuple = ()) -> list[tuple]:
 INF_OK = {"estimator." + k for k in ("accel.lowpass_switch_m_s2", "accel.gate_chi2", "nhc.gate_chi2",
                                      "vision.gate_chi2", "accel.norm_gate_m_s2", "accel.turn_gate_rad_s",
                                      "accel.lowpass_norm_gate_m_s2", "accel.lowpass_max_sigma_rad")}
-INF_OK |= {"tracker.max_keyframe_age_s", "tracker.max_hint_disagreement_rad"}
-"""Settings where inf means "never gate" / "no cap" / "first order only": they must load."""
+INF_OK |= {"tracker.max_keyframe_age_s", "tracker.max_hint_disagreement_rad", "estimator.imu.accel_clip_m_s2"}
+"""Settings where inf means "never gate" / "no cap" / "first order only" / "no clipping": they must load."""
 SIGNED = {"estimator.imu.accel_bias_m_s2", "tracker.register.seed"}
 ZERO_OK = ("output_hz", "diagnostics_hz", "clock_step_min_s", "estimator.accel.lowpass_tau_s",
            "estimator.accel.lowpass_mode_tau_s", "estimator.vision.sigma_min_rad", "estimator.vision.yaw_sigma_rad",
@@ -603,6 +603,17 @@ def test_output_angles_stay_within_plus_minus_180_deg_on_a_real_recording(tmp_pa
     assert len(vals) > 4 * 50 * 50  # 50 Hz outputs on four topics over most of the 92 s (it has drop-outs)
     assert max(max(abs(x), abs(z)) for x, z in vals) <= math.pi
     assert max(abs(x) for x, _ in vals) > math.radians(170)  # the recording does roll that far
+
+
+def test_a_real_accelerometer_that_clips_is_named_in_the_warnings(tmp_path: Path) -> None:
+    """The real SparkFun Razor recording (a +-2 g accelerometer, shaken by hand: ``fieldroll doctor`` reports its
+    clip at +-19.640 m/s^2): the replay's estimator finds the level on x and y, counts the samples at it and says
+    so in one warning naming the topic (it had fused them as valid samples without a word)."""
+    razor = SAMPLES / "converted_real_imu" / "sparkfun_razor" / "sparkfun_razor.mcap"
+    s = replay(str(razor), str(tmp_path / "r.mcap"))
+    assert s["counters"]["accel_clipped"] >= 5 and s["counters"]["accel_clipped_windows"] >= 3
+    (w,) = [w for w in s["warnings"] if "clipped" in w]
+    assert w.startswith("/imu/data_raw: the accelerometer clipped in ") and "x +-19.640, y +-19.640 m/s^2" in w
 
 
 def test_a_1_hz_camera_that_loses_frames_does_not_carry_a_false_registration(tmp_path: Path) -> None:

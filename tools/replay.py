@@ -649,6 +649,14 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
         else:
             warnings_.append("vision chain not re-levelled against the accelerometer (too few usable gravity "
                              "windows overlap it): the vision output keeps the fused attitude at its first frame")
+    fc = fused_est.counters
+    if fc.accel_clipped:
+        levels = ", ".join(f"{ax} +-{lv:.3f}" for ax, lv in zip("xyz", fused_est.accel_clip_levels_m_s2, strict=True)
+                           if 0.0 < lv < math.inf)
+        warnings_.append(f"{tp.imu}: the accelerometer clipped in {fc.accel_clipped} samples (at {levels} m/s^2): "
+                         f"{fc.accel_clipped_windows} accelerometer windows held them, their clipped axis restored "
+                         f"from gravity's norm ({fc.accel_rejected_clipped} not fused: more than one axis clipped, or "
+                         "one that carries little of gravity); estimator.imu.accel_clip_m_s2 sets the full scale")
     dur = ((t_last or 0) - (t_first or 0)) / NS_PER_S
     counters = dict(fused_est.counters._asdict())
     counters["imu_clock_steps"] = len(clock.steps)
