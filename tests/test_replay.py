@@ -605,6 +605,19 @@ def test_output_angles_stay_within_plus_minus_180_deg_on_a_real_recording(tmp_pa
     assert max(abs(x) for x, _ in vals) > math.radians(170)  # the recording does roll that far
 
 
+def test_a_log_written_under_another_extension_is_a_usage_error(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """``simulate x.txt`` had written an MCAP log named x.txt (and x.txt.truth.csv), which batch, report and Foxglove
+    do not find as a log; replay, simulate and import refuse such a name before any work (exit 2)."""
+    for argv in (["replay", str(SHORT_LOG), "-o", str(tmp_path / "out.txt")], ["simulate", str(tmp_path / "x.txt")],
+                 ["import", "csv", str(SHORT_LOG), "-o", str(tmp_path / "y.log")]):
+        with pytest.raises(SystemExit) as stop:  # argparse's usage error
+            main(argv)
+        assert stop.value.code == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert err.endswith("an MCAP log's name ends in .mcap"), err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_real_accelerometer_that_clips_is_named_in_the_warnings(tmp_path: Path) -> None:
     """The real SparkFun Razor recording (a +-2 g accelerometer, shaken by hand: ``fieldroll doctor`` reports its
     clip at +-19.640 m/s^2): the replay's estimator finds the level on x and y, counts the samples at it and says

@@ -91,10 +91,10 @@ def test_register_bad_inputs(pair: tuple[Path, Path, Path], capsys: pytest.Captu
     assert list(out)[:3] == ["ok", "reason", "detector"] and out["homography"][0] == [None, None, None]
     assert main(["register", str(pa), str(pb), "--detector", "nope"]) == 2  # bad usage (issue 2: exit 2)
     assert "nope" in capsys.readouterr().err
-    for opt in (["--ratio", "5"], ["--max-features", "-3"]):
+    for opt in (["--ratio", "5.0"], ["--max-features", "-3"]):  # the option named as typed (it had said "ratio: ...")
         assert main(["register", str(pa), str(pb), *opt]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("fieldroll: error:") and opt[0][2:].replace("-", "_") in err[0]
+        assert len(err) == 1 and err[0].startswith(f"fieldroll: error: {opt[0]}: {opt[1]} must be")
     bad = tmp_path / "cam.json"
     bad.write_text('{"K": [1, 2, 3]}')
     assert main(["register", str(pa), str(pb), "--camera-info", str(bad)]) == 1

@@ -21,7 +21,7 @@ import sys
 import threading
 import traceback
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from types import ModuleType
 
 from tools import __version__
@@ -63,15 +63,20 @@ class UsageError(CliError):
 
 
 @contextlib.contextmanager
-def usage_errors() -> Iterator[None]:
+def usage_errors(flags: Mapping[str, str] | None = None) -> Iterator[None]:
     """Turn the ``ValueError`` of validating options (e.g. a configuration built from them) into a
-    :class:`UsageError`."""
+    :class:`UsageError`; a message that starts with a configuration field's name (``ratio: ...``) names the
+    option instead (``--ratio: ...``) when ``flags`` maps the field to it."""
     try:
         yield
     except UsageError:
         raise
     except ValueError as e:
-        raise UsageError(str(e)) from e
+        msg = str(e)
+        head, sep, rest = msg.partition(":")
+        if sep and flags and head in flags:
+            msg = f"{flags[head]}:{rest}"
+        raise UsageError(msg) from e
 
 
 def _load(module: str) -> ModuleType | None:

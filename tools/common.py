@@ -64,6 +64,22 @@ def nonnegative_int(text: str) -> int:
     return int(_number_option(text, int, lambda v: v >= 0, ">= 0"))
 
 
+def mcap_path(text: str) -> str:
+    """An argparse ``type``: a log file name ending in ``.mcap`` (``batch``, ``report`` and Foxglove find logs by
+    it: ``simulate x.txt`` had written an MCAP log and ``x.txt.truth.csv``)."""
+    if not text.lower().endswith(".mcap"):
+        raise argparse.ArgumentTypeError(f"{text!r}: an MCAP log's name ends in .mcap")
+    return text
+
+
+def int_in(lo: int, hi: int) -> Any:
+    """An argparse ``type``: an integer in ``lo..hi``."""
+    def check(text: str) -> int:
+        return int(_number_option(text, int, lambda v: lo <= v <= hi, f"an integer in {lo}..{hi}"))
+    check.__name__ = f"int in {lo}..{hi}"
+    return check
+
+
 def nonnegative_float(text: str) -> float:
     """An argparse ``type``: a finite number >= 0."""
     return float(_number_option(text, float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"))

@@ -166,7 +166,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.detector not in detectors.available():
         raise UsageError(f"--detector {args.detector!r}: choose one of {', '.join(detectors.available())}")
-    with usage_errors():
+    with usage_errors({"ratio": "--ratio", "threshold_px": "--threshold-px", "max_features": "--max-features",
+                       "model": "--model", "estimator": "--estimator", "median_prefilter": "--median"}):
         cfg = RegisterConfig(detector=args.detector, model=args.model, estimator=args.estimator, ratio=args.ratio,
                              threshold_px=args.threshold_px, max_features=args.max_features,
                              median_prefilter=args.median)

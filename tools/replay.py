@@ -882,11 +882,12 @@ def replay(in_path: str, out_path: str, cfg: ReplayConfig | None = None, *, rema
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("input", metavar="IN.mcap", help="field log (input contract, see logs/contract.py)")
-    p.add_argument("-o", "--output", required=True, metavar="OUT.mcap", help="output log (written atomically)")
-    p.add_argument("--config", metavar="FILE.toml", help="replay configuration (unknown keys are errors)")
-    from tools.common import add_remap_option
+    from tools.common import add_remap_option, mcap_path
 
+    p.add_argument("input", metavar="IN.mcap", help="field log (input contract, see logs/contract.py)")
+    p.add_argument("-o", "--output", required=True, type=mcap_path, metavar="OUT.mcap",
+                   help="output log (written atomically)")
+    p.add_argument("--config", metavar="FILE.toml", help="replay configuration (unknown keys are errors)")
     add_remap_option(p)
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -13,7 +13,9 @@ EXAMPLE = ("fieldroll scene-match ../shared/data/scene_matching/georef_rasters_g
 def configure(p: argparse.ArgumentParser) -> None:
     from tools.common import positive_float
 
-    from_methods = "hybrid (default), sobel, prewitt, canny, mlp, surf, mser, harris, brisk, mineigen, fast, sift, orb"
+    # (brisk is the second paper's; vision.detectors does not offer it: OpenCV 5 moved it to the contrib build)
+    from_methods = ("hybrid (default), sobel, prewitt, canny, mlp, surf, mser, harris, mineigen, fast, sift, orb; "
+                    "brisk is listed in the comparison (fieldroll bench scene) but not offered by this build")
     p.add_argument("reference", type=Path, help="reference image: GeoTIFF, or any image with a world file")
     p.add_argument("image", type=Path, help="moving (camera) image, nadir")
     p.add_argument("--world", type=Path, default=None,

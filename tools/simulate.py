@@ -20,8 +20,11 @@ def _defaults() -> dict[str, object]:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    from tools.common import mcap_path
+
     d = _defaults()
-    parser.add_argument("out", metavar="OUT.mcap", help="output log; OUT.truth.csv is written beside it")
+    parser.add_argument("out", type=mcap_path, metavar="OUT.mcap",
+                        help="output log; OUT.truth.csv is written beside it")
     g = parser.add_argument_group("run")
     g.add_argument("--duration-s", type=float, default=d["duration_s"], help="log length, s (default %(default)s)")
     g.add_argument("--seed", type=int, default=d["seed"], help="random seed; same seed, same log (default %(default)s)")

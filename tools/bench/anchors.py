@@ -773,6 +773,9 @@ def goals(results: list[dict[str, Any]]) -> dict[str, Any]:
 # CLI
 # -------------------------------------------------------------------------------------------------------------
 def configure(p: argparse.ArgumentParser) -> None:
+    from tools.common import int_in
+    from tools.importers import MAX_GYRO_LAG_SAMPLES
+
     p.add_argument("--data", type=Path, default=_default_data_dir(), help="real data folder (../shared/data)")
     p.add_argument("--work", type=Path, default=None,
                    help="folder for the imported/simulated logs (kept; reused unless older than the importer/simulator "
@@ -790,7 +793,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--error-bins", type=float, default=0.0, metavar="S",
                    help="BROAD/EuRoC: tilt RMSE of VQF and imu_inst in consecutive S-second bins, with each bin's "
                         "share of the mean squared error (where one loses to the other; default 0: off)")
-    p.add_argument("--broad-gyro-lag-samples", type=int, default=None, metavar="N",
+    p.add_argument("--broad-gyro-lag-samples", type=int_in(0, MAX_GYRO_LAG_SAMPLES), default=None, metavar="N",
                    help="BROAD import: pair accelerometer sample k with gyro sample k+N for every estimator "
                         "(default: the importer's 1, measured lag 1.25; 0 = the data as published)")
     p.add_argument("--json", action="store_true", help="print one JSON object")

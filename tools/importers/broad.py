@@ -50,6 +50,7 @@ import numpy as np
 
 from logs import contract as c
 from logs.writer import LogWriter
+from tools.importers import MAX_GYRO_LAG_SAMPLES
 from tools.importers.common import (
     DEFAULT_TRUTH_MAX_HZ,
     ImportSummary,
@@ -173,8 +174,8 @@ def import_broad(src: str | os.PathLike[str], out: str | os.PathLike[str], *, fo
     """Convert one BROAD trial ``src`` (``.mat``) into the field log ``out`` (``.mcap``); the message at
     sample k carries ``imu_gyr[k + gyro_lag_samples]`` (see the module docstring; 0 = as published)."""
     lag = int(gyro_lag_samples)
-    if lag != gyro_lag_samples or not 0 <= lag <= 10:
-        raise ValueError(f"gyro_lag_samples: {gyro_lag_samples} is not an integer in 0..10")
+    if lag != gyro_lag_samples or not 0 <= lag <= MAX_GYRO_LAG_SAMPLES:
+        raise ValueError(f"gyro_lag_samples: {gyro_lag_samples} is not an integer in 0..{MAX_GYRO_LAG_SAMPLES}")
     out_p = check_output(out)
     d = load_trial(src)
     rate_hz = float(d["rate_hz"])

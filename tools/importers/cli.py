@@ -33,19 +33,20 @@ ROS 2 MCAP bags need no import: use `fieldroll replay BAG.mcap --remap OLD:=NEW`
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    from tools.common import finite_float, nonnegative_int, positive_float
+    from tools.common import finite_float, int_in, mcap_path, positive_float
+    from tools.importers import MAX_GYRO_LAG_SAMPLES
 
     p.epilog = EPILOG
     p.add_argument("format", choices=FORMATS, metavar="FORMAT", help="broad | euroc | csv")
     p.add_argument("src", metavar="SRC", help="input file or folder")
-    p.add_argument("-o", "--output", required=True, metavar="OUT.mcap", help="field log to write")
+    p.add_argument("-o", "--output", required=True, type=mcap_path, metavar="OUT.mcap", help="field log to write")
     p.add_argument("--force", action="store_true", help="overwrite OUT.mcap")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--truth-max-hz", type=positive_float, default=50.0, metavar="HZ",
                    help="decimate truth points to at most this rate (default 50)")
     p.add_argument("--gt", metavar="FILE", default=None, help="euroc: ground-truth file (ASL/OpenVINS CSV or TUM)")
     p.add_argument("--no-images", action="store_true", help="euroc: leave out cam0")
-    p.add_argument("--gyro-lag-samples", type=nonnegative_int, default=None, metavar="N",
+    p.add_argument("--gyro-lag-samples", type=int_in(0, MAX_GYRO_LAG_SAMPLES), default=None, metavar="N",
                    help="broad: pair accelerometer sample k with gyro sample k+N (default 1, the measured lag; "
                         "0 = as published)")
     p.add_argument("--mount-rpy-deg", type=finite_float, nargs=3, default=None, metavar=("R", "P", "Y"),
