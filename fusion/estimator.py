@@ -316,6 +316,14 @@ def _output_kernel(t_ns: int, x: np.ndarray, P: np.ndarray, gx: float, gy: float
             (p, q, r), flags, yaw_var_rad2)
 
 
+def _across(u: tuple[float, float, float]) -> np.ndarray:
+    """Two orthonormal rows spanning the plane across the unit vector ``u`` (2, 3)."""
+    a = np.array(u, dtype=float)
+    e1 = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
+    e1 /= np.linalg.norm(e1)
+    return np.vstack([e1, np.cross(a, e1)])
+
+
 def flag_names(flags: int) -> list[str]:
     """Names of the bits set in ``flags``."""
     return [name for bit, name in FLAG_NAMES.items() if flags & bit]
@@ -454,7 +462,7 @@ class _Step:
 
     __slots__ = ("idx", "t_ns", "dt_s", "gyro", "extra_var", "accel", "zupt", "visions", "x", "P",
                  "x_pred", "P_pred", "F", "flags", "rate_roll", "rate_pitch", "accel_gated_innov2", "psi_raw", "vel",
-                 "nhc", "pitch_only", "nhc_gated_innov2")
+                 "nhc", "pitch_only", "nhc_gated_innov2", "zupt_axis")
     # set by run_step (the prior and posterior state and covariance, the transition Jacobian)
     x: np.ndarray
     P: np.ndarray
@@ -468,6 +476,8 @@ class _Step:
         # (compensated low-passed specific force, sigma_rad, its tilt's bias sensitivity (2, 3) or None)
         self.accel: tuple[np.ndarray, float, np.ndarray | None] | None = None
         self.zupt: tuple[float, float, float] | None = None
+        # without odometry: the gravity direction of the zero-rate window; only the rate across it is fused
+        self.zupt_axis: tuple[float, float, float] | None = None
         self.visions: list[_VisionPayload] = []
         self.flags = 0
         self.rate_roll = 0.0
@@ -572,8 +582,12 @@ def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
     flags = step.flags
     if step.zupt is not None:
         y, H = zero_rate(xs, np.array(step.zupt))
-        xs, Ps, nis_z = ekf.update(xs, Ps, y, H, np.eye(3) * cfg.zero_rate.sigma_rad_s**2)
-        flags |= FLAG_STANDSTILL
+        if step.zupt_axis is None:  # still at zero speed (odometry): every axis
+            xs, Ps, nis_z = ekf.update(xs, Ps, y, H, np.eye(3) * cfg.zero_rate.sigma_rad_s**2)
+            flags |= FLAG_STANDSTILL
+        else:  # gravity held, speed unknown: only the rate across gravity is known to be 0 (not flagged standstill)
+            E = _across(step.zupt_axis)
+            xs, Ps, nis_z = ekf.update(xs, Ps, E @ y, E @ H, np.eye(2) * cfg.zero_rate.sigma_rad_s**2)
         if count is not None:
             count["zero_rate_updates" if math.isfinite(nis_z) else "numeric_rejected"] += 1
     if step.nhc:
@@ -850,7 +864,7 @@ class Estimator:
         # weighted and plain sums of the r integral (_init_thz)
         self._acc_t_ns = 0
         # standstill test (_standstill_rate): windows (t_ns, unit mean force, mean rate or None), the last one tested
-        self._hold: deque[tuple[int, float, float, float, tuple[float, float, float] | None]] = deque()
+        self._hold: deque[tuple[int, float, float, float, tuple[float, float, float] | None, bool]] = deque()
         self._zupt_last_ns = -1
         self._lp_reset()
         # automatic low-pass mode (kept across IMU gaps, which only restart the low-pass itself)
@@ -1606,8 +1620,9 @@ class Estimator:
         (end frame), its rotation's parts (``w[9:12]``, ``Q``: :func:`_window_rotation`), the state's roll and
         pitch one step before its end and that step's rotation (:func:`_gravity_rotated`)."""
 
-    def _standstill_rate(self, t_ns: int, f: tuple[float, float, float],
-                         rate: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
+    def _standstill_rate(self, t_ns: int, f: tuple[float, float, float], rate: tuple[float, float, float] | None,
+                         speed_known: bool = False) -> tuple[tuple[float, float, float],
+                                                             tuple[float, float, float] | None] | None:
         """The standstill test over time: this window (ending at ``t_ns``, mean specific force ``f``, mean rate
         ``rate`` when it passed the instantaneous tests, else None) joins the history, and the window of
         ``zero_rate.hold_s`` ago is standstill when it passed those tests and the mean direction of the specific
@@ -1615,14 +1630,17 @@ class Estimator:
         after it. Returns that
         window's mean rate (a bias measurement, fused ``hold_s`` late: the bias does not change meanwhile), or None.
         A window within a roll faster than ``hold_tilt_max_rad / hold_s`` is never standstill (the two means are
-        ``rate * hold_s`` apart), nor one where a roll of twice that starts. After a gap the history starts again."""
+        ``rate * hold_s`` apart), nor one where a roll of twice that starts. After a gap the history starts again.
+        Returned with it: None when the window's stillness included a zero speed (``speed_known``), else the
+        window's gravity direction (unit, body frame). A rotation about that direction keeps it (a slow curve on a
+        constant grade passes the test while driving): without odometry only the rate across it is known to be 0."""
         zr = self.cfg.zero_rate
         hold = self._hold
         n = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
         if not n > 0.0:
             hold.clear()
             return None
-        hold.append((t_ns, f[0] / n, f[1] / n, f[2] / n, rate))
+        hold.append((t_ns, f[0] / n, f[1] / n, f[2] / n, rate, speed_known))
         half_ns = int(0.5 * self._acc_period_s * 1e9)
         span_ns = int(zr.hold_s * 1e9)
         while hold[0][0] < t_ns - 2 * span_ns - half_ns:
@@ -1649,7 +1667,7 @@ class Estimator:
         nb = math.sqrt(bx * bx + by * by + bz * bz)
         na = math.sqrt(ax * ax + ay * ay + az * az)
         if nb > 0.0 and na > 0.0 and (bx * ax + by * ay + bz * az) / (nb * na) >= math.cos(zr.hold_tilt_max_rad):
-            return cand[4]
+            return cand[4], (None if cand[5] else (cand[1], cand[2], cand[3]))
         return None
 
     def _make_accel_payload(self, step: _Step, t_ns: int) -> None:
@@ -1722,7 +1740,9 @@ class Estimator:
         if zr.enabled:  # every window: the test needs the history
             still = (w[7] <= zr.gyro_max_rad_s and win_norm_dev <= zr.accel_dev_max_m_s2
                      and (not speed_known or abs(od[1]) <= zr.speed_max_m_s))  # type: ignore[index]
-            step.zupt = self._standstill_rate(t_ns, f0, (w[3] / T, w[4] / T, w[5] / T) if still else None)
+            z = self._standstill_rate(t_ns, f0, (w[3] / T, w[4] / T, w[5] / T) if still else None, speed_known)
+            if z is not None:
+                step.zupt, step.zupt_axis = z
         if step.vel is not None:  # the constraint is active: v_y = 0 at the window's end, the window's pitch only
             step.nhc = True
             step.pitch_only = True

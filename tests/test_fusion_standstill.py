@@ -51,18 +51,56 @@ def test_a_slow_roll_onto_a_slope_is_tracked_not_learnt_as_gyro_bias(rate_deg_s:
     assert last.counters.zero_rate_updates > 0  # the stands before and after the ramp are standstill
 
 
-def test_a_still_imu_measures_its_gyro_bias() -> None:
-    """MEMS-like noise (gyro 0.05°/s, accelerometer 0.02 m/s² per sample) and a bias of (0.3, -0.2, 0.1)°/s."""
+@pytest.mark.parametrize("odometry", [True, False])
+def test_a_still_imu_measures_its_gyro_bias(odometry: bool) -> None:
+    """MEMS-like noise (gyro 0.05°/s, accelerometer 0.02 m/s² per sample) and a bias of (0.3, -0.2, 0.1)°/s. With
+    odometry at zero speed every axis is measured (and flagged standstill); without it only the axes across gravity
+    (here x and y): a turn about the vertical keeps gravity's direction, so the hold test cannot tell it from rest."""
+    from fusion.estimator import FLAG_STANDSTILL
+
     rng = np.random.default_rng(0)
     bias = np.radians([0.3, -0.2, 0.1])
     est = Estimator(EstimatorConfig())
+    flagged = 0
     for i in range(20 * RATE_HZ):
         g = bias + rng.normal(0.0, math.radians(0.05), 3)
         a = np.array([0.0, 0.0, G_M_S2]) + rng.normal(0.0, 0.02, 3)
-        est.feed_imu(int(i * 1e9 / RATE_HZ), tuple(g), tuple(a))
+        t_ns = int(i * 1e9 / RATE_HZ)
+        if odometry and i % 10 == 0:
+            est.feed_odom(t_ns, 0.0)
+        st = est.feed_imu(t_ns, tuple(g), tuple(a))
+        flagged += bool(st is not None and st.flags & FLAG_STANDSTILL)
     st = est.state
     assert st.counters.zero_rate_updates >= 50  # of ~90 windows after the levelling and the 3 s hold
-    assert np.all(np.abs(np.asarray(st.gyro_bias_rad_s) - bias) < NOISY_BIAS_TOL_RAD_S)
+    err = np.abs(np.asarray(st.gyro_bias_rad_s) - bias)
+    assert np.all(err[:2] < NOISY_BIAS_TOL_RAD_S)
+    if odometry:
+        assert err[2] < NOISY_BIAS_TOL_RAD_S and flagged >= 50
+    else:
+        assert abs(st.gyro_bias_rad_s[2]) < NOISY_BIAS_TOL_RAD_S and flagged == 0  # z left at its prior, 0
+
+
+def test_without_odometry_a_slow_curve_is_not_learnt_as_yaw_gyro_bias() -> None:
+    """A reviewer's case: a quiet IMU (z bias 0.3°/s) driving level at 1 m/s through a 1°/s curve for 40 s, no
+    odometry. The gravity hold passed (279 of 2949 steps flagged standstill while driving) and the curve's rate was
+    learnt as z bias: +1.21°/s at the curve's end. Only the rate across gravity is fused now, and nothing is flagged."""
+    from fusion.estimator import FLAG_STANDSTILL
+
+    rng = np.random.default_rng(0)
+    est = Estimator(EstimatorConfig())
+    bz, u = math.radians(0.3), 1.0
+    flagged = 0
+    for k in range(int(50 * RATE_HZ)):
+        t = k / RATE_HZ
+        r = math.radians(1.0) if t >= 5.0 else 0.0
+        gyro = np.array([0.0, 0.0, r + bz]) + 2.4e-4 * math.sqrt(RATE_HZ) * rng.standard_normal(3)
+        acc = np.array([0.0, u * r, G_M_S2]) + 1.5e-3 * math.sqrt(RATE_HZ) * rng.standard_normal(3)
+        st = est.feed_imu(1_000_000_000 + k * 5_000_000, tuple(gyro), tuple(acc))
+        flagged += bool(st is not None and st.flags & FLAG_STANDSTILL)
+    st = est.state
+    assert st.counters.zero_rate_updates > 100  # the hold passes: the across-gravity rates are fused
+    assert flagged == 0
+    assert abs(st.gyro_bias_rad_s[2]) < NOISY_BIAS_TOL_RAD_S  # not the curve's 1°/s (nor the true 0.3: unobserved)
 
 
 def test_a_gap_restarts_the_standstill_history() -> None:
@@ -88,7 +126,7 @@ def test_an_idling_engine_still_lets_the_imu_measure_its_bias() -> None:
     """A standing tractor with its engine idling: 1 m/s^2 of vibration at 27.3 Hz on the accelerometer leaves a few
     tenths of a degree in each 0.2 s window's mean direction. Testing the windows one by one against 0.3 deg
     (a reviewer's case) allowed no zero-rate update at all, and the z gyro bias was never learnt; the means over the
-    1.5 s before and after a window agree."""
+    1.5 s before and after a window agree. (Its wheel odometry reads 0: the z axis is measured too.)"""
     bias = np.radians([0.2, -0.1, 0.1])
     est = Estimator(EstimatorConfig())
     rng = np.random.default_rng(1)
@@ -96,6 +134,8 @@ def test_an_idling_engine_still_lets_the_imu_measure_its_bias() -> None:
         t = i / RATE_HZ
         shake = 1.0 * math.sin(2 * math.pi * 27.3 * t) * np.array([0.3, 1.0, 0.6])
         g = bias + rng.normal(0.0, math.radians(0.05), 3)
+        if i % 10 == 0:
+            est.feed_odom(int(round(t * 1e9)), 0.0)
         est.feed_imu(int(round(t * 1e9)), tuple(g), tuple(np.array([0.0, 0.0, G_M_S2]) + shake))
     st = est.state
     assert st.counters.zero_rate_updates >= 100  # of ~140 windows after the levelling and the hold
