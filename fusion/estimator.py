@@ -118,10 +118,14 @@ FLAG_VISION_FUSED = 64
 FLAG_VIBRATION_OFF = 128
 """The band model's validity test says the rates are not a vehicle's vibration: the vibration-free output is the
 instantaneous one (``vibration.validity_*``)."""
+FLAG_ACCEL_LOWPASS = 256
+"""The accelerometer is measured by its low-pass path (``accel.lowpass_mode``: ``always``, or ``auto`` while the
+window path rejects many windows: a hand-held IMU, or a vehicle under heavy vibration; counted in
+``accel_lowpass_windows``), not by the window means with their hard gates."""
 FLAG_NAMES = {FLAG_INITIALISING: "initialising", FLAG_VISION_REJECTED: "vision_rejected",
               FLAG_ACCEL_REJECTED: "accel_rejected", FLAG_INPUT_REJECTED: "input_rejected", FLAG_GAP: "gap",
               FLAG_STANDSTILL: "standstill", FLAG_VISION_FUSED: "vision_fused",
-              FLAG_VIBRATION_OFF: "vibration_model_off"}
+              FLAG_VIBRATION_OFF: "vibration_model_off", FLAG_ACCEL_LOWPASS: "accel_lowpass"}
 
 
 CLIP_MIN_ACCEL_M_S2 = 1.5 * GRAVITY_M_S2
@@ -349,6 +353,9 @@ class Counters(NamedTuple):
     resets: int = 0
     steps: int = 0
     accel_fused: int = 0
+    accel_lowpass_windows: int = 0
+    """Accelerometer windows measured by the low-pass path (flag ``accel_lowpass``): the window path's gates and their
+    rejection counters below do not apply to them."""
     accel_rejected_norm: int = 0
     accel_rejected_turn: int = 0
     accel_rejected_gate: int = 0
@@ -1475,6 +1482,8 @@ class Estimator:
         if self._next_extra_var > 0.0:
             step.extra_var = self._next_extra_var
             self._next_extra_var = 0.0
+        if (self._lp_mode or self._lp_always) and self._lp_n >= self._lp_fill:
+            step.flags |= FLAG_ACCEL_LOWPASS  # (a state: on every step while the low-pass path measures)
         if self._bridge_var_left > 0.0:  # a stand-in step of a bridged gap (_bridge_gap)
             v = min(self._bridge_var_rate * dt, self._bridge_var_left)
             step.extra_var += v
@@ -1801,6 +1810,7 @@ class Estimator:
             use_lp = self._lp_mode
         if use_lp and self._lp_n >= self._lp_fill:
             step.pitch_only = False  # (the window when the low-pass path takes over: its measurement is 2-dof)
+            cnt["accel_lowpass_windows"] += 1
             self._lp_measurement(step, speed_known)
             return
         # (while the low-pass is filling after a start, reset or gap, the window path measures)

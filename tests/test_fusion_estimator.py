@@ -888,3 +888,10 @@ def test_lowpass_warm_up_starts_from_rest() -> None:
     err_deg = max(math.degrees(math.hypot(s.roll_inst_rad, s.pitch_inst_rad))
                   for s in states if rest_s * 1e9 < s.t_ns <= (rest_s + 7.0) * 1e9)
     assert err_deg < LP_ONSET_TOL_DEG, err_deg
+    # the mode is said: flagged on every step while the low-pass measures (it had switched silently), counted
+    from fusion.estimator import FLAG_ACCEL_LOWPASS
+
+    on = [bool(s.flags & FLAG_ACCEL_LOWPASS) for s in states]
+    assert not any(on[: int(rest_s * 50)])  # at rest the window path measures
+    assert sum(on) > 0.7 * sum(s.t_ns > (rest_s + 3.0) * 1e9 for s in states)  # then the low-pass, step after step
+    assert est.counters.accel_lowpass_windows > 0.7 * (dur_s - rest_s - 3.0) / EstimatorConfig().accel.period_s

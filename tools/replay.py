@@ -657,6 +657,10 @@ def compute_estimates(in_path: str, cfg: ReplayConfig, *, remap: dict[str, str] 
                          f"{fc.accel_clipped_windows} accelerometer windows held them, their clipped axis restored "
                          f"from gravity's norm ({fc.accel_rejected_clipped} not fused: more than one axis clipped, or "
                          "one that carries little of gravity); estimator.imu.accel_clip_m_s2 sets the full scale")
+    if fc.accel_lowpass_windows and ecfg.accel.lowpass_mode == "auto" and odom_l:
+        warnings_.append(f"{tp.imu}: the accelerometer's window path rejected so many windows that its low-pass path "
+                         f"measured {fc.accel_lowpass_windows} of them (flag accel_lowpass; a vehicle with odometry "
+                         "under heavy vibration, or a hand-held IMU), without the lateral constraint")
     dur = ((t_last or 0) - (t_first or 0)) / NS_PER_S
     counters = dict(fused_est.counters._asdict())
     counters["imu_clock_steps"] = len(clock.steps)
