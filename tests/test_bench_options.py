@@ -42,6 +42,19 @@ def test_bad_canopy_height_is_usage(argv: list[str], tmp_path: Path, capsys: pyt
     assert "canopy-height-m" in capsys.readouterr().err  # refused for the value, not for another option
 
 
+def test_every_bench_takes_workdir_for_its_folder_of_logs() -> None:
+    """The benches had named their folder of cached logs --workdir (fusion, replay-speed), --work (anchors, faults)
+    and --sim-dir (registration): --workdir works for each, the old names stay as aliases."""
+    from tools.cli import build_parser
+
+    parser = build_parser()
+    for bench, dest in (("fusion", "workdir"), ("replay-speed", "workdir"), ("anchors", "work"), ("faults", "work"),
+                        ("registration", "sim_dir")):
+        for opt in ("--workdir", {"work": "--work", "sim_dir": "--sim-dir"}.get(dest, "--workdir")):
+            args = parser.parse_args(["bench", bench, opt, "somewhere"])
+            assert str(getattr(args, dest)) == "somewhere", (bench, opt)
+
+
 def test_bad_config_fails_before_any_work(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[tracker]\nmin_inliers_keep = -3\n")

@@ -63,7 +63,7 @@ from fusion.conventions import (
 )
 
 HELP = "tilt error of VQF, imufusion, ahrs Madgwick/Mahony/EKF and ours on BROAD, EuRoC and simulated logs"
-EXAMPLE = "fieldroll bench anchors --work /tmp/anchors --json > anchors.json"
+EXAMPLE = "fieldroll bench anchors --workdir /tmp/anchors --json > anchors.json"
 
 ANCHOR_NAMES = ("vqf", "imufusion", "madgwick", "mahony", "ekf")
 BROAD_TRIALS = ("07_undisturbed_fast_rotation_B", "16_undisturbed_fast_translation_B", "21_undisturbed_fast_combined")
@@ -777,7 +777,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     from tools.importers import MAX_GYRO_LAG_SAMPLES
 
     p.add_argument("--data", type=Path, default=_default_data_dir(), help="real data folder (../shared/data)")
-    p.add_argument("--work", type=Path, default=None,
+    p.add_argument("--workdir", "--work", dest="work", type=Path, default=None, metavar="DIR",
                    help="folder for the imported/simulated logs (kept; reused unless older than the importer/simulator "
                         "code; default: a temporary folder)")
     p.add_argument("--sim-seeds", type=int, nargs="*", default=list(DEFAULT_SIM_SEEDS), metavar="SEED",

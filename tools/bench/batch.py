@@ -33,7 +33,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=2, help="LocalCluster worker processes (default %(default)s)")
     p.add_argument("--noop-tasks", type=int, default=200,
                    help="no-op tasks timed for the scheduler's per-task cost (default %(default)s)")
-    p.add_argument("--out", default="out/bench_batch", metavar="DIR", help="output folder (default %(default)s)")
+    p.add_argument("-o", "--out", "--output", dest="out", default="out/bench_batch", metavar="DIR",
+                   help="output folder (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print the numbers as one JSON object")
 
 

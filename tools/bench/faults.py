@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 HELP = "fault table (replay under each injected fault vs the clean log) and anchors on NaN input"
-EXAMPLE = "fieldroll bench faults --anchors --table --work /tmp/faults"
+EXAMPLE = "fieldroll bench faults --anchors --table --workdir /tmp/faults"
 
 G = 9.80665
 IMU_HZ = 200.0
@@ -311,7 +311,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--table", action="store_true", help="replay under each injected fault")
     parser.add_argument("--duration-s", type=float, default=13.0, help="simulated log length (default 13)")
     parser.add_argument("--seed", type=int, default=3)
-    parser.add_argument("--work", default="bench_out/faults", help="folder for the faulty logs and outputs")
+    parser.add_argument("--workdir", "--work", dest="work", default="bench_out/faults", metavar="DIR",
+                        help="folder for the faulty logs and outputs (default %(default)s)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 

@@ -118,10 +118,12 @@ def configure(p: argparse.ArgumentParser) -> None:
                    "keyframe-global = the first tracker, paper)")
     p.add_argument("--sim-canopy-height-m", type=nonnegative_float, default=0.0, metavar="M",
                    help="simulator section under a crop canopy this high (SimConfig.canopy_height_m; default 0: flat)")
-    p.add_argument("--sim-dir", metavar="DIR", help="where simulated logs are cached (default OUT/sim or a temp dir)")
+    p.add_argument("--workdir", "--sim-dir", dest="sim_dir", metavar="DIR",
+                   help="where simulated logs are cached (default OUT/sim or a temp dir)")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise and crop offsets (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--out", metavar="DIR", help="write registration.json, registration.txt and the figures here")
+    p.add_argument("-o", "--out", "--output", dest="out", metavar="DIR",
+                   help="write registration.json, registration.txt and the figures here")
 
 
 # ---------------------------------------------------------------------------------------------- conditions
