@@ -137,6 +137,10 @@ CLIP_PLATEAU = 0.98
 """... and in more samples than lie within this fraction below it since it was first seen, is its clip level
 (``imu.accel_clip_m_s2`` = 0): a clipped signal piles up at its level, an unclipped peak (a pure sinusoid's too, or
 a coarse ADC's largest step) has more samples just below its largest value than at it."""
+CLIP_LEVELLING_SIGMA_RAD = math.radians(5.0)
+"""Added (in quadrature) to the levelled roll and pitch sigma when the levelling's samples clipped on more than one
+axis (``Estimator._unclip`` cannot restore them; a reviewer's case levelled 1.8 deg off), rad. Chosen, not tuned: a
+few degrees, so that the first windows and frames that can be fused re-level it."""
 BRIDGE_RATE_TAU_S = 1.0
 """Time constant of the running spread of the step rates that sizes a bridged gap's variance (``Estimator._bridge_gap``,
 ``timing.bridge_rate_floor_rad_s``), s."""
@@ -860,8 +864,10 @@ class Estimator:
         self._g_last = (0.0, 0.0, 0.0)
         self._raw_last: tuple[float, ...] | None = None  # the sample at _t_last_ns as given (gyro, accel)
         self._bridge_n = 0  # samples rejected since the last accepted one (see _bridge)
+        self._standin = False  # a stand-in is being fed (_bridge, _bridge_gap): not a sample (clipping, counts)
         self._dtn_last = 0  # the last accepted sample interval, ns (a bridged gap's stand-in spacing)
-        self._rate_ema = [0.0, 0.0, 0.0, 0.0]  # running means of the step rates p, q and of p^2, q^2 (_bridge_gap)
+        self._rate_ema = [0.0, 0.0, 0.0, 0.0]  # running means of the step rates p, q and of p^2, q^2 (_bridge_gap) ...
+        self._rate_w = 0.0  # ... and the weight they have so far (1 - (1 - a)^steps)
         self._win_clip = [0, 0, 0]  # clipped samples per IMU axis in the accelerometer window (_clip_sample)
         self._bridge_var_left = 0.0  # a bridged gap's roll/pitch variance not yet added, rad^2 ...
         self._bridge_var_rate = 0.0  # ... and its rate over the gap, rad^2/s
@@ -874,6 +880,7 @@ class Estimator:
         self._hold: deque[tuple[int, float, float, float, tuple[float, float, float] | None, bool]] = deque()
         self._zupt_last_ns = -1
         self._lp_reset()
+        self._lp_measuring = False  # the low-pass path measured the last window (flag accel_lowpass)
         # automatic low-pass mode (kept across IMU gaps, which only restart the low-pass itself)
         self._lp_rej_frac = 0.0  # low-passed fraction of windows the window path rejects
         self._lp_mode = False  # the low-pass is the measurement
@@ -921,8 +928,6 @@ class Estimator:
             if out is not None:  # a step completed at a stand-in: at most one output per call (the latest)
                 st = self.feed_imu(t_ns, gyro_rad_s, accel_m_s2)
                 return st if st is not None else out
-        if a2 > self._clip_a2 and self._clip_on:
-            self._clip_sample(ax, ay, az)
         raw = (gx, gy, gz, ax, ay, az)
         ab = self._ab
         if ab is not None:
@@ -936,12 +941,18 @@ class Estimator:
         last = self._t_last_ns
         if last is None or self._initialising:
             self._raw_in = raw  # (_raw_last only where a sample becomes _t_last_ns: not a dropped backwards one)
+            if a2 > self._clip_a2 and self._clip_on and not self._standin:
+                self._clip_sample(raw[3], raw[4], raw[5])
             return self._feed_init(int(t_ns), float(gx), float(gy), float(gz), float(ax), float(ay), float(az))
         dtn = t_ns - last
         if dtn <= 0 or dtn > self._gap_ns:
+            # (not looked at for clipping: a backwards sample is dropped; the one that ends a gap is not summed, or,
+            # bridged, is fed again after the stand-ins)
             self._raw_in = raw
             return self._feed_irregular(int(t_ns), dtn, float(gx), float(gy), float(gz), float(ax), float(ay),
                                         float(az))
+        if a2 > self._clip_a2 and self._clip_on and not self._standin:  # (stand-ins are not samples)
+            self._clip_sample(raw[3], raw[4], raw[5])
         self._backwards_run = 0
         self._t_last_ns = t_ns
         self._raw_last = raw
@@ -1062,6 +1073,7 @@ class Estimator:
         g1x, g1y, g1z = gyro_rad_s
         a1x, a1y, a1z = accel_m_s2
         out = None
+        self._standin = True
         for j in range(1, n):
             k = j / n
             st = self.feed_imu(last + ((t_ns - last) * j) // n,
@@ -1069,6 +1081,7 @@ class Estimator:
                                (a0x + k * (a1x - a0x), a0y + k * (a1y - a0y), a0z + k * (a1z - a0z)))
             if st is not None:
                 out = st
+        self._standin = False
         return out
 
     def feed_odom(self, t_ns: int, speed_m_s: float) -> None:
@@ -1279,11 +1292,15 @@ class Estimator:
             du = (u - u0[1]) / ((od[0] - u0[0]) * 1e-9) if u0 is not None and od[0] > u0[0] else 0.0
             f_mean = f_mean - np.array((du, omega[2] * u, -omega[1] * u))
         wc = self._win_clip
+        clip_var = 0.0
         if wc[0] or wc[1] or wc[2]:  # clipped samples in the levelling: its clipped axis as in the windows
             self._count["accel_clipped_windows"] += 1
             fixed = self._unclip((float(f_mean[0]), float(f_mean[1]), float(f_mean[2])))
             if fixed is not None:
                 f_mean = np.array(fixed)
+            else:  # not restorable: the levelled tilt is off by what the clipping hid, unknown
+                self._count["accel_rejected_clipped"] += 1
+                clip_var = CLIP_LEVELLING_SIGMA_RAD ** 2
             self._win_clip = [0, 0, 0]
         roll0, pitch0 = roll_pitch_from_accel(f_mean)
         # the (weighted) mean specific force gives the mean attitude over the window; move it to the window's end
@@ -1299,6 +1316,9 @@ class Estimator:
         self._x, self._P = initial_state(roll0, pitch0, self.cfg)
         if turn_var > 0.0:
             self._P[ROLL, ROLL] += turn_var
+        if clip_var > 0.0:
+            self._P[ROLL, ROLL] += clip_var
+            self._P[PITCH, PITCH] += clip_var
         if lev is not None:
             # the move to the end with the Euler roll rate the fit used, minus its bias (h . b over the fitted biases)
             move_rad, b, Pb = lev
@@ -1378,6 +1398,7 @@ class Estimator:
             return self._bridge_gap(t_ns, dtn)
         # close the step in progress at the last good sample, then a gap step without integration
         out = self._complete_step() if self._sdt > 0.0 else None
+        cnt["imu_accepted"] += 1  # (as a bridged gap's: its stamp and rates start what follows)
         assert self._x is not None
         gap_s = dtn * 1e-9
         step = self._new_step(t_ns, gap_s, (float(self._x[BX]), float(self._x[BY]), float(self._x[BZ])))
@@ -1416,7 +1437,12 @@ class Estimator:
         (:meth:`_restart_after_gap`, and the lateral velocity)."""
         self._count["gaps_bridged"] += 1
         m = self._rate_ema
-        s2 = max(m[2] - m[0] * m[0], m[3] - m[1] * m[1], self.cfg.timing.bridge_rate_floor_rad_s ** 2)
+        w = self._rate_w  # the running means' weight so far (they start at 0 at every (re)start): their bias corrected
+        if w > 0.0:
+            p, q = m[0] / w, m[1] / w
+            s2 = max(m[2] / w - p * p, m[3] / w - q * q, self.cfg.timing.bridge_rate_floor_rad_s ** 2)
+        else:
+            s2 = self.cfg.timing.bridge_rate_floor_rad_s ** 2
         gap_s = dtn * 1e-9
         # spread over the stand-in steps in proportion to their length (the stand-ins' error grows along the gap, and
         # a vision frame captured in it is fused against what has grown by then); what is left at the end (the step
@@ -1426,7 +1452,10 @@ class Estimator:
         raw = self._raw_in
         n_in = self._count["imu_accepted"]
         self._acc_t_ns = t_ns  # no accelerometer window ends on the line (its sums are dropped below)
-        n = max(round(dtn / self._dtn_last), -(-dtn // self._gap_ns))
+        # spaced at the last sample interval, but not closer than a tenth of a filter step (a near-duplicate stamp
+        # before the gap had asked for 5e8 stand-ins), nor further apart than max_gap_s
+        spacing = min(max(self._dtn_last, self._period_ns // 10, 1), self._gap_ns)
+        n = -(-dtn // spacing)
         last, r0 = self._t_last_ns, self._raw_last
         assert last is not None and r0 is not None
         R = self._R
@@ -1436,8 +1465,9 @@ class Estimator:
         # frame with R^T
         z0 = r0[2] if R is None else R[6] * r0[0] + R[7] * r0[1] + R[8] * r0[2]
         z1 = raw[2] if R is None else R[6] * raw[0] + R[7] * raw[1] + R[8] * raw[2]
-        bx, by = m[0], m[1]
+        bx, by = (m[0] / w, m[1] / w) if w > 0.0 else (0.0, 0.0)
         out = None
+        self._standin = True
         for j in range(1, n):
             k = j / n
             bz = z0 + k * (z1 - z0)
@@ -1447,6 +1477,7 @@ class Estimator:
                                                          r0[5] + k * (raw[5] - r0[5])))
             if st is not None:
                 out = st
+        self._standin = False
         self._count["imu_accepted"] = n_in  # stand-ins are not samples
         self._next_extra_var += self._bridge_var_left
         self._bridge_var_left = 0.0
@@ -1475,6 +1506,7 @@ class Estimator:
         step = _Step(self._step_idx, t_ns, dt, gyro)  # = self._new_step, inlined (every filter step)
         self._step_idx += 1
         m, a = self._rate_ema, self._rate_ema_a
+        self._rate_w += a * (1.0 - self._rate_w)
         m[0] += a * (gyro[0] - m[0])
         m[1] += a * (gyro[1] - m[1])
         m[2] += a * (gyro[0] * gyro[0] - m[2])
@@ -1482,8 +1514,6 @@ class Estimator:
         if self._next_extra_var > 0.0:
             step.extra_var = self._next_extra_var
             self._next_extra_var = 0.0
-        if (self._lp_mode or self._lp_always) and self._lp_n >= self._lp_fill:
-            step.flags |= FLAG_ACCEL_LOWPASS  # (a state: on every step while the low-pass path measures)
         if self._bridge_var_left > 0.0:  # a stand-in step of a bridged gap (_bridge_gap)
             v = min(self._bridge_var_rate * dt, self._bridge_var_left)
             step.extra_var += v
@@ -1569,6 +1599,8 @@ class Estimator:
             w[8] += (self._sax * self._sax + self._say * self._say + self._saz * self._saz) * inv
             if (t_ns - self._acc_t_ns) * 1e-9 >= self._acc_period_s - 0.5 * dt:
                 self._make_accel_payload(step, t_ns)
+        if self._lp_measuring:
+            step.flags |= FLAG_ACCEL_LOWPASS  # (a state: on every step since the low-pass path measured a window)
         self._sgx = self._sgy = self._sgz = 0.0
         self._cgx = self._cgy = self._cgz = 0.0
         self._sax = self._say = self._saz = 0.0
@@ -1811,9 +1843,11 @@ class Estimator:
         if use_lp and self._lp_n >= self._lp_fill:
             step.pitch_only = False  # (the window when the low-pass path takes over: its measurement is 2-dof)
             cnt["accel_lowpass_windows"] += 1
+            self._lp_measuring = True
             self._lp_measurement(step, speed_known)
             return
         # (while the low-pass is filling after a start, reset or gap, the window path measures)
+        self._lp_measuring = False
         if win_reject is not None:
             cnt[win_reject] += 1
             step.flags |= FLAG_ACCEL_REJECTED

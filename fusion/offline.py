@@ -47,7 +47,7 @@ from fusion.conventions import (
     gravity_dir_body_batch,
     wrap_angle_rad,
 )
-from fusion.estimator import FLAG_GAP, FLAG_INITIALISING, FLAG_STANDSTILL, Estimator, EstimatorState
+from fusion.estimator import FLAG_ACCEL_LOWPASS, FLAG_GAP, FLAG_INITIALISING, FLAG_STANDSTILL, Estimator, EstimatorState
 from fusion.models import PITCH, ROLL, lever_arm_accel_m_s2
 from fusion.smoother import rts_smooth
 from fusion.types import RollMeasurement
@@ -459,7 +459,7 @@ def states_series(name: str, states: Sequence[EstimatorState]) -> Series:
 # IMU-rate output (output predictor)
 # -------------------------------------------------------------------------------------------------------------
 
-IMU_RATE_FLAGS_KEPT = FLAG_INITIALISING | FLAG_STANDSTILL
+IMU_RATE_FLAGS_KEPT = FLAG_INITIALISING | FLAG_STANDSTILL | FLAG_ACCEL_LOWPASS
 """Flags of a step that also describe the IMU-rate rows propagated from it (the others are events of the step)."""
 
 

@@ -432,6 +432,52 @@ def test_a_short_imu_gap_is_bridged_and_the_estimate_comes_out_where_it_went_in(
     assert max(excess) > BRIDGE_EXTRA_DEG + UNBRIDGED_EXCESS_DEG
 
 
+BRIDGE_EARLY_TOL_DEG = 0.1
+"""Roll error after a bridged gap in a steady 10 deg/s roll, right after the levelling (noise-free)."""
+
+
+@pytest.mark.parametrize("gap_at_s", [1.05, 1.3, 4.0])
+def test_a_gap_right_after_the_levelling_is_bridged_with_the_rates_seen_so_far(gap_at_s: float) -> None:
+    """A review's case: the running rate means start at 0 at every (re)start, so a 0.5 s gap just after the levelling
+    (it ends at 1.0 s) in a steady 10 deg/s roll came out 4.8 deg off at 1.7 deg of sigma. Their bias corrected for
+    their short history, the stand-ins carry the roll rate from the first steps on."""
+    from fusion.conventions import gravity_dir_body
+
+    w, hz = math.radians(10.0), 200
+    est = Estimator(EstimatorConfig(), use_vision=False)
+    out = []
+    for i in range(int(6 * hz)):
+        t = i / hz
+        if gap_at_s <= t < gap_at_s + 0.5:
+            continue
+        roll = math.radians(-10.0) + w * t
+        st = est.feed_imu(1_000_000_000 + i * 5_000_000, (w, 0.0, 0.0), tuple(9.80665 * gravity_dir_body(roll, 0.0)))
+        if st is not None:
+            out.append(st)
+    after = next(s for s in out if s.flags & FLAG_GAP)
+    t_after = (after.t_ns - 1_000_000_000) * 1e-9
+    assert est.counters.gaps_bridged == 1 and t_after > gap_at_s + 0.5 - 1e-6
+    assert abs(math.degrees(after.roll_rad - (math.radians(-10.0) + w * t_after))) < BRIDGE_EARLY_TOL_DEG
+
+
+def test_a_near_duplicate_stamp_before_a_gap_does_not_multiply_the_stand_ins() -> None:
+    """A review's case: the stand-ins were spaced at the last sample interval, so a stamp 10 ns after the previous one
+    (a batching driver) before a 0.5 s gap asked for 5e7 stand-ins (54 s for one call). They are spaced at least a
+    tenth of a filter step apart: the gap adds the filter steps it spans, no more."""
+    est = Estimator(EstimatorConfig())
+    t, g, a = 1_000_000_000, (0.0, 0.0, 0.0), (0.0, 0.0, 9.80665)
+    for _ in range(400):
+        t += 5_000_000
+        est.feed_imu(t, g, a)
+    t += 10
+    est.feed_imu(t, g, a)
+    steps = est.counters.steps
+    t += 500_000_000
+    est.feed_imu(t, g, a)
+    assert est.counters.gaps_bridged == 1
+    assert est.counters.steps - steps <= round(0.5 / EstimatorConfig().timing.filter_period_s) + 1
+
+
 def test_a_bridged_gap_keeps_a_vision_frame_captured_in_it() -> None:
     """A frame captured inside a bridged gap is fused at its capture time (a gap that is not bridged has no
     attitude there: such a frame is rejected as stale)."""
@@ -505,6 +551,38 @@ def test_a_clipping_accelerometer_is_found_and_its_clipped_axis_restored(heave_m
                                             EstimatorConfig(imu=dataclasses.replace(imu, accel_clip_m_s2=math.inf)))
     assert est_off.counters.accel_clipped == 0
     assert ignored >= whole + CLIP_BIAS_MIN_DEG
+
+
+def test_a_gap_between_clipped_samples_counts_only_the_real_ones() -> None:
+    """A review's case: the stand-ins of a bridged gap between two clipped samples were counted as clipped (121 of
+    them), and the sample that ends the gap twice. Only the samples fed are looked at, once each."""
+    t_ns, gyr, acc, roll = _heaved_imu(15.0, 4.5, duration_s=15.0)
+    two_g = 2 * 9.80665
+    acc = np.clip(acc, -two_g, two_g)
+    at = np.abs(acc[:, 2]) >= 0.999 * two_g
+    n_gap = 120  # 0.3 s at 400 Hz
+    i0 = next(i for i in range(4000, len(t_ns)) if at[i - 1] and at[i + n_gap] and acc[i - 1, 2] > 0)
+    keep = np.ones(len(t_ns), bool)
+    keep[i0:i0 + n_gap] = False
+    _, est = run_filter(ImuArrays(t_ns[keep], gyr[keep], acc[keep]), (), use_vision=False)
+    c = est.counters
+    assert c.gaps_bridged == 1 and c.imu_accepted == int(keep.sum())
+    assert c.accel_clipped == int(np.sum(at[keep])) - 2  # every real sample at the level from the 3rd (found) on
+
+
+def test_a_levelling_clipped_on_two_axes_says_so_in_its_sigma() -> None:
+    """Two clipped axes leave the levelled tilt unknown (a review's case: 1.7 deg off at a sigma of 1.3 deg): the
+    levelling is counted as not restored and its roll/pitch sigma grows by CLIP_LEVELLING_SIGMA_RAD."""
+    from fusion.estimator import CLIP_LEVELLING_SIGMA_RAD
+
+    t_ns, gyr, acc, roll = _heaved_imu(15.0, 25.0, duration_s=3.0)
+    two_g = 2 * 9.80665
+    out, est = run_filter(ImuArrays(t_ns, gyr, np.clip(acc, -two_g, two_g)), (), use_vision=False)
+    first = next(s for s in out if not s.initialising)
+    assert first.sigma_roll_rad > CLIP_LEVELLING_SIGMA_RAD
+    assert abs(first.roll_rad - roll) < 2 * first.sigma_roll_rad
+    c = est.counters
+    assert c.accel_rejected_clipped == c.accel_clipped_windows  # the levelling and every window after it
 
 
 def test_an_unclipped_strong_vibration_is_not_taken_for_clipping() -> None:
@@ -894,4 +972,7 @@ def test_lowpass_warm_up_starts_from_rest() -> None:
     on = [bool(s.flags & FLAG_ACCEL_LOWPASS) for s in states]
     assert not any(on[: int(rest_s * 50)])  # at rest the window path measures
     assert sum(on) > 0.7 * sum(s.t_ns > (rest_s + 3.0) * 1e9 for s in states)  # then the low-pass, step after step
-    assert est.counters.accel_lowpass_windows > 0.7 * (dur_s - rest_s - 3.0) / EstimatorConfig().accel.period_s
+    # window by window: a window-ending step is flagged exactly when the low-pass measured its window
+    per = int(round(EstimatorConfig().accel.period_s / EstimatorConfig().timing.filter_period_s))
+    ends = [s for s in states[per - 1::per]]
+    assert est.counters.accel_lowpass_windows == sum(bool(s.flags & FLAG_ACCEL_LOWPASS) for s in ends) > 0

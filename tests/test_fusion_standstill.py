@@ -88,12 +88,12 @@ def test_without_odometry_a_slow_curve_is_not_learnt_as_yaw_gyro_bias() -> None:
 
     rng = np.random.default_rng(0)
     est = Estimator(EstimatorConfig())
-    bz, u = math.radians(0.3), 1.0
+    bxy, bz, u = np.radians([0.2, -0.15]), math.radians(0.3), 1.0
     flagged = 0
     for k in range(int(50 * RATE_HZ)):
         t = k / RATE_HZ
         r = math.radians(1.0) if t >= 5.0 else 0.0
-        gyro = np.array([0.0, 0.0, r + bz]) + 2.4e-4 * math.sqrt(RATE_HZ) * rng.standard_normal(3)
+        gyro = np.array([bxy[0], bxy[1], r + bz]) + 2.4e-4 * math.sqrt(RATE_HZ) * rng.standard_normal(3)
         acc = np.array([0.0, u * r, G_M_S2]) + 1.5e-3 * math.sqrt(RATE_HZ) * rng.standard_normal(3)
         st = est.feed_imu(1_000_000_000 + k * 5_000_000, tuple(gyro), tuple(acc))
         flagged += bool(st is not None and st.flags & FLAG_STANDSTILL)
@@ -101,6 +101,7 @@ def test_without_odometry_a_slow_curve_is_not_learnt_as_yaw_gyro_bias() -> None:
     assert st.counters.zero_rate_updates > 100  # the hold passes: the across-gravity rates are fused
     assert flagged == 0
     assert abs(st.gyro_bias_rad_s[2]) < NOISY_BIAS_TOL_RAD_S  # not the curve's 1°/s (nor the true 0.3: unobserved)
+    assert np.all(np.abs(np.asarray(st.gyro_bias_rad_s[:2]) - bxy) < NOISY_BIAS_TOL_RAD_S)  # across gravity: learnt
 
 
 def test_a_gap_restarts_the_standstill_history() -> None:

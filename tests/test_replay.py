@@ -609,7 +609,8 @@ def test_a_log_written_under_another_extension_is_a_usage_error(tmp_path: Path, 
     """``simulate x.txt`` had written an MCAP log named x.txt (and x.txt.truth.csv), which batch, report and Foxglove
     do not find as a log; replay, simulate and import refuse such a name before any work (exit 2)."""
     for argv in (["replay", str(SHORT_LOG), "-o", str(tmp_path / "out.txt")], ["simulate", str(tmp_path / "x.txt")],
-                 ["import", "csv", str(SHORT_LOG), "-o", str(tmp_path / "y.log")]):
+                 ["import", "csv", str(SHORT_LOG), "-o", str(tmp_path / "y.log")],
+                 ["simulate", str(tmp_path / "run.MCAP")]):  # (batch's *.mcap and the truth CSV's name go by case)
         with pytest.raises(SystemExit) as stop:  # argparse's usage error
             main(argv)
         assert stop.value.code == 2, argv

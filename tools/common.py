@@ -67,7 +67,7 @@ def nonnegative_int(text: str) -> int:
 def mcap_path(text: str) -> str:
     """An argparse ``type``: a log file name ending in ``.mcap`` (``batch``, ``report`` and Foxglove find logs by
     it: ``simulate x.txt`` had written an MCAP log and ``x.txt.truth.csv``)."""
-    if not text.lower().endswith(".mcap"):
+    if not text.endswith(".mcap"):  # (lower case: the truth CSV beside it and batch's *.mcap go by it)
         raise argparse.ArgumentTypeError(f"{text!r}: an MCAP log's name ends in .mcap")
     return text
 
