@@ -338,3 +338,15 @@ def test_aggregate_keeps_logs_without_truth_out_of_the_statistics() -> None:
     assert [lg["status"] for lg in agg["logs"]] == [b.LOG_EVALUATED, b.LOG_FAILED, b.LOG_NO_TRUTH]
     assert agg["no_truth"] == [{"input": "/l/n.mcap", "name": "n-0", "reason": "no truth"}]
     assert [f["input"] for f in agg["failures"]] == ["/l/c.mcap"]
+
+
+def test_a_failure_reason_is_the_error_s_own_line() -> None:
+    """fieldroll's own errors name the file, topic or field: their reason is that line (the reasons had begun
+    "LogFormatError: ..."); any other exception keeps its class name, which a bare message would lose."""
+    from logs.errors import LogFormatError
+
+    assert b._one_line(LogFormatError("no IMU samples", path="/l/a.mcap")) == str(LogFormatError("no IMU samples",
+                                                                                                path="/l/a.mcap"))
+    assert not b._one_line(LogFormatError("no IMU samples", path="/l/a.mcap")).startswith("LogFormatError")
+    assert b._one_line(KeyError("header")) == "KeyError: 'header'"
+    assert b._one_line(RuntimeError("first\nsecond")) == "RuntimeError: first"

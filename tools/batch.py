@@ -163,8 +163,16 @@ def log_name(input_path: str) -> str:
 
 
 def _one_line(e: BaseException) -> str:
+    """The first line of ``e``'s message; fieldroll's own errors (which name the file, topic or field) as they are,
+    any other exception after its class name (a KeyError's message alone would be a bare key)."""
+    from logs.errors import LogError
+    from vision.errors import VisionError
+
     text = str(e).strip().splitlines()
-    return f"{type(e).__name__}: {text[0] if text else ''}".rstrip(": ")
+    first = text[0] if text else ""
+    if isinstance(e, (LogError, VisionError)) and first:
+        return first
+    return f"{type(e).__name__}: {first}".rstrip(": ")
 
 
 def _atomic_write(path: str, data: str | bytes) -> None:
