@@ -99,6 +99,11 @@ def test_register_bad_inputs(pair: tuple[Path, Path, Path], capsys: pytest.Captu
     bad.write_text('{"K": [1, 2, 3]}')
     assert main(["register", str(pa), str(pb), "--camera-info", str(bad)]) == 1
     assert "9" in capsys.readouterr().err
+    bad.write_text("not json")  # says what it is not and what it takes (it had said "JSONDecodeError: ...")
+    assert main(["register", str(pa), str(pb), "--camera-info", str(bad)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"fieldroll: error: {bad}: not a readable JSON camera info (") and "a .mcap log" in err
+    assert "JSONDecodeError" not in err
 
 
 def _camera_info_files(folder: Path, width: int, height: int) -> list[Path]:

@@ -760,7 +760,8 @@ def run(args: argparse.Namespace) -> int:
                                                              "min_abs_deg")} for e, s in res["estimators"].items()},
                     "scheduler": rn["scheduler"], "workers": rn["workers"], "total_s": rn["total_s"]})
     else:
-        print(f"{res['n_logs']} logs: {rn['n_done']} replayed, {rn['n_skipped']} up to date, {rn['n_failed']} failed "
+        logs = f"{res['n_logs']} log{'' if res['n_logs'] == 1 else 's'}"
+        print(f"{logs}: {rn['n_done']} replayed, {rn['n_skipped']} up to date, {rn['n_failed']} failed "
               f"({rn['scheduler']}, {rn['workers']} worker(s), {rn['total_s']:.1f} s)"
               + (f"; {res['n_no_truth']} without truth (not evaluated)" if res["n_no_truth"] else ""))
         print(f"  {'estimator':10s} {'logs':>5s} {'points':>7s} {'mean':>6s} {'max':>6s} {'min':>6s}  (abs error, deg)")

@@ -99,7 +99,9 @@ def load_camera(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, t
         else:
             data = json.loads(text)
     except Exception as e:  # noqa: BLE001 - any parse error becomes one line naming the file
-        raise CliError(f"{path}: cannot parse camera info ({type(e).__name__}: {' '.join(str(e).split())})") from e
+        kind = "ROS calibration YAML" if p.suffix.lower() in (".yaml", ".yml") else "JSON"
+        raise CliError(f"{path}: not a readable {kind} camera info ({' '.join(str(e).split())}); --camera-info takes a "
+                       ".mcap log, a ROS calibration .yaml or a JSON file") from e
     if not isinstance(data, dict):
         raise CliError(f"{path}: camera info must be a mapping")
     k = data.get("K", data.get("k", data.get("camera_matrix")))
@@ -209,7 +211,8 @@ def run(args: argparse.Namespace) -> int:
         print_json(registration_json(r))
     else:
         if r.ok:
-            line = (f"rotation {math.degrees(r.rotation_rad):+.3f} deg (CCW as displayed); {r.inliers}/{r.matches} "
+            rot_deg = round(math.degrees(r.rotation_rad), 3) + 0.0  # (no "-0.000")
+            line = (f"rotation {rot_deg:+.3f} deg (CCW as displayed); {r.inliers}/{r.matches} "
                     f"inliers, rms {r.reprojection_rms_px:.2f} px, {1e3 * r.time_s:.1f} ms")
             if r.calibrated:
                 line += (f"\nroll {math.degrees(r.roll_rad):+.3f} deg, pitch {math.degrees(r.pitch_rad):+.3f} deg, "

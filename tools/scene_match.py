@@ -47,8 +47,9 @@ def run(args: argparse.Namespace) -> int:
         print_json(out)
     elif res.ok:
         world = "no georeference" if res.world is None else f"world ({res.world[0]:.2f}, {res.world[1]:.2f})"
+        rot_deg = round(out["rotation_deg"], 2) + 0.0  # (no "-0.00")
         print(f"{res.method}: centre at ({res.center_px[0]:.1f}, {res.center_px[1]:.1f}) px, {world}"
-              f"{' ' + res.crs if res.crs else ''}, rotation {out['rotation_deg']:.2f} deg, scale {res.scale:.4f}, "
+              f"{' ' + res.crs if res.crs else ''}, rotation {rot_deg:.2f} deg, scale {res.scale:.4f}, "
               f"score {res.score:.3g}, {out['time_ms']:.0f} ms")
     else:
         print(f"{res.method}: no match: {res.reason}")
