@@ -278,7 +278,9 @@ class ZeroRateUpdate:
     it, rad: no window of a roll faster than hold_tilt_max_rad / hold_s (0.2 deg/s) is standstill; a slower one is,
     to this test (odometry's speed tells them apart) ..."""
     speed_max_m_s: float = 0.05
-    """... and, when odometry is known, |speed| below this, m/s."""
+    """... and, when odometry is known, |speed| below this, m/s. Then all three rates are fused (flag ``standstill``);
+    without odometry only the two across gravity: a turn about the vertical keeps gravity's direction, so the tests
+    above cannot tell it from rest (a 1 deg/s curve had been learnt as z gyro bias)."""
     sigma_rad_s: float = math.radians(0.3)
     """1-sigma of the mean rate as a bias measurement at standstill (engine vibration), rad/s."""
 

@@ -114,6 +114,8 @@ FLAG_ACCEL_REJECTED = 4
 FLAG_INPUT_REJECTED = 8
 FLAG_GAP = 16
 FLAG_STANDSTILL = 32
+"""A zero-rate update on all three axes: standing still, odometry at zero speed (without odometry only the rates
+across gravity are fused, unflagged: ``zero_rate.speed_max_m_s``)."""
 FLAG_VISION_FUSED = 64
 FLAG_VIBRATION_OFF = 128
 """The band model's validity test says the rates are not a vehicle's vibration: the vibration-free output is the
