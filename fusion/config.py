@@ -343,15 +343,16 @@ class Timing:
     gap_rate_sigma_rad_s: float = math.radians(10.0)
     """Attitude variance grows by (this * gap)^2 across a gap that is not bridged, rad/s."""
     bridge_gap_s: float = 1.0
-    """A gap up to this long (and above ``max_gap_s``) is bridged: the gyro and accelerometer on the line between the
-    samples on either side, at the last sample interval, are fed as samples (as for rejected samples), so the rotation
-    across the gap is integrated and a vision frame captured in it is fused at its capture time. The accelerometer
-    windows, the standstill test, the low-pass, the vibration model and the lateral velocity restart after it (the
-    line holds no vibration). 0: no bridging (every gap as one step that integrates nothing), s."""
+    """A gap up to this long (and above ``max_gap_s``) is bridged: stand-in samples at the last sample interval (the
+    running mean of the roll- and pitch-axis rates; the yaw-axis rate and the specific force on the line between the
+    samples on either side) are fed, so the rotation across the gap is integrated and a vision frame captured in it
+    is fused at its capture time. The accelerometer windows, the standstill test, the low-pass, the vibration model
+    and the lateral velocity restart after it (the stand-ins hold no vibration). 0: no bridging (every gap as one
+    step that integrates nothing), s."""
     bridge_rate_floor_rad_s: float = math.radians(0.5)
     """Across a bridged gap the roll/pitch variance grows by (max(s, this) * gap)^2, s the larger standard deviation
     of the filter steps' roll- and pitch-axis rates over the last ~1 s (:data:`fusion.estimator.BRIDGE_RATE_TAU_S`):
-    what the line misses is the rate's change over the gap, of the size it has just been changing, rad/s."""
+    what the stand-ins miss is the rate's change over the gap, of the size it has just been changing, rad/s."""
     reset_gap_s: float = 5.0
     """A gap above this re-initialises the filter, s."""
     backwards_reset_count: int = 50

@@ -38,11 +38,12 @@ Rules for bad input (each counted in :class:`Counters` and flagged in the step's
 * A stamp that does not increase is dropped (``imu_backwards``); ``timing.backwards_reset_count``
   consecutive ones are a clock reset and re-initialise the filter.
 * A stamp step above ``timing.max_gap_s`` is a gap (counted in ``gaps``, flag ``gap`` on the next output). Up to
-  ``timing.bridge_gap_s`` it is bridged (``gaps_bridged``): stand-in samples on the line between the samples on
-  either side, as for rejected samples, integrate the rotation across it, and roll/pitch variance grows by the
-  rate change the line may miss (``(max(s_rate, timing.bridge_rate_floor_rad_s) * gap)^2``, ``s_rate`` the
-  recent spread of the step rates); the accelerometer windows, the standstill test, the low-pass, the vibration
-  model and the lateral velocity restart after it. A longer gap is not integrated (the rate is unknown),
+  ``timing.bridge_gap_s`` it is bridged (``gaps_bridged``): stand-in samples (the running mean of the roll- and
+  pitch-axis rates, the yaw-axis rate and the specific force on the line between the samples on either side)
+  integrate the rotation across it, and roll/pitch variance grows by the rate change they may miss
+  (``(max(s_rate, timing.bridge_rate_floor_rad_s) * gap)^2``, ``s_rate`` the recent spread of the step rates);
+  the accelerometer windows, the standstill test, the low-pass, the vibration model and the lateral velocity
+  restart after it. A longer gap is not integrated (the rate is unknown),
   roll/pitch variance grows by ``(timing.gap_rate_sigma_rad_s * gap)^2``, the same models restart, and vision
   frames captured inside it (more than ``max_gap_s`` before its end) are stale: the attitude at their capture
   time is not modelled. Above ``timing.reset_gap_s`` the filter re-initialises.
@@ -326,6 +327,22 @@ def _output_kernel(t_ns: int, x: np.ndarray, P: np.ndarray, gx: float, gy: float
             (p, q, r), flags, yaw_var_rad2)
 
 
+def _to_imu(R: tuple[float, ...] | None, v: Sequence[float]) -> tuple[float, float, float]:
+    """``v`` from the body frame into the IMU frame: ``R^T v`` for ``R`` = R_body_from_imu row-major (None: aligned)."""
+    if R is None:
+        return (v[0], v[1], v[2])
+    return (R[0] * v[0] + R[3] * v[1] + R[6] * v[2], R[1] * v[0] + R[4] * v[1] + R[7] * v[2],
+            R[2] * v[0] + R[5] * v[1] + R[8] * v[2])
+
+
+def _to_body(R: tuple[float, ...] | None, v: Sequence[float]) -> tuple[float, float, float]:
+    """``v`` from the IMU frame into the body frame: ``R v`` (see :func:`_to_imu`)."""
+    if R is None:
+        return (v[0], v[1], v[2])
+    return (R[0] * v[0] + R[1] * v[1] + R[2] * v[2], R[3] * v[0] + R[4] * v[1] + R[5] * v[2],
+            R[6] * v[0] + R[7] * v[1] + R[8] * v[2])
+
+
 def _across(u: tuple[float, float, float]) -> np.ndarray:
     """Two orthonormal rows spanning the plane across the unit vector ``u`` (2, 3)."""
     a = np.array(u, dtype=float)
@@ -475,7 +492,7 @@ class _Step:
 
     __slots__ = ("idx", "t_ns", "dt_s", "gyro", "extra_var", "accel", "zupt", "visions", "x", "P",
                  "x_pred", "P_pred", "F", "flags", "rate_roll", "rate_pitch", "accel_gated_innov2", "psi_raw", "vel",
-                 "nhc", "pitch_only", "nhc_gated_innov2", "zupt_axis")
+                 "nhc", "pitch_only", "nhc_gated_innov2", "zupt_across")
     # set by run_step (the prior and posterior state and covariance, the transition Jacobian)
     x: np.ndarray
     P: np.ndarray
@@ -489,8 +506,9 @@ class _Step:
         # (compensated low-passed specific force, sigma_rad, its tilt's bias sensitivity (2, 3) or None)
         self.accel: tuple[np.ndarray, float, np.ndarray | None] | None = None
         self.zupt: tuple[float, float, float] | None = None
-        # without odometry: the gravity direction of the zero-rate window; only the rate across it is fused
-        self.zupt_axis: tuple[float, float, float] | None = None
+        # without odometry: rows spanning the plane across the zero-rate window's gravity (2, 3); only the rate
+        # across gravity is fused
+        self.zupt_across: np.ndarray | None = None
         self.visions: list[_VisionPayload] = []
         self.flags = 0
         self.rate_roll = 0.0
@@ -595,11 +613,11 @@ def run_step(x: np.ndarray, P: np.ndarray, step: _Step, cfg: EstimatorConfig,
     flags = step.flags
     if step.zupt is not None:
         y, H = zero_rate(xs, np.array(step.zupt))
-        if step.zupt_axis is None:  # still at zero speed (odometry): every axis
+        E = step.zupt_across
+        if E is None:  # still at zero speed (odometry): every axis
             xs, Ps, nis_z = ekf.update(xs, Ps, y, H, np.eye(3) * cfg.zero_rate.sigma_rad_s**2)
             flags |= FLAG_STANDSTILL
         else:  # gravity held, speed unknown: only the rate across gravity is known to be 0 (not flagged standstill)
-            E = _across(step.zupt_axis)
             xs, Ps, nis_z = ekf.update(xs, Ps, E @ y, E @ H, np.eye(2) * cfg.zero_rate.sigma_rad_s**2)
         if count is not None:
             count["zero_rate_updates" if math.isfinite(nis_z) else "numeric_rejected"] += 1
@@ -1010,9 +1028,9 @@ class Estimator:
         (``_win_clip``), or, where the level is not known yet, look for it (see ``imu.accel_clip_m_s2``)."""
         for i, v in enumerate((ax, ay, az)):
             a = abs(v)
-            if a < CLIP_MIN_ACCEL_M_S2 and self._clip_level[i] == 0.0:
-                continue
             c = self._clip_level[i]
+            if c == 0.0 and a < CLIP_MIN_ACCEL_M_S2:
+                continue
             if c == 0.0:
                 mx = self._clip_max[i]
                 if a == mx:
@@ -1044,20 +1062,12 @@ class Estimator:
         if len(axes) != 1:
             return None
         k = axes[0]
-        R = self._R
-        fx, fy, fz = f_body
-        if R is not None:  # body -> IMU: R^T
-            fx, fy, fz = (R[0] * fx + R[3] * fy + R[6] * fz, R[1] * fx + R[4] * fy + R[7] * fz,
-                          R[2] * fx + R[5] * fy + R[8] * fz)
-        f = [fx, fy, fz]
+        f = list(_to_imu(self._R, f_body))
         rest2 = sum(f[i] * f[i] for i in range(3) if i != k)
         if rest2 > 0.75 * GRAVITY_M_S2 * GRAVITY_M_S2 or abs(f[k]) < 0.05 * GRAVITY_M_S2:
             return None
         f[k] = math.copysign(math.sqrt(GRAVITY_M_S2 * GRAVITY_M_S2 - rest2), f[k])
-        if R is None:
-            return (f[0], f[1], f[2])
-        return (R[0] * f[0] + R[1] * f[1] + R[2] * f[2], R[3] * f[0] + R[4] * f[1] + R[5] * f[2],
-                R[6] * f[0] + R[7] * f[1] + R[8] * f[2])
+        return _to_body(self._R, f)
 
     def _bridge(self, t_ns: int, gyro_rad_s: Sequence[float] | np.ndarray, accel_m_s2: Sequence[float] | np.ndarray,
                 ) -> EstimatorState | None:
@@ -1408,17 +1418,18 @@ class Estimator:
         step.flags |= FLAG_GAP
         self._t_last_ns = t_ns
         self._raw_last = self._raw_in
-        self._restart_after_gap(t_ns)
         self._g_last = (gx, gy, gz)
-        self._acc_g_start = self._g_step_end = self._g_last
+        self._restart_after_gap(t_ns)
         out2 = self._finish_step(step, band=False)
         self._t_step_start_ns = t_ns
         self._t_step_end_ns = t_ns + self._period_ns
         return out2 if out2 is not None else out
 
     def _restart_after_gap(self, t_ns: int) -> None:
-        """What an IMU gap leaves unknown starts again at ``t_ns``: the accelerometer window, the standstill test, the
-        low-passed gravity and the vibration model's state."""
+        """What an IMU gap leaves unknown starts again at ``t_ns``: the accelerometer window (its angular acceleration
+        from the rate ``_g_last`` on: the one before the gap had put 3 deg into the first window), the standstill test,
+        the low-passed gravity and the vibration model's state."""
+        self._acc_g_start = self._g_step_end = self._g_last
         self._acc_window = [0.0] * 25
         self._acc_Q = None
         self._acc_t_ns = t_ns
@@ -1465,16 +1476,13 @@ class Estimator:
         # samples would carry their vibration through the gap: on the simulated tractor logs 0.3 s gaps came out
         # 0.1-0.5 deg further off than with the means), about the yaw axis the line (a turn's rate); to the IMU
         # frame with R^T
-        z0 = r0[2] if R is None else R[6] * r0[0] + R[7] * r0[1] + R[8] * r0[2]
-        z1 = raw[2] if R is None else R[6] * raw[0] + R[7] * raw[1] + R[8] * raw[2]
+        z0, z1 = _to_body(R, r0[:3])[2], _to_body(R, raw[:3])[2]
         bx, by = (m[0] / w, m[1] / w) if w > 0.0 else (0.0, 0.0)
         out = None
         self._standin = True
         for j in range(1, n):
             k = j / n
-            bz = z0 + k * (z1 - z0)
-            g = (bx, by, bz) if R is None else (R[0] * bx + R[3] * by + R[6] * bz, R[1] * bx + R[4] * by + R[7] * bz,
-                                                R[2] * bx + R[5] * by + R[8] * bz)
+            g = _to_imu(R, (bx, by, z0 + k * (z1 - z0)))
             st = self.feed_imu(last + (dtn * j) // n, g, (r0[3] + k * (raw[3] - r0[3]), r0[4] + k * (raw[4] - r0[4]),
                                                          r0[5] + k * (raw[5] - r0[5])))
             if st is not None:
@@ -1486,7 +1494,6 @@ class Estimator:
         last = self._t_last_ns
         assert last is not None
         self._restart_after_gap(last)
-        self._acc_g_start = self._g_step_end = self._g_last  # the window's angular acceleration starts here too
         if self._nhc_on:
             self._nhc_restart = True
         self._pending_flags |= FLAG_GAP  # on the next output (a stand-in step's is not returned when a later one is)
@@ -1785,7 +1792,8 @@ class Estimator:
                      and (not speed_known or abs(od[1]) <= zr.speed_max_m_s))  # type: ignore[index]
             z = self._standstill_rate(t_ns, f0, (w[3] / T, w[4] / T, w[5] / T) if still else None, speed_known)
             if z is not None:
-                step.zupt, step.zupt_axis = z
+                step.zupt = z[0]
+                step.zupt_across = None if z[1] is None else _across(z[1])
         if step.vel is not None:  # the constraint is active: v_y = 0 at the window's end, the window's pitch only
             step.nhc = True
             step.pitch_only = True

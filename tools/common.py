@@ -76,7 +76,6 @@ def int_in(lo: int, hi: int) -> Any:
     """An argparse ``type``: an integer in ``lo..hi``."""
     def check(text: str) -> int:
         return int(_number_option(text, int, lambda v: lo <= v <= hi, f"an integer in {lo}..{hi}"))
-    check.__name__ = f"int in {lo}..{hi}"
     return check
 
 
